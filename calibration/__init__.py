@@ -1,0 +1,1 @@
+"""tiwm.calibration: int8 calibration data and accuracy measurement."""

@@ -1,0 +1,131 @@
+"""tiwm-export: trace TIWM to a verified ONNX bundle (encoder, planner, full + manifest.json)."""
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import platform
+import sys
+import time
+from pathlib import Path
+
+from tiwm.io.bundle import BUNDLE_FORMAT, BUNDLE_FORMAT_VERSION, GRAPHS, sha256_file, write_manifest
+from tiwm.io.spec import DEFAULT_PRESET, PRESETS, SpecError, preset
+
+VERIFY_SEEDS = (9001, 9002)  # scene seeds for parity rasters, apart from calibration/eval seeds
+VERIFY_LENGTH = 6
+
+
+class Stages:
+    """One line per stage with its wall time."""
+
+    def __init__(self, stream=sys.stdout):
+        self.stream, self.t0 = stream, time.perf_counter()
+
+    def __call__(self, name: str, detail: str = "") -> None:
+        now = time.perf_counter()
+        print(f"[{now - self.t0:7.2f}s] {name}{': ' + detail if detail else ''}", file=self.stream, flush=True)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="tiwm-export",
+        description="Trace a TIWM checkpoint to an ONNX model bundle and verify it against torch.")
+    p.add_argument("--checkpoint", type=Path, help="a tiwm-checkpoint/1 torch file; default: the embedded "
+                   "demo model if installed, else a seeded random initialization (loudly flagged)")
+    p.add_argument("--random-init", action="store_true", help="ignore the embedded model; export seeded random weights")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random initialization (default 0)")
+    p.add_argument("--spec", choices=sorted(PRESETS), default=None,
+                   help=f"I/O spec preset; default: the checkpoint's, or {DEFAULT_PRESET!r}")
+    p.add_argument("--out", type=Path, default=Path("build/tiwm"), help="bundle directory (default build/tiwm)")
+    p.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
+    p.add_argument("--int8", action="store_true", help="also quantize to INT8 (not available yet)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.int8:
+        print("tiwm-export: error: --int8 is not implemented in this version; export fp32 and see the README",
+              file=sys.stderr)
+        return 2
+    try:
+        return _export(args)
+    except (SpecError, ValueError, OSError) as exc:
+        print(f"tiwm-export: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _export(args) -> int:
+    stage = Stages()
+    import numpy as np
+    import onnx
+    import onnxruntime
+    import torch
+
+    from tiwm.io.dataset import synthetic_sequences
+
+    from . import onnx_export
+    from .checkpoint import load_checkpoint
+    from .model import TIWM, count_parameters
+    from .weights import embedded_checkpoint
+
+    checkpoint = args.checkpoint
+    if checkpoint is None and not args.random_init:
+        checkpoint = embedded_checkpoint()
+    if checkpoint is not None:
+        model, meta = load_checkpoint(checkpoint, preset(args.spec) if args.spec else None)
+        weights, ck_sha = f"checkpoint {Path(checkpoint).name}", sha256_file(checkpoint)
+    else:
+        torch.manual_seed(args.seed)
+        model, meta = TIWM(preset(args.spec or DEFAULT_PRESET)).eval(), {}
+        weights, ck_sha = f"random-init, seed {args.seed}", None
+        print("WARNING: no checkpoint: exporting RANDOM-INIT weights (seed "
+              f"{args.seed}). Its plans are meaningless; pass --checkpoint for a trained model.",
+              file=sys.stderr, flush=True)
+    spec = model.spec
+    params = {"total": count_parameters(model), "encoder": count_parameters(model.encoder),
+              "planner": count_parameters(model.planner)}
+    stage("model", f"TIWM {params['total'] / 1e6:.2f} M parameters (encoder {params['encoder'] / 1e6:.2f} M, "
+          f"planner {params['planner'] / 1e6:.2f} M), spec {spec.preset!r}, weights: {weights}")
+
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    paths = onnx_export.export_graphs(model, out, args.opset)
+    stage("trace", ", ".join(f"{p.name} {p.stat().st_size / 1e6:.1f} MB" for p in paths.values()))
+    onnx_export.check_graphs(paths)
+    stage("onnx.checker", "3 graphs valid")
+
+    seqs = synthetic_sequences(spec, list(VERIFY_SEEDS), VERIFY_LENGTH)
+    bev, _, _ = seqs.windows(spec.history.frames)
+    report = onnx_export.parity(model, paths, bev)
+    stage("parity", f"{report['samples']} synthetic 4-frame windows: tokens max |err| "
+          f"{report['tokens_max_abs_err']:.2e}, trajectory {report['trajectory_max_abs_err']:.2e}, "
+          f"full {report['full_trajectory_max_abs_err']:.2e} (tolerance {report['tolerance']:.0e})")
+
+    files = {}
+    for role, path in paths.items():
+        inputs, outputs = onnx_export.graph_io(path)
+        files[path.name] = {"role": role, "sha256": sha256_file(path), "precision": "fp32", "opset": args.opset,
+                            "inputs": inputs, "outputs": outputs}
+    manifest = {
+        "format": BUNDLE_FORMAT, "format_version": BUNDLE_FORMAT_VERSION,
+        "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+        "spec": spec.to_dict(),
+        "model": {"architecture": "TIWM", "config": model.cfg.to_dict(), "parameters": params, "weights": weights,
+                  "checkpoint_sha256": ck_sha, "training": meta.get("training"), "evaluation": meta.get("evaluation")},
+        "files": files,
+        "verification": {"inputs": f"synthetic scenes, seeds {list(VERIFY_SEEDS)}, rasterized by the spec", **report},
+        "versions": {"torch": torch.__version__, "onnx": onnx.__version__, "onnxruntime": onnxruntime.__version__,
+                     "numpy": np.__version__, "python": platform.python_version()},
+    }
+    write_manifest(out, manifest)
+    if not report["passed"]:
+        print(f"tiwm-export: error: ONNX Runtime differs from torch by more than {report['tolerance']:.0e}; "
+              f"the bundle in {out} is marked unverified", file=sys.stderr)
+        return 1
+    stage("done", f"bundle {out} ({', '.join(GRAPHS[r][0] for r in GRAPHS)}, manifest.json)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,406 @@
+"""Synthetic scenes, deterministic by seed.
+
+A 4-way all-way-stop intersection with multi-lane arms that run straight and then curve,
+stop lines, crosswalks and lane connectors. Vehicles follow lane paths with IDM car
+following and stop at stop lines; pedestrians walk the crosswalks; the ego is vehicle 0
+and follows its route. The world is simulated at 20 Hz, so it can be sampled at any rate
+that divides 20 Hz; every sample carries the ego's true 80-point future in its ego frame.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .scene import SCHEMA_VERSION, Agent, Header, MapData, MapFeature, Pose, Scene, points_to_bytes
+
+SIM_HZ = 20
+SIM_DT = 1.0 / SIM_HZ
+FUTURE_POINTS = 80
+FUTURE_DT = 0.1
+BASE_TIME_NS = 1_767_225_600 * 10**9  # 2026-01-01T00:00:00Z
+DEFAULT_VEHICLE = "ego"
+
+# IDM parameters (Treiber et al.)
+IDM_A, IDM_B, IDM_T, IDM_S0, IDM_DELTA = 1.5, 2.0, 1.2, 2.5, 4
+LAT_ACCEL = 2.0  # m/s^2, caps speed on curved paths
+STOP_DWELL_S = 1.0
+
+
+def _resample(points: np.ndarray, step: float = 1.0) -> np.ndarray:
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    n = max(2, int(s[-1] / step) + 1)
+    si = np.linspace(0, s[-1], n)
+    return np.stack([np.interp(si, s, points[:, 0]), np.interp(si, s, points[:, 1])], axis=1)
+
+
+def _normals(points: np.ndarray) -> np.ndarray:
+    d = np.gradient(points, axis=0)
+    d /= np.linalg.norm(d, axis=1, keepdims=True) + 1e-12
+    return np.stack([-d[:, 1], d[:, 0]], axis=1)  # left normals
+
+
+@dataclass
+class Path:
+    """A lane-following path with arc length, heading and curvature speed limits."""
+    points: np.ndarray  # [K, 2] at ~1 m spacing
+    stop_s: float  # arc length of the stop line (inf: none)
+    box_s: tuple[float, float]  # arc length interval inside the intersection box
+    index: int = -1
+    s: np.ndarray = field(init=False)
+    heading: np.ndarray = field(init=False)
+    vmax: np.ndarray = field(init=False)
+
+    def __post_init__(self):
+        seg = np.linalg.norm(np.diff(self.points, axis=0), axis=1)
+        self.s = np.concatenate([[0.0], np.cumsum(seg)])
+        d = np.gradient(self.points, axis=0)
+        self.heading = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+        curv = np.abs(np.gradient(self.heading, self.s, edge_order=1))
+        curv = np.convolve(curv, np.ones(5) / 5, mode="same")
+        self.vmax = np.sqrt(LAT_ACCEL / np.maximum(curv, 1e-4))
+
+    @property
+    def length(self) -> float:
+        return float(self.s[-1])
+
+    def at(self, s: float) -> tuple[float, float, float]:
+        s = min(max(s, 0.0), self.length)
+        return (float(np.interp(s, self.s, self.points[:, 0])), float(np.interp(s, self.s, self.points[:, 1])),
+                float(np.interp(s, self.s, self.heading)))
+
+    def speed_limit(self, s: float) -> float:
+        return float(np.interp(s, self.s, self.vmax))
+
+
+@dataclass
+class WorldMap:
+    map_id: str
+    features: list[MapFeature]
+    paths: list[Path]
+    box_half: float
+    extent: float
+    conflicts: np.ndarray = field(default=None)  # [P, P] paths whose box segments come close
+
+    def __post_init__(self):
+        for i, p in enumerate(self.paths):
+            p.index = i
+        inside = [p.points[(p.s >= p.box_s[0] - 1) & (p.s <= p.box_s[1] + 1)] for p in self.paths]
+        n = len(self.paths)
+        self.conflicts = np.zeros((n, n), bool)
+        for i in range(n):
+            for j in range(n):
+                d = np.linalg.norm(inside[i][:, None] - inside[j][None], axis=2)
+                self.conflicts[i, j] = i == j or d.min() < 3.0
+
+    def to_message(self, version: int = 1) -> MapData:
+        return MapData(schema_version=SCHEMA_VERSION, map_id=self.map_id, map_version=version,
+                       features=self.features)
+
+
+def build_map(rng: np.random.Generator, map_polygons: int = 300, lanes_per_dir: int = 2,
+              lane_width: float = 3.5, arm_length: float = 150.0) -> WorldMap:
+    """An all-way-stop intersection; arms curve after 25 m. ~map_polygons polygons in all."""
+    k, w = lanes_per_dir, lane_width
+    half = k * w  # intersection box half-size
+    cw_in, cw_out, stop_at = half + 0.5, half + 3.5, half + 4.0
+    arms = []
+    for a in range(4):
+        theta = a * math.pi / 2
+        kappa = float(rng.uniform(-1 / 90, 1 / 90)) if rng.random() < 0.7 else 0.0
+        s = np.arange(0.0, arm_length + 1e-9, 1.0)
+        psi = theta + kappa * np.maximum(0.0, s - 25.0)
+        steps = np.stack([np.cos(psi), np.sin(psi)], axis=1)
+        centre = np.concatenate([[[half * math.cos(theta), half * math.sin(theta)]],
+                                 half * np.array([[math.cos(theta), math.sin(theta)]]) + np.cumsum(steps[:-1], axis=0)])
+        arms.append(centre)
+    fixed = 1 + 4 + 4 * k  # intersection, crosswalks, stop lines
+    per_lane = max(1, math.ceil((map_polygons - fixed) / (4 * 2 * k)))
+    features: list[MapFeature] = []
+    fid = iter(range(1, 1 << 30))
+
+    def poly(layer: str, pts: np.ndarray) -> None:
+        features.append(MapFeature(id=next(fid), layer=layer, kind="polygon", points=points_to_bytes(pts)))
+
+    poly("INTERSECTION", np.array([[-half, -half], [half, -half], [half, half], [-half, half]], float))
+    outbound: list[list[np.ndarray]] = []
+    inbound: list[list[np.ndarray]] = []
+    for a, centre in enumerate(arms):
+        nrm = _normals(centre)
+        outs, ins = [], []
+        for i in range(k):
+            off_out, off_in = -(i + 0.5) * w, (i + 0.5) * w
+            outs.append(centre + nrm * off_out)
+            ins.append((centre + nrm * off_in)[::-1])  # towards the intersection
+            for lo_off, hi_off in ((-(i + 1) * w, -i * w), (i * w, (i + 1) * w)):
+                edges = np.array_split(np.arange(len(centre)), per_lane)
+                for idx in edges:
+                    idx = np.arange(max(idx[0] - 1, 0), idx[-1] + 1)  # overlap one point: no seams
+                    if len(idx) < 2:
+                        continue
+                    left, right = centre[idx] + nrm[idx] * hi_off, centre[idx] + nrm[idx] * lo_off
+                    poly("LANE", np.concatenate([right, left[::-1]]))
+        outbound.append(outs)
+        inbound.append(ins)
+        theta = a * math.pi / 2
+        u = np.array([math.cos(theta), math.sin(theta)])
+        v = np.array([-u[1], u[0]])
+        poly("CROSSWALK", np.array([u * cw_in - v * half, u * cw_out - v * half, u * cw_out + v * half,
+                                    u * cw_in + v * half]))
+        for i in range(k):  # inbound lanes lie on the arm's left (+v) side
+            lo, hi = i * w + 0.15, (i + 1) * w - 0.15
+            poly("STOP_LINE", np.array([u * stop_at + v * lo, u * (stop_at + 0.5) + v * lo,
+                                        u * (stop_at + 0.5) + v * hi, u * stop_at + v * hi]))
+    paths = []
+    for a in range(4):
+        for i in range(k):
+            lane_in = inbound[a][i]
+            for b, turn in (((a + 2) % 4, "straight"), ((a + 3) % 4, "right"), ((a + 1) % 4, "left")):
+                if turn == "right" and i != 0 or turn == "left" and i != k - 1:
+                    continue
+                lane_out = outbound[b][i]
+                p0, p3 = lane_in[-1], lane_out[0]
+                d0 = lane_in[-1] - lane_in[-2]
+                d3 = lane_out[1] - lane_out[0]
+                d0, d3 = d0 / np.linalg.norm(d0), d3 / np.linalg.norm(d3)
+                chord = np.linalg.norm(p3 - p0)
+                tt = np.linspace(0, 1, max(8, int(chord * 1.5)))[:, None]
+                c1, c2 = p0 + d0 * chord * 0.45, p3 - d3 * chord * 0.45
+                conn = (1 - tt) ** 3 * p0 + 3 * (1 - tt) ** 2 * tt * c1 + 3 * (1 - tt) * tt ** 2 * c2 + tt ** 3 * p3
+                pts = _resample(np.concatenate([lane_in[:-1], conn, lane_out[1:]]), 1.0)
+                path = Path(pts, 0.0, (0.0, 0.0))
+                s_in = float(path.s[np.argmin(np.linalg.norm(pts - p0, axis=1))])
+                s_out = float(path.s[np.argmin(np.linalg.norm(pts - p3, axis=1))])
+                path.stop_s, path.box_s = s_in - (stop_at - half), (s_in, s_out)
+                paths.append(path)
+    return WorldMap(map_id=f"synth-{int(rng.integers(1 << 30)):08x}", features=features, paths=paths,
+                    box_half=half, extent=arm_length + half)
+
+
+@dataclass
+class _Vehicle:
+    id: int
+    path: Path
+    s: float
+    v: float
+    v0: float
+    length: float
+    width: float
+    state: str = "approach"  # approach -> wait -> cross -> free
+    wait_s: float = 0.0
+    arrival: float = 0.0
+
+
+@dataclass
+class _Pedestrian:
+    id: int
+    a: np.ndarray
+    b: np.ndarray
+    u: float  # position along a->b in [0, 1]
+    speed: float
+    direction: int = 1
+
+
+@dataclass
+class SceneSample:
+    scene: Scene
+    future: np.ndarray  # [80, 2] ego future at 0.1..8.0 s in this scene's ego frame
+    time_s: float
+    future_valid: bool = True  # False when the ego's route restarted inside the future window
+
+
+class Simulator:
+    """Steps the synthetic world at SIM_HZ."""
+
+    def __init__(self, seed: int = 0, vehicles: int = 16, pedestrians: int = 6, map_polygons: int = 300):
+        self.rng = np.random.default_rng(seed)
+        self.map = build_map(self.rng, map_polygons)
+        self.t = 0.0
+        self.vehicles: list[_Vehicle] = []
+        self.peds: list[_Pedestrian] = []
+        self._next_id = 1
+        self.ego_epoch = 0  # bumps when the ego's route ends and it starts a new one
+        ego_path = self.map.paths[int(self.rng.integers(len(self.map.paths)))]
+        ego_s = float(self.rng.uniform(40.0, ego_path.stop_s - 40.0))
+        self.ego = _Vehicle(0, ego_path, ego_s, float(self.rng.uniform(4, 10)), float(self.rng.uniform(9, 12)),
+                            5.176, 2.297)
+        self.vehicles.append(self.ego)
+        for _ in range(vehicles):
+            self._spawn_vehicle(initial=True)
+        for _ in range(pedestrians):
+            self._spawn_pedestrian()
+
+    # --- population -------------------------------------------------------------------------
+    def _spawn_vehicle(self, initial: bool) -> None:
+        for _ in range(20):
+            path = self.map.paths[int(self.rng.integers(len(self.map.paths)))]
+            s = float(self.rng.uniform(0.0, path.length - 20)) if initial else 0.0
+            x, y, _ = path.at(s)
+            if all(math.hypot(x - px, y - py) > 12.0 for px, py, _ in (o.path.at(o.s) for o in self.vehicles)):
+                v = _Vehicle(self._next_id, path, s, float(self.rng.uniform(0, 8)), float(self.rng.uniform(8, 13)),
+                             float(self.rng.uniform(4.2, 5.5)), float(self.rng.uniform(1.8, 2.2)))
+                if s > path.stop_s:
+                    v.state = "free"
+                self._next_id += 1
+                self.vehicles.append(v)
+                return
+
+    def _spawn_pedestrian(self) -> None:
+        crosswalks = [f for f in self.map.features if f.layer == "CROSSWALK"]
+        cw = np.frombuffer(crosswalks[int(self.rng.integers(len(crosswalks)))].points, "<f4").reshape(-1, 2)
+        mid_a, mid_b = (cw[0] + cw[1]) / 2, (cw[2] + cw[3]) / 2
+        self.peds.append(_Pedestrian(self._next_id, mid_a.astype(float), mid_b.astype(float),
+                                     float(self.rng.uniform(0, 1)), float(self.rng.uniform(0.9, 1.6)),
+                                     int(self.rng.choice([-1, 1]))))
+        self._next_id += 1
+
+    # --- dynamics ---------------------------------------------------------------------------
+    def _obstacles(self) -> np.ndarray:
+        pts = [v.path.at(v.s)[:2] for v in self.vehicles]
+        pts += [tuple(p.a + (p.b - p.a) * p.u) for p in self.peds]
+        return np.array(pts, dtype=float).reshape(-1, 2)
+
+    def _leader_gap(self, idx: int, veh: _Vehicle, obstacles: np.ndarray) -> tuple[float, float]:
+        """Gap (m) and speed of the nearest obstacle on the path ahead (inf if none)."""
+        s_ahead = veh.s + np.arange(1.0, 60.0, 1.0)
+        s_ahead = s_ahead[s_ahead <= veh.path.length]
+        if len(s_ahead) == 0:
+            return math.inf, 0.0
+        ahead = np.stack([np.interp(s_ahead, veh.path.s, veh.path.points[:, 0]),
+                          np.interp(s_ahead, veh.path.s, veh.path.points[:, 1])], axis=1)
+        others = np.delete(obstacles, idx, axis=0)
+        if len(others) == 0:
+            return math.inf, 0.0
+        d = np.linalg.norm(others[:, None, :] - ahead[None, :, :], axis=2)  # [O, A]
+        hit = d.min(axis=0) < 1.8
+        if not hit.any():
+            return math.inf, 0.0
+        j = int(np.argmax(hit))
+        k = int(np.argmin(d[:, j]))
+        original = k + (1 if k >= idx else 0)
+        other_speed = self.vehicles[original].v if original < len(self.vehicles) else 0.0
+        return float(s_ahead[j] - veh.s - veh.length), other_speed
+
+    @staticmethod
+    def _idm(v: float, v0: float, gap: float, v_lead: float) -> float:
+        free = 1 - (v / max(v0, 0.1)) ** IDM_DELTA
+        if not math.isfinite(gap):
+            return IDM_A * free
+        s_star = IDM_S0 + max(0.0, v * IDM_T + v * (v - v_lead) / (2 * math.sqrt(IDM_A * IDM_B)))
+        return IDM_A * (free - (s_star / max(gap, 0.1)) ** 2)
+
+    def _may_cross(self, veh: _Vehicle, crossing: list[_Vehicle], waiting: list[_Vehicle]) -> bool:
+        """All-way stop: go when no conflicting path is in the box and no conflicting car came first."""
+        conflicts = self.map.conflicts
+        me = veh.path.index
+        if any(conflicts[me, c.path.index] for c in crossing):
+            return False
+        return not any(conflicts[me, w.path.index] and w.arrival < veh.arrival for w in waiting if w is not veh)
+
+    def step(self) -> None:
+        obstacles = self._obstacles()
+        crossing = [v for v in self.vehicles if v.state == "cross"]
+        waiting = [v for v in self.vehicles if v.state == "wait"]
+        for i, veh in enumerate(self.vehicles):
+            gap, v_lead = self._leader_gap(i, veh, obstacles)
+            v0 = min(veh.v0, veh.path.speed_limit(veh.s + max(veh.v, 2.0) * 1.5))
+            if veh.state in ("approach", "wait"):
+                to_line = veh.path.stop_s - (veh.s + veh.length / 2)  # front bumper to stop line
+                if to_line + IDM_S0 < gap:  # the stop line acts as a standing leader
+                    gap, v_lead = to_line + IDM_S0, 0.0
+                if veh.state == "approach" and to_line < 1.5 and veh.v < 0.5:
+                    veh.state, veh.arrival = "wait", self.t
+                if veh.state == "wait":
+                    veh.wait_s += SIM_DT
+                    if veh.wait_s >= STOP_DWELL_S and self._may_cross(veh, crossing, waiting):
+                        veh.state = "cross"
+                        crossing.append(veh)
+                        gap, v_lead = self._leader_gap(i, veh, obstacles)
+            acc = self._idm(veh.v, v0, gap, v_lead)
+            if veh.state == "wait":
+                acc = min(acc, -veh.v / SIM_DT)
+            acc = float(np.clip(acc, -6.0, IDM_A))
+            veh.v = max(0.0, veh.v + acc * SIM_DT)
+            veh.s += veh.v * SIM_DT
+            if veh.state == "cross" and veh.s > veh.path.box_s[1] + veh.length:
+                veh.state = "free"
+        for p in self.peds:
+            length = float(np.linalg.norm(p.b - p.a))
+            p.u += p.direction * p.speed * SIM_DT / max(length, 1e-3)
+            if not 0.0 <= p.u <= 1.0:
+                p.direction *= -1
+                p.u = min(max(p.u, 0.0), 1.0)
+        done = [v for v in self.vehicles if v is not self.ego and v.s >= v.path.length - 1.0]
+        for v in done:
+            self.vehicles.remove(v)
+            self._spawn_vehicle(initial=False)
+        if self.ego.s >= self.ego.path.length - 1.0:  # the ego's route ends: take a new one
+            self.ego.path = self.map.paths[int(self.rng.integers(len(self.map.paths)))]
+            self.ego.s, self.ego.state = 0.0, "approach"
+            self.ego_epoch += 1
+        self.t += SIM_DT
+
+    # --- observation ------------------------------------------------------------------------
+    def ego_pose(self) -> tuple[float, float, float]:
+        return self.ego.path.at(self.ego.s)
+
+    def observe(self, seq: int, vehicle_id: str) -> Scene:
+        ex, ey, eyaw = self.ego_pose()
+        agents = []
+        for v in self.vehicles:
+            if v is self.ego:
+                continue
+            x, y, yaw = v.path.at(v.s)
+            agents.append(Agent(id=v.id, type="vehicle", x=x, y=y, yaw=yaw, length=v.length, width=v.width,
+                                vx=v.v * math.cos(yaw), vy=v.v * math.sin(yaw)))
+        for p in self.peds:
+            d = (p.b - p.a) * p.direction
+            yaw = math.atan2(d[1], d[0])
+            x, y = p.a + (p.b - p.a) * p.u
+            agents.append(Agent(id=p.id, type="pedestrian", x=float(x), y=float(y), yaw=yaw, length=0.6, width=0.6,
+                                vx=p.speed * math.cos(yaw), vy=p.speed * math.sin(yaw)))
+        path = self.ego.path
+        near = np.abs(path.s - self.ego.s) <= 120.0
+        header = Header(schema_version=SCHEMA_VERSION, vehicle_id=vehicle_id, seq=seq,
+                        capture_time_ns=BASE_TIME_NS + int(round(self.t * 1e9)), map_id=self.map.map_id,
+                        map_version=1)
+        return Scene(header=header, ego=Pose(ex, ey, eyaw), agents=agents, route=points_to_bytes(path.points[near]))
+
+
+def world_to_ego(points: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:
+    x, y, yaw = pose
+    c, s = math.cos(yaw), math.sin(yaw)
+    d = np.asarray(points, dtype=np.float64) - (x, y)
+    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
+
+
+def generate(seed: int = 0, count: int = 40, rate_hz: float = 2.0, vehicle_id: str = DEFAULT_VEHICLE,
+             vehicles: int = 16, pedestrians: int = 6, map_polygons: int = 300,
+             warmup_s: float = 5.0) -> tuple[WorldMap, list[SceneSample]]:
+    """A scene sequence at `rate_hz` with the ego's ground-truth futures."""
+    steps_per_sample = SIM_HZ / rate_hz
+    if abs(steps_per_sample - round(steps_per_sample)) > 1e-9 or steps_per_sample < 1:
+        raise ValueError(f"rate {rate_hz} Hz must divide the simulation rate of {SIM_HZ} Hz")
+    stride = int(round(steps_per_sample))
+    sim = Simulator(seed, vehicles, pedestrians, map_polygons)
+    for _ in range(int(warmup_s * SIM_HZ)):
+        sim.step()
+    future_stride = int(round(FUTURE_DT * SIM_HZ))
+    total = (count - 1) * stride + FUTURE_POINTS * future_stride + 1
+    poses, epochs, scenes = [], [], {}
+    for k in range(total):
+        if k % stride == 0 and k // stride < count:
+            scenes[k] = (sim.observe(seq=k // stride, vehicle_id=vehicle_id), sim.t)
+        poses.append(sim.ego_pose())
+        epochs.append(sim.ego_epoch)
+        sim.step()
+    poses_xy = np.array([p[:2] for p in poses])
+    samples = []
+    for k, (scene, t) in scenes.items():
+        end = k + future_stride * FUTURE_POINTS
+        fut = poses_xy[k + future_stride: end + 1: future_stride]
+        valid = epochs[end] == epochs[k]  # the ego was not respawned within the 8 s future
+        samples.append(SceneSample(scene, world_to_ego(fut, poses[k]).astype(np.float32), t, valid))
+    return sim.map, samples

@@ -1,0 +1,1 @@
+"""tiwm.runtime: serves bundles on the vehicle. Never imports torch; nothing imports it."""
