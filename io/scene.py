@@ -231,19 +231,15 @@ class SceneOrder:
         """Raise SceneError if `header` is out of order; otherwise record it as the newest."""
         t, seq = header.capture_time_ns, header.seq
         if self.last_time_ns is not None and t <= self.last_time_ns:
-            if t == self.last_time_ns or seq >= (self.last_seq or 0):
-                self._backwards_run = 0
-                raise SceneError("order", f"capture time {t} does not advance past {self.last_time_ns}",
-                                 "$.header.capture_time_ns")
-            if self._backwards_last_ns is not None and t > self._backwards_last_ns:
-                self._backwards_run += 1
-            else:
-                self._backwards_run = 1
+            if t == self.last_time_ns:
+                raise SceneError("order", f"capture time {t} repeats (duplicate scene)", "$.header.capture_time_ns")
+            consistent = self._backwards_last_ns is not None and t > self._backwards_last_ns
+            self._backwards_run = self._backwards_run + 1 if consistent else 1
             self._backwards_last_ns = t
             if self._backwards_run < self.resync_after:
                 raise SceneError("order", f"capture time {t} went back from {self.last_time_ns}",
                                  "$.header.capture_time_ns")
-            self.resyncs += 1
+            self.resyncs += 1  # a clock that was set back: accept the new timeline
         elif self.last_seq is not None and seq <= self.last_seq:
             if seq == self.last_seq:
                 raise SceneError("order", f"duplicate seq {seq}", "$.header.seq")

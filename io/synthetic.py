@@ -241,7 +241,7 @@ class Simulator:
             if all(math.hypot(x - px, y - py) > 12.0 for px, py, _ in (o.path.at(o.s) for o in self.vehicles)):
                 v = _Vehicle(self._next_id, path, s, float(self.rng.uniform(0, 8)), float(self.rng.uniform(8, 13)),
                              float(self.rng.uniform(4.2, 5.5)), float(self.rng.uniform(1.8, 2.2)))
-                if s > path.stop_s:
+                if s + v.length / 2 > path.stop_s - 3.0:  # spawned at or past its stop line
                     v.state = "free"
                 self._next_id += 1
                 self.vehicles.append(v)
@@ -376,14 +376,18 @@ def world_to_ego(points: np.ndarray, pose: tuple[float, float, float]) -> np.nda
     return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
 
 
+def _stride(rate_hz: float) -> int:
+    steps = SIM_HZ / rate_hz if rate_hz > 0 else 0
+    if steps < 1 or abs(steps - round(steps)) > 1e-9:
+        raise ValueError(f"rate {rate_hz} Hz must divide the simulation rate of {SIM_HZ} Hz (e.g. 2, 5, 10, 20)")
+    return int(round(steps))
+
+
 def generate(seed: int = 0, count: int = 40, rate_hz: float = 2.0, vehicle_id: str = DEFAULT_VEHICLE,
              vehicles: int = 16, pedestrians: int = 6, map_polygons: int = 300,
              warmup_s: float = 5.0) -> tuple[WorldMap, list[SceneSample]]:
     """A scene sequence at `rate_hz` with the ego's ground-truth futures."""
-    steps_per_sample = SIM_HZ / rate_hz
-    if abs(steps_per_sample - round(steps_per_sample)) > 1e-9 or steps_per_sample < 1:
-        raise ValueError(f"rate {rate_hz} Hz must divide the simulation rate of {SIM_HZ} Hz")
-    stride = int(round(steps_per_sample))
+    stride = _stride(rate_hz)
     sim = Simulator(seed, vehicles, pedestrians, map_polygons)
     for _ in range(int(warmup_s * SIM_HZ)):
         sim.step()
@@ -404,3 +408,27 @@ def generate(seed: int = 0, count: int = 40, rate_hz: float = 2.0, vehicle_id: s
         valid = epochs[end] == epochs[k]  # the ego was not respawned within the 8 s future
         samples.append(SceneSample(scene, world_to_ego(fut, poses[k]).astype(np.float32), t, valid))
     return sim.map, samples
+
+
+def iter_scenes(seed: int = 0, rate_hz: float = 10.0, vehicle_id: str = DEFAULT_VEHICLE, vehicles: int = 16,
+                pedestrians: int = 6, map_polygons: int = 300, warmup_s: float = 5.0,
+                base_time_ns: int | None = None):
+    """(WorldMap, endless Scene iterator) for live publishing; capture times start at base_time_ns."""
+    stride = _stride(rate_hz)
+    sim = Simulator(seed, vehicles, pedestrians, map_polygons)
+    for _ in range(int(warmup_s * SIM_HZ)):
+        sim.step()
+    t0 = sim.t
+    offset = (base_time_ns if base_time_ns is not None else BASE_TIME_NS + int(round(t0 * 1e9))) - int(round(t0 * 1e9))
+
+    def scenes():
+        seq = 0
+        while True:
+            scene = sim.observe(seq=seq, vehicle_id=vehicle_id)
+            scene.header.capture_time_ns += offset - BASE_TIME_NS
+            yield scene
+            seq += 1
+            for _ in range(stride):
+                sim.step()
+
+    return sim.map, scenes()

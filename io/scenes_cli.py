@@ -1,0 +1,161 @@
+"""tiwm-scenes (publish a synthetic or recorded scene stream and serve its map) and
+tiwm-record (save a live scene stream to a file)."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from .recording import RecordingError, RecordingWriter, read_recording
+from .scene import SceneError, decode_map, decode_scene, encode
+from .signals import stop_event
+from .transport import Keys, MapServer, TransportError, add_zenoh_args, config_from_args, fetch_map, open_session
+
+
+def _wait_for_subscribers(pub, stop, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not stop.is_set():
+        if pub.matching_status.matching:
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def _publish(session, keys: Keys, map_payload: bytes, items, args, stop) -> int:
+    """items yields (offset_s, payload). Returns the number published."""
+    server = MapServer(session, keys.map, map_payload)
+    pub = session.declare_publisher(keys.scene)
+    if args.wait > 0 and not _wait_for_subscribers(pub, stop, args.wait):
+        print(f"tiwm-scenes: no subscriber on {keys.scene} after {args.wait:g} s; publishing anyway",
+              file=sys.stderr, flush=True)
+    sent, t0 = 0, time.monotonic()
+    try:
+        for offset_s, payload in items:
+            if stop.is_set() or (args.count is not None and sent >= args.count):
+                break
+            delay = t0 + offset_s - time.monotonic()
+            if delay > 0 and stop.wait(delay):
+                break
+            pub.put(payload)
+            sent += 1
+            if not args.quiet and (sent == 1 or sent % 50 == 0):
+                print(f"tiwm-scenes: published {sent} scenes on {keys.scene}", flush=True)
+        if args.linger > 0:
+            stop.wait(args.linger)  # let late map queries and in-flight samples finish
+    finally:
+        pub.undeclare()
+        server.close()
+    return sent
+
+
+def scenes_main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="tiwm-scenes", description="Publish a synthetic (or recorded) scene stream "
+                                "on tiwm/<vehicle>/scene and serve its map on tiwm/<vehicle>/map.")
+    add_zenoh_args(p)
+    p.add_argument("--rate", type=float, default=10.0, help="scenes per second; must divide 20 (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
+    p.add_argument("--count", type=int, help="stop after N scenes (default: run until SIGINT/SIGTERM)")
+    p.add_argument("--agents", type=int, default=22, help="vehicles + pedestrians in the world (default 22)")
+    p.add_argument("--map-polygons", type=int, default=300, help="approximate map polygon count (default 300)")
+    p.add_argument("--replay", type=Path, metavar="FILE", help="play a tiwm-record file instead of synthesizing")
+    p.add_argument("--speed", type=float, default=1.0, help="replay speed factor (default 1.0: recorded rate)")
+    p.add_argument("--wait", type=float, default=5.0, help="seconds to wait for a subscriber before the first "
+                   "scene (default 5; 0 disables)")
+    p.add_argument("--linger", type=float, default=0.5, help="seconds to keep serving the map after the last scene")
+    p.add_argument("--quiet", action="store_true")
+    args = p.parse_args(argv)
+    stop = stop_event()
+    keys = Keys(args.vehicle)
+    try:
+        if args.replay:
+            if args.speed <= 0:
+                raise ValueError("--speed must be positive")
+            header, records = read_recording(args.replay)
+            maps = [r.payload for r in records if r.kind == "map"]
+            if not maps:
+                raise RecordingError(f"{args.replay} holds no map")
+            scenes = [r for r in records if r.kind == "scene"]
+            t_first = scenes[0].t_ns if scenes else 0
+            items = (((r.t_ns - t_first) / 1e9 / args.speed, r.payload) for r in scenes)
+            map_payload = maps[-1]
+        else:
+            from .synthetic import iter_scenes
+
+            vehicles = max(0, args.agents - args.agents // 4)
+            world, gen = iter_scenes(args.seed, args.rate, args.vehicle, vehicles=vehicles,
+                                     pedestrians=args.agents - vehicles, map_polygons=args.map_polygons,
+                                     base_time_ns=time.time_ns())
+            map_payload = encode(world.to_message())
+            items = ((i / args.rate, encode(scene)) for i, scene in enumerate(gen))
+        session = open_session(config_from_args(args))
+    except (TransportError, RecordingError, ValueError) as exc:
+        print(f"tiwm-scenes: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        sent = _publish(session, keys, map_payload, items, args, stop)
+    finally:
+        session.close()
+    print(f"tiwm-scenes: done, {sent} scenes published", flush=True)
+    return 0
+
+
+def record_main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="tiwm-record", description="Save the live scene stream of a vehicle, with "
+                                "its map, to a file that tiwm-scenes --replay and calibration read.")
+    add_zenoh_args(p)
+    p.add_argument("--out", type=Path, required=True, help="recording file to write")
+    p.add_argument("--count", type=int, help="stop after N scenes")
+    p.add_argument("--duration", type=float, help="stop after S seconds")
+    args = p.parse_args(argv)
+    stop = stop_event()
+    keys = Keys(args.vehicle)
+    try:
+        session = open_session(config_from_args(args))
+    except TransportError as exc:
+        print(f"tiwm-record: error: {exc}", file=sys.stderr)
+        return 2
+    from .transport import BoundedSubscriber
+
+    sub = BoundedSubscriber(session, keys.scene, capacity=1024)
+    maps_seen: set[tuple[str, int]] = set()
+    t0 = time.monotonic_ns()
+    rejected = 0
+    try:
+        with RecordingWriter(args.out, args.vehicle, time.time_ns()) as rec:
+            while not stop.is_set():
+                if args.count is not None and rec.records - len(maps_seen) >= args.count:
+                    break
+                if args.duration is not None and (time.monotonic_ns() - t0) / 1e9 >= args.duration:
+                    break
+                item = sub.get(timeout=0.2)
+                if item is None:
+                    continue
+                payload, arrival_ns, _ = item
+                try:
+                    header = decode_scene(payload).header
+                except SceneError as exc:
+                    rejected += 1
+                    print(f"tiwm-record: skipped a bad scene: {exc}", file=sys.stderr)
+                    continue
+                key = (header.map_id, header.map_version)
+                if key not in maps_seen:
+                    data = fetch_map(session, keys.map)
+                    if data is None:
+                        print(f"tiwm-record: map {key[0]} v{key[1]} is not served yet; scene skipped", file=sys.stderr)
+                        continue
+                    try:
+                        decode_map(data)
+                    except SceneError as exc:
+                        print(f"tiwm-record: bad map: {exc}", file=sys.stderr)
+                        continue
+                    maps_seen.add(key)
+                    rec.add("map", arrival_ns - t0, data)
+                rec.add("scene", arrival_ns - t0, payload)
+        scenes = rec.records - len(maps_seen)
+    finally:
+        sub.close()
+        session.close()
+    print(f"tiwm-record: wrote {scenes} scenes and {len(maps_seen)} map(s) to {args.out} "
+          f"({rejected} rejected, {sub.dropped} dropped)", flush=True)
+    return 0

@@ -1,0 +1,181 @@
+"""Zenoh transport: key expressions, session options shared by every CLI, a non-blocking
+subscriber, and the static map served by a queryable.
+
+Key expressions (per vehicle id):
+    tiwm/<vehicle>/scene    Scene (msgpack), one per perception tick
+    tiwm/<vehicle>/map      MapData (msgpack), served by a queryable; get it once per map id
+    tiwm/<vehicle>/plan     the runtime's plans (msgpack)
+    tiwm/<vehicle>/status   the runtime's state and counters (msgpack), ~10 Hz
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_VEHICLE = "ego"
+DEFAULT_MODE = "peer"  # a peer opens even when the router is not up yet, and connects once it is
+
+
+class TransportError(RuntimeError):
+    pass
+
+
+@dataclass(frozen=True)
+class Keys:
+    vehicle: str
+
+    @property
+    def scene(self) -> str:
+        return f"tiwm/{self.vehicle}/scene"
+
+    @property
+    def map(self) -> str:
+        return f"tiwm/{self.vehicle}/map"
+
+    @property
+    def plan(self) -> str:
+        return f"tiwm/{self.vehicle}/plan"
+
+    @property
+    def status(self) -> str:
+        return f"tiwm/{self.vehicle}/status"
+
+
+def add_zenoh_args(parser: argparse.ArgumentParser, endpoint_help: str = "connect to ENDPOINT") -> None:
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--zenoh", action="append", metavar="ENDPOINT", dest="zenoh_endpoints",
+                   help=f"{endpoint_help} (repeatable; default {DEFAULT_ENDPOINT})")
+    g.add_argument("--zenoh-mode", choices=("peer", "client"), default=None,
+                   help=f"session mode (default {DEFAULT_MODE}; a client fails at start if no endpoint answers)")
+    g.add_argument("--zenoh-config", type=Path, metavar="FILE",
+                   help="a zenoh json5 config (TLS, access control, ...); flags given here override it")
+    g.add_argument("--zenoh-scouting", action="store_true", help="enable multicast scouting (off by default)")
+    parser.add_argument("--vehicle", default=DEFAULT_VEHICLE, help=f"vehicle id in the key expressions "
+                        f"(default {DEFAULT_VEHICLE!r})")
+
+
+def make_config(endpoints: list[str] | None = None, mode: str | None = None, config_file: Path | None = None,
+                scouting: bool = False, listen: list[str] | None = None):
+    import zenoh
+
+    if config_file is not None:
+        if not Path(config_file).is_file():
+            raise TransportError(f"zenoh config {config_file} does not exist")
+        try:
+            conf = zenoh.Config.from_file(str(config_file))
+        except Exception as exc:  # zenoh raises its own ZError
+            raise TransportError(f"zenoh config {config_file} is invalid: {exc}") from None
+    else:
+        conf = zenoh.Config()
+    try:
+        if mode or config_file is None:
+            conf.insert_json5("mode", json.dumps(mode or DEFAULT_MODE))
+        if endpoints or (config_file is None and not listen):
+            conf.insert_json5("connect/endpoints", json.dumps(endpoints or [DEFAULT_ENDPOINT]))
+        if listen:
+            conf.insert_json5("listen/endpoints", json.dumps(listen))
+        if config_file is None or scouting:
+            conf.insert_json5("scouting/multicast/enabled", "true" if scouting else "false")
+    except Exception as exc:
+        raise TransportError(f"invalid zenoh option: {exc}") from None
+    return conf
+
+
+def config_from_args(args, listen: list[str] | None = None):
+    return make_config(args.zenoh_endpoints, args.zenoh_mode, args.zenoh_config, args.zenoh_scouting, listen)
+
+
+def open_session(conf):
+    import zenoh
+
+    try:
+        return zenoh.open(conf)
+    except Exception as exc:
+        raise TransportError(f"cannot open a zenoh session: {exc}") from None
+
+
+class BoundedSubscriber:
+    """Callback subscriber that only appends to a bounded deque: Zenoh's thread never blocks.
+
+    When the consumer falls behind, the oldest sample is dropped and counted, so
+    received == consumed + dropped + still queued, exactly.
+    """
+
+    def __init__(self, session, key: str, capacity: int = 8):
+        self._queue: collections.deque = collections.deque()
+        self._capacity = capacity
+        self._lock = threading.Lock()
+        self._ready = threading.Event()
+        self.received = 0
+        self.dropped = 0
+        self._sub = session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample) -> None:
+        item = (sample.payload.to_bytes(), time.monotonic_ns(), time.time_ns())
+        with self._lock:
+            self.received += 1
+            if len(self._queue) >= self._capacity:
+                self._queue.popleft()
+                self.dropped += 1
+            self._queue.append(item)
+        self._ready.set()
+
+    def get(self, timeout: float | None = None):
+        """The oldest queued (payload, arrival_monotonic_ns, arrival_wall_ns), or None on timeout."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            with self._lock:
+                if self._queue:
+                    return self._queue.popleft()
+                self._ready.clear()
+            remaining = None if deadline is None else deadline - time.monotonic()
+            if remaining is not None and remaining <= 0:
+                return None
+            self._ready.wait(remaining)
+
+    def pending(self) -> int:
+        with self._lock:
+            return len(self._queue)
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        except Exception:
+            pass
+
+
+class MapServer:
+    """Serves encoded MapData payloads on the map key; replies to every get with the current map."""
+
+    def __init__(self, session, key: str, payload: bytes):
+        self.payload = payload
+        self.key = key
+        self.queries = 0
+        self._q = session.declare_queryable(key, self._on_query)
+
+    def _on_query(self, query) -> None:
+        self.queries += 1
+        query.reply(self.key, self.payload)
+
+    def close(self) -> None:
+        try:
+            self._q.undeclare()
+        except Exception:
+            pass
+
+
+def fetch_map(session, key: str, timeout: float = 2.0) -> bytes | None:
+    """One get on the map key; the first good reply's payload, or None."""
+    try:
+        for reply in session.get(key, timeout=timeout):
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+    except Exception:
+        return None
+    return None

@@ -1,0 +1,70 @@
+"""Test helpers: free ports, CLI processes, small scenes."""
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+BIN = Path(sys.executable).parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def endpoint() -> str:
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+def spawn(tool: str, *args: str, **kw) -> subprocess.Popen:
+    return subprocess.Popen([str(BIN / tool), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"), **kw)
+
+
+def stop(proc: subprocess.Popen, timeout: float = 10.0) -> tuple[int, str, str]:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+    return proc.returncode, out, err
+
+
+def wait_for(predicate, timeout: float = 10.0, interval: float = 0.05) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(interval)
+    return predicate()
+
+
+def zenoh_session(ep: str, mode: str = "client"):
+    from tiwm.io.transport import make_config, open_session
+
+    return open_session(make_config([ep], mode))
+
+
+def port_open(ep: str) -> bool:
+    host, port = ep.split("/", 1)[1].rsplit(":", 1)
+    with socket.socket() as s:
+        s.settimeout(0.2)
+        return s.connect_ex((host, int(port))) == 0
+
+
+def spawn_router(ep: str) -> subprocess.Popen:
+    """tiwm-router on `ep`, returned once it accepts connections."""
+    proc = spawn("tiwm-router", "--listen", ep)
+    if not wait_for(lambda: port_open(ep) or proc.poll() is not None, 20):
+        raise RuntimeError("tiwm-router did not start listening")
+    if proc.poll() is not None:
+        raise RuntimeError(f"tiwm-router exited: {proc.communicate()[1]}")
+    return proc

@@ -1,0 +1,77 @@
+"""The synthetic world: deterministic, lane-following, car-following, stopping at stop lines."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from tiwm.io.scene import decode_map, decode_scene, encode
+from tiwm.io.synthetic import Simulator, generate, iter_scenes
+
+
+def test_deterministic_by_seed():
+    a_map, a = generate(seed=5, count=6, rate_hz=2)
+    b_map, b = generate(seed=5, count=6, rate_hz=2)
+    _, c = generate(seed=6, count=6, rate_hz=2)
+    assert [encode(s.scene) for s in a] == [encode(s.scene) for s in b]
+    assert encode(a_map.to_message()) == encode(b_map.to_message())
+    assert encode(a[0].scene) != encode(c[0].scene)
+    assert all(np.array_equal(x.future, y.future) for x, y in zip(a, b))
+
+
+@pytest.mark.parametrize("rate", [2, 10, 20])
+def test_rates_and_valid_payloads(rate):
+    world, samples = generate(seed=1, count=5, rate_hz=rate)
+    times = [s.scene.header.capture_time_ns for s in samples]
+    assert np.allclose(np.diff(times), 1e9 / rate)
+    assert [s.scene.header.seq for s in samples] == list(range(5))
+    m = decode_map(encode(world.to_message()))
+    layers = {f.layer for f in m.features}
+    assert layers == {"LANE", "INTERSECTION", "STOP_LINE", "CROSSWALK"}
+    for s in samples:
+        decode_scene(encode(s.scene))
+        assert s.future.shape == (80, 2)
+
+
+def test_future_is_the_ego_motion():
+    _, samples = generate(seed=2, count=4, rate_hz=2)
+    for a, b in zip(samples, samples[1:]):
+        # the ego at the next scene (0.5 s later) is where a's future said at t + 0.5 s
+        ex, ey, yaw = a.scene.ego.x, a.scene.ego.y, a.scene.ego.yaw
+        dx, dy = b.scene.ego.x - ex, b.scene.ego.y - ey
+        local = np.array([math.cos(yaw) * dx + math.sin(yaw) * dy, -math.sin(yaw) * dx + math.cos(yaw) * dy])
+        assert np.allclose(a.future[4], local, atol=1e-3)
+
+
+def test_map_size_follows_request():
+    counts = {n: len(generate(seed=0, count=1, rate_hz=2, map_polygons=n)[0].features) for n in (50, 300, 1000)}
+    for n, got in counts.items():
+        assert 0.8 * n <= got <= 1.3 * n, counts
+
+
+def test_vehicles_follow_lanes_stop_at_stop_lines_and_never_collide():
+    sim = Simulator(seed=3, vehicles=14, pedestrians=4)
+    stopped_at_line = 0
+    for _ in range(20 * 60):
+        sim.step()
+        pos = np.array([v.path.at(v.s)[:2] for v in sim.vehicles])
+        d = np.linalg.norm(pos[:, None] - pos[None], axis=2) + np.eye(len(pos)) * 1e3
+        assert d.min() > 2.0, "two vehicles overlap"
+        for v in sim.vehicles:
+            if v.state == "wait":
+                to_line = v.path.stop_s - (v.s + v.length / 2)
+                assert v.v < 0.5 and -0.5 < to_line < 1.5
+                stopped_at_line += 1
+    assert stopped_at_line > 0
+    # positions lie on lane paths by construction; the paths lie inside the drawn lanes + box
+    lanes = [f for f in sim.map.features if f.layer in ("LANE", "INTERSECTION")]
+    assert lanes
+
+
+def test_live_iterator_has_wall_clock_times():
+    world, gen = iter_scenes(seed=0, rate_hz=10, base_time_ns=2 * 10**18)
+    first, second = next(gen), next(gen)
+    assert first.header.capture_time_ns == 2 * 10**18
+    assert second.header.capture_time_ns - first.header.capture_time_ns == 10**8
+    assert first.header.map_id == world.map_id

@@ -1,0 +1,152 @@
+"""Real Zenoh sessions over tcp loopback: router, clients, map by query, streams, record/replay."""
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from helpers import endpoint, spawn, spawn_router, stop, wait_for, zenoh_session
+from tiwm.io.recording import RecordingError, read_recording
+from tiwm.io.scene import decode_map, decode_scene, encode
+from tiwm.io.synthetic import iter_scenes
+from tiwm.io.transport import BoundedSubscriber, Keys, MapServer, TransportError, fetch_map, make_config, open_session
+
+KEYS = Keys("ego")
+
+
+@pytest.fixture()
+def router():
+    ep = endpoint()
+    r = open_session(make_config(mode="router", listen=[ep]))
+    yield ep
+    r.close()
+
+
+def test_router_two_clients_map_query_and_lossless_20hz(router):
+    world, gen = iter_scenes(seed=4, rate_hz=20, base_time_ns=10**18)
+    payloads = [encode(next(gen)) for _ in range(40)]
+    map_payload = encode(world.to_message())
+    with zenoh_session(router) as producer, zenoh_session(router) as consumer:
+        server = MapServer(producer, KEYS.map, map_payload)
+        sub = BoundedSubscriber(consumer, KEYS.scene, capacity=64)
+        pub = producer.declare_publisher(KEYS.scene)
+        assert wait_for(lambda: pub.matching_status.matching, 5)
+        got_map = fetch_map(consumer, KEYS.map)
+        assert got_map == map_payload and decode_map(got_map).map_id == world.map_id
+        t0 = time.monotonic()
+        for i, p in enumerate(payloads):
+            time.sleep(max(0.0, t0 + i / 20 - time.monotonic()))
+            pub.put(p)
+        received = []
+        while len(received) < len(payloads):
+            item = sub.get(timeout=3.0)
+            assert item is not None, f"lost scenes: got {len(received)} of {len(payloads)}"
+            received.append(item[0])
+        assert received == payloads and sub.dropped == 0 and sub.received == 40
+        assert [decode_scene(p).header.seq for p in received] == list(range(40))
+        sub.close()
+        server.close()
+
+
+def test_bounded_subscriber_counts_drops(router):
+    with zenoh_session(router) as a, zenoh_session(router) as b:
+        sub = BoundedSubscriber(b, "tiwm/ego/scene", capacity=3)
+        pub = a.declare_publisher("tiwm/ego/scene")
+        assert wait_for(lambda: pub.matching_status.matching, 5)
+        for i in range(10):
+            pub.put(bytes([i]))
+        assert wait_for(lambda: sub.received == 10, 5)
+        kept = [sub.get(0.1)[0] for _ in range(sub.pending())]
+        assert kept == [bytes([7]), bytes([8]), bytes([9])]
+        assert sub.dropped == 7 and sub.received == len(kept) + sub.dropped
+        sub.close()
+
+
+def test_client_without_router_fails_clearly_and_peer_waits():
+    ep = endpoint()
+    with pytest.raises(TransportError, match="cannot open"):
+        open_session(make_config([ep], "client"))
+    with open_session(make_config([ep], "peer")) as peer:  # opens; connects once a listener appears
+        sub = BoundedSubscriber(peer, KEYS.scene)
+        r = open_session(make_config(mode="router", listen=[ep]))
+        try:
+            with zenoh_session(ep) as pub_session:
+                pub = pub_session.declare_publisher(KEYS.scene)
+                assert wait_for(lambda: pub.matching_status.matching, 10)
+                pub.put(b"late")
+                item = sub.get(timeout=5)
+                assert item is not None and item[0] == b"late"
+        finally:
+            sub.close()
+            r.close()
+
+
+def test_bad_config_file_is_a_clear_error(tmp_path):
+    bad = tmp_path / "z.json5"
+    bad.write_text("{ mode: 'nonsense' }")
+    with pytest.raises(TransportError, match="invalid"):
+        open_session(make_config(config_file=bad))
+    with pytest.raises(TransportError, match="does not exist"):
+        make_config(config_file=tmp_path / "missing.json5")
+
+
+def test_cli_router_and_scenes_deliver_20_scenes_and_the_map():
+    ep = endpoint()
+    router = spawn_router(ep)
+    try:
+        with zenoh_session(ep) as s:
+            sub = BoundedSubscriber(s, KEYS.scene, capacity=100)
+            pub = spawn("tiwm-scenes", "--zenoh", ep, "--count", "20", "--rate", "20", "--seed", "7")
+            scenes = []
+            while len(scenes) < 20:
+                item = sub.get(timeout=10)
+                assert item is not None, f"only {len(scenes)} scenes arrived"
+                scenes.append(decode_scene(item[0]))
+            m = decode_map(fetch_map(s, KEYS.map))
+            assert {sc.header.map_id for sc in scenes} == {m.map_id}
+            assert [sc.header.seq for sc in scenes] == list(range(20))
+            rc, out, err = stop(pub, timeout=15)
+            assert rc == 0 and "20 scenes published" in out, err
+            sub.close()
+    finally:
+        rc, _, err = stop(router)
+        assert rc == 0, err
+
+
+def test_record_and_replay_reproduce_the_stream(tmp_path):
+    ep = endpoint()
+    rec_file = tmp_path / "rec.tiwm"
+    router = spawn_router(ep)
+    try:
+        with zenoh_session(ep) as s:
+            sub = BoundedSubscriber(s, KEYS.scene, capacity=100)
+            recorder = spawn("tiwm-record", "--zenoh", ep, "--out", str(rec_file), "--count", "15")
+            pub = spawn("tiwm-scenes", "--zenoh", ep, "--count", "15", "--rate", "10", "--seed", "3")
+            live = [sub.get(timeout=10) for _ in range(15)]
+            assert all(live)
+            assert stop(pub, 15)[0] == 0
+            rc, out, err = stop(recorder, 15)
+            assert rc == 0 and "wrote 15 scenes and 1 map" in out, err + out
+            header, records = read_recording(rec_file)
+            assert header.vehicle == "ego"
+            recorded = [r.payload for r in records if r.kind == "scene"]
+            assert recorded == [p for p, _, _ in live]
+            gaps = [b.t_ns - a.t_ns for a, b in zip(records[1:], records[2:])]
+            assert 0.05e9 < sorted(gaps)[len(gaps) // 2] < 0.15e9  # arrival times kept (10 Hz)
+            replay = spawn("tiwm-scenes", "--zenoh", ep, "--replay", str(rec_file), "--speed", "4")
+            replayed = [sub.get(timeout=10) for _ in range(15)]
+            assert [p for p, _, _ in replayed] == recorded
+            assert stop(replay, 15)[0] == 0
+            sub.close()
+    finally:
+        stop(router)
+
+
+def test_malformed_recording(tmp_path):
+    bad = tmp_path / "bad.tiwm"
+    bad.write_bytes(b"TIWMREC1\xff\xff\x00")
+    with pytest.raises(RecordingError, match="truncated"):
+        read_recording(bad)
+    bad.write_bytes(b"hello")
+    with pytest.raises(RecordingError, match="not a tiwm recording"):
+        read_recording(bad)
