@@ -1,0 +1,252 @@
+"""CAN buses and the sender thread.
+
+Bus selection follows python-can: -i/--interface, -c/--channel, --bitrate, --fd,
+--data-bitrate; only the flags given are passed to can.Bus, so python-can's configuration
+file (~/.canrc, can.ini) and environment (CAN_INTERFACE, CAN_CHANNEL, ...) fill the rest.
+With neither, the bus is `virtual` channel `tiwm` (in-process only).
+
+The sender never stalls the planning loop: the loop hands over packed frames without
+waiting; a thread sends them with a bounded timeout per frame, produces heartbeats and
+control targets on a fixed cycle with fresh counters and CRCs, counts every bus error,
+and reopens the bus with backoff.
+"""
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+from dataclasses import dataclass, field
+
+import can
+
+from .can_protocol import Frame, Plan, Protocol
+from .trajectory import control_target
+
+DEFAULT_INTERFACE = "virtual"
+DEFAULT_CHANNEL = "tiwm"
+MULTICAST_GROUP = "239.74.163.2"  # for udp_multicast, only inside a private network namespace
+
+
+def add_can_args(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("CAN (python-can)")
+    g.add_argument("-i", "--interface", help="python-can interface (socketcan, udp_multicast, virtual, ...); "
+                   "default: python-can's config/environment, else virtual")
+    g.add_argument("-c", "--channel", help="channel (can0, vcan0, 239.74.163.2, ...)")
+    g.add_argument("--bitrate", type=int, help="nominal bitrate in bit/s (e.g. 500000)")
+    g.add_argument("--fd", action="store_true", help="CAN FD: use the 64-byte message set")
+    g.add_argument("--data-bitrate", type=int, help="CAN FD data-phase bitrate in bit/s (e.g. 2000000)")
+
+
+def bus_kwargs(args) -> dict:
+    kw: dict = {}
+    if args.interface:
+        kw["interface"] = args.interface
+    if args.channel:
+        kw["channel"] = args.channel
+    if args.bitrate:
+        kw["bitrate"] = args.bitrate
+    if args.fd:
+        kw["fd"] = True
+    if args.data_bitrate:
+        kw["data_bitrate"] = args.data_bitrate
+    if "interface" not in kw:
+        try:
+            configured = can.util.load_config()
+        except Exception:
+            configured = {}
+        if not configured.get("interface"):
+            kw["interface"] = DEFAULT_INTERFACE
+            kw.setdefault("channel", DEFAULT_CHANNEL)
+    if kw.get("interface") == "udp_multicast":
+        kw.setdefault("channel", MULTICAST_GROUP)
+    return kw
+
+
+def open_bus(kwargs: dict) -> can.BusABC:
+    return can.Bus(**kwargs)
+
+
+def to_message(frame: Frame, fd: bool) -> can.Message:
+    return can.Message(arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False, is_fd=fd,
+                       bitrate_switch=fd)
+
+
+@dataclass
+class SenderStats:
+    frames_sent: int = 0
+    frames_failed: int = 0
+    plans_sent: int = 0
+    plans_superseded: int = 0  # a newer plan arrived before the older one was sent
+    plans_expired: int = 0  # older than the hard limit before it could be sent: never sent
+    heartbeats_sent: int = 0
+    controls_sent: int = 0
+    reopens: int = 0
+    errors: dict = field(default_factory=dict)
+    last_error: str = ""
+    last_send_ms: float = 0.0
+
+
+@dataclass
+class _PendingPlan:
+    plan: Plan
+    frames: list[Frame]
+    ready_monotonic: float
+
+
+class CanSender:
+    """Sends plans as they come, and heartbeat + control target every `cycle_s`."""
+
+    def __init__(self, protocol: Protocol, bus_factory, status, cycle_s: float = 0.1, send_timeout_s: float = 0.005,
+                 max_plan_age_s: float = 1.0, actuator_delay_s: float = 0.2, reopen_after: int = 3,
+                 backoff_s: tuple[float, float] = (0.1, 2.0)):
+        self.proto = protocol
+        self._bus_factory = bus_factory
+        self._status = status  # callable -> dict for heartbeats
+        self.cycle_s, self.send_timeout_s = cycle_s, send_timeout_s
+        self.max_plan_age_s, self.actuator_delay_s = max_plan_age_s, actuator_delay_s
+        self.reopen_after, self.backoff_s = reopen_after, backoff_s
+        self.stats = SenderStats()
+        self._bus: can.BusABC | None = None
+        self._failures_in_row = 0
+        self._next_reopen = 0.0
+        self._backoff = backoff_s[0]
+        self._cond = threading.Condition()
+        self._pending: _PendingPlan | None = None
+        self._latest: _PendingPlan | None = None  # the last plan sent: source of control targets
+        self._plan_send_ms: dict[int, float] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="tiwm-can-sender", daemon=True)
+        self._start = time.monotonic()
+
+    # --- the planning loop's side: never blocks ---------------------------------------------
+    def start(self) -> None:
+        self._open()
+        self._thread.start()
+
+    def submit(self, plan: Plan, frames: list[Frame], ready_monotonic: float) -> None:
+        with self._cond:
+            if self._pending is not None:
+                self.stats.plans_superseded += 1
+            self._pending = _PendingPlan(plan, frames, ready_monotonic)
+            self._cond.notify()
+
+    def withdraw(self) -> None:
+        """Stop control targets from the latest plan (the runtime went stale or faulted)."""
+        with self._cond:
+            self._latest = None
+            self._pending = None
+
+    def send_ms(self, plan_seq: int) -> float | None:
+        return self._plan_send_ms.pop(plan_seq, None)
+
+    def stop(self, final_status: bool = True) -> None:
+        self._stop.set()
+        with self._cond:
+            self._cond.notify()
+        self._thread.join(timeout=2.0)
+        if final_status:
+            self._send_heartbeat()
+        self._close()
+
+    # --- the sender thread --------------------------------------------------------------------
+    def _open(self) -> None:
+        try:
+            self._bus = self._bus_factory()
+            self._failures_in_row = 0
+            self._backoff = self.backoff_s[0]
+        except Exception as exc:  # python-can raises many types when an interface is missing
+            self._bus = None
+            self._count_error(exc)
+            self._next_reopen = time.monotonic() + self._backoff
+            self._backoff = min(self._backoff * 2, self.backoff_s[1])
+
+    def _close(self) -> None:
+        if self._bus is not None:
+            try:
+                self._bus.shutdown()
+            except Exception:
+                pass
+            self._bus = None
+
+    def _count_error(self, exc: Exception) -> None:
+        kind = type(exc).__name__
+        self.stats.errors[kind] = self.stats.errors.get(kind, 0) + 1
+        self.stats.last_error = f"{kind}: {exc}"
+
+    def _send(self, frame: Frame) -> bool:
+        if self._bus is None:
+            if time.monotonic() >= self._next_reopen:
+                self.stats.reopens += 1
+                self._open()
+            if self._bus is None:
+                self.stats.frames_failed += 1
+                return False
+        try:
+            self._bus.send(to_message(frame, self.proto.fd), timeout=self.send_timeout_s)
+        except Exception as exc:  # CanError, OSError, ValueError from a closed or full bus
+            self.stats.frames_failed += 1
+            self._count_error(exc)
+            self._failures_in_row += 1
+            if self._failures_in_row >= self.reopen_after:
+                self._close()
+                self._next_reopen = time.monotonic() + self._backoff
+                self._backoff = min(self._backoff * 2, self.backoff_s[1])
+            return False
+        self._failures_in_row = 0
+        self.stats.frames_sent += 1
+        return True
+
+    def _send_plan(self, p: _PendingPlan) -> None:
+        if time.monotonic() - p.ready_monotonic > self.max_plan_age_s:
+            self.stats.plans_expired += 1
+            return
+        t0 = time.perf_counter()
+        ok = all([self._send(f) for f in p.frames])
+        self._plan_send_ms[p.plan.plan_seq] = (time.perf_counter() - t0) * 1e3
+        if len(self._plan_send_ms) > 64:
+            self._plan_send_ms.pop(next(iter(self._plan_send_ms)))
+        if ok:
+            self.stats.plans_sent += 1
+        self._latest = p
+
+    def _send_heartbeat(self) -> None:
+        s = self._status()
+        s.setdefault("plans_sent", self.stats.plans_sent)
+        s.setdefault("uptime_s", time.monotonic() - self._start)
+        for f in self.proto.pack_heartbeat(**s):
+            self._send(f)
+        self.stats.heartbeats_sent += 1
+
+    def _send_control(self) -> None:
+        p = self._latest
+        if p is None:
+            return
+        age = time.monotonic() - p.ready_monotonic
+        if age > self.max_plan_age_s:  # never resend a plan older than the hard limit
+            self._latest = None
+            return
+        since_capture = age + p.plan.latency_ms / 1e3
+        speed, accel, curvature = control_target(p.plan.points, p.plan.point_dt, since_capture + self.actuator_delay_s)
+        self._send(self.proto.pack_control(p.plan.plan_seq, p.plan.status, speed, accel, curvature,
+                                           self.actuator_delay_s * 1e3))
+        self.stats.controls_sent += 1
+
+    def _run(self) -> None:
+        next_cycle = time.monotonic()
+        while not self._stop.is_set():
+            with self._cond:
+                timeout = next_cycle - time.monotonic()
+                if self._pending is None and timeout > 0:
+                    self._cond.wait(timeout)
+                pending, self._pending = self._pending, None
+            try:
+                if pending is not None:
+                    self._send_plan(pending)
+                if time.monotonic() >= next_cycle:
+                    self._send_heartbeat()
+                    self._send_control()
+                    next_cycle += self.cycle_s
+                    if time.monotonic() > next_cycle:  # fell behind (starved): resync, never burst
+                        next_cycle = time.monotonic() + self.cycle_s
+            except Exception as exc:  # the thread must survive anything the status callback raises
+                self._count_error(exc)

@@ -1,0 +1,108 @@
+"""tiwm-canmon: decode plans and heartbeats live (or from a log) with the project's DBC.
+
+Checks every frame's CRC and alive counter, accepts a plan only when whole and intact,
+and reports losses and corruption as counts. It can record with python-can's log writers
+(.blf, .asc, ...) and decode such a log offline with --replay.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import can
+
+from .can_bus import add_can_args, bus_kwargs, open_bus
+from .can_protocol import STATE, PlanReceiver
+from .signals import stop_event
+
+
+def _summary(rx: PlanReceiver, heartbeats: int, controls: int) -> dict:
+    return {"frames_ok": rx.frames_ok, "plans": rx.plans, "heartbeats": heartbeats, "controls": controls,
+            "lost_frames": rx.lost_frames, "errors": dict(sorted(rx.errors.items()))}
+
+
+def _describe(kind: str, value, fmt_json: bool) -> str:
+    if fmt_json:
+        if kind == "plan":
+            return json.dumps({"event": "plan", "plan_seq": value.plan_seq, "scene_seq": value.scene_seq,
+                               "status": value.status, "latency_ms": value.latency_ms,
+                               "points": value.points.round(2).tolist()})
+        return json.dumps({"event": kind, **{k: (float(v) if isinstance(v, float) else v) for k, v in value.items()}})
+    if kind == "plan":
+        p = value.points
+        return (f"plan {value.plan_seq:5d} scene {value.scene_seq} {value.status:<8} latency {value.latency_ms:6.1f} ms"
+                f"  p[0]=({p[0, 0]:6.2f},{p[0, 1]:6.2f})  p[39]=({p[39, 0]:6.2f},{p[39, 1]:6.2f})"
+                f"  p[79]=({p[-1, 0]:6.2f},{p[-1, 1]:6.2f}) m")
+    if kind == "heartbeat" and "STATE" in value:
+        return (f"heartbeat {STATE[int(value['STATE'])]:<8} received {value['SCENES_RECEIVED']} "
+                f"rejected {value['SCENES_REJECTED']} plans {value['PLANS_SENT']}")
+    return ""
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="tiwm-canmon", description="Decode TIWM plans and heartbeats from a CAN bus "
+                                "or a log, checking E2E counters, CRCs and plan completeness.")
+    add_can_args(p)
+    p.add_argument("--log", type=Path, help="also record every frame to FILE (.blf, .asc, .log, .csv)")
+    p.add_argument("--replay", type=Path, help="decode a recorded log offline instead of a live bus")
+    p.add_argument("--json", action="store_true", help="print one JSON object per event")
+    p.add_argument("--quiet", action="store_true", help="print only the final summary")
+    p.add_argument("--heartbeats", action="store_true", help="print heartbeats too")
+    p.add_argument("--duration", type=float, help="stop after S seconds")
+    p.add_argument("--count", type=int, help="stop after N plans")
+    args = p.parse_args(argv)
+    stop = stop_event()
+    rx = PlanReceiver(fd=args.fd)
+    heartbeats = controls = 0
+
+    def handle(msg: can.Message) -> None:
+        nonlocal heartbeats, controls
+        if msg.is_error_frame or msg.is_remote_frame:
+            return
+        for kind, value in rx.feed(msg.arbitration_id, bytes(msg.data), msg.timestamp):
+            heartbeats += kind == "heartbeat"
+            controls += kind == "control"
+            if args.quiet or (kind == "heartbeat" and not args.heartbeats) or kind == "control":
+                continue
+            line = _describe(kind, value, args.json)
+            if line:
+                print(line, flush=True)
+
+    try:
+        if args.replay:
+            for msg in can.LogReader(str(args.replay)):
+                handle(msg)
+        else:
+            bus = open_bus(bus_kwargs(args))
+            writer = can.Logger(str(args.log)) if args.log else None
+            t0 = time.monotonic()
+            try:
+                while not stop.is_set():
+                    if args.duration is not None and time.monotonic() - t0 >= args.duration:
+                        break
+                    if args.count is not None and rx.plans >= args.count:
+                        break
+                    msg = bus.recv(timeout=0.1)
+                    if msg is None:
+                        continue
+                    if writer is not None:
+                        writer.on_message_received(msg)
+                    handle(msg)
+            finally:
+                if writer is not None:
+                    writer.stop()
+                bus.shutdown()
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        print(f"tiwm-canmon: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 2
+    summary = _summary(rx, heartbeats, controls)
+    print(json.dumps({"event": "summary", **summary}) if args.json else f"tiwm-canmon: summary {json.dumps(summary)}",
+          flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

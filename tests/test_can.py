@@ -1,0 +1,329 @@
+"""The CAN protocol: DBC round trips, E2E vectors, corruption and loss, the sender, and two processes."""
+from __future__ import annotations
+
+import json
+import random
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import cantools
+import numpy as np
+import pytest
+
+from tiwm.io.can_bus import CanSender, bus_kwargs, open_bus
+from tiwm.io.can_protocol import (COUNTER_MODULO, MESSAGE_SETS, Plan, PlanReceiver, Protocol, bus_load, crc8_j1850,
+                                  dbc_path, e2e_crc, plan_crc)
+
+HERE = Path(__file__).parent
+
+
+def _plan(seq=7, n=80, seed=0, status="OK") -> Plan:
+    rng = np.random.default_rng(seed)
+    pts = np.cumsum(rng.normal(0, 0.3, (n, 2)) + [1.0, 0.0], axis=0)
+    return Plan(seq, 1234, 1_767_225_600_123_456_789, status, pts, 0.1, 12.3)
+
+
+def _feed(rx, frames):
+    events = []
+    for f in frames:
+        events += rx.feed(f.arbitration_id, f.data)
+    return events
+
+
+def test_dbc_loads_strictly_and_round_trips_every_message():
+    db = cantools.database.load_file(str(dbc_path()), strict=True)
+    names = {m.name for m in db.messages}
+    for fd, roles in MESSAGE_SETS.items():
+        for v in roles.values():
+            for name in (v if isinstance(v, tuple) else (v,)):
+                if name:
+                    assert name in names and db.get_message_by_name(name).is_fd == fd
+    rnd = random.Random(1)
+    for msg in db.messages:
+        for _ in range(20):
+            values = {}
+            for s in msg.signals:
+                raw = rnd.randint(0, 2 ** s.length - 1) if not s.is_signed else rnd.randint(
+                    -(2 ** (s.length - 1)), 2 ** (s.length - 1) - 1)
+                values[s.name] = raw * s.scale + s.offset
+                if s.maximum is not None:
+                    values[s.name] = min(max(values[s.name], s.minimum), s.maximum)
+            data = msg.encode(values, strict=True)
+            assert len(data) == msg.length
+            decoded = msg.decode(data, decode_choices=False)
+            for k, v in values.items():
+                assert decoded[k] == pytest.approx(v, abs=msg.get_signal_by_name(k).scale / 2)
+
+
+def _crc8_bitwise(data: bytes) -> int:
+    """An independent, bit-by-bit CRC-8 SAE J1850: poly 0x1D, init 0xFF, xorout 0xFF."""
+    reg = 0xFF
+    for byte in data:
+        reg ^= byte
+        for _ in range(8):
+            reg = ((reg << 1) ^ 0x1D) & 0xFF if reg & 0x80 else (reg << 1) & 0xFF
+    return reg ^ 0xFF
+
+
+def test_crc8_sae_j1850_vectors():
+    # The standard check value and an E2E frame anyone can recompute by hand (README).
+    assert crc8_j1850(b"123456789") == 0x4B == _crc8_bitwise(b"123456789")
+    rnd = random.Random(0)
+    for _ in range(200):
+        data = bytes(rnd.randrange(256) for _ in range(rnd.randrange(1, 66)))
+        assert crc8_j1850(data) == _crc8_bitwise(data)
+    assert e2e_crc(0x5402, bytes(8)) == _crc8_bitwise(bytes([0x02, 0x54]) + bytes(7))
+    proto = Protocol(False)
+    hb = proto.pack_heartbeat("ACTIVE", 1, 0, 1, 0, "deadbeef", "FP32", 0.0)[0]
+    # TIWM_HEARTBEAT, data ID 0x5402, counter 0, STATE=ACTIVE(2), 1 received, 0 rejected, 1 plan sent
+    assert hb.data[1:].hex() == "20010000000100"
+    assert hb.data[0] == _crc8_bitwise(bytes([0x02, 0x54]) + hb.data[1:]) == 0x75
+
+
+@pytest.mark.parametrize("fd", [False, True])
+def test_plan_round_trip_within_quantization(fd):
+    proto, rx = Protocol(fd), PlanReceiver(fd)
+    plan = _plan()
+    frames = proto.pack_plan(plan)
+    assert len(frames) == (83 if not fd else 8)
+    events = _feed(rx, frames)
+    assert [k for k, _ in events] == ["plan"] and rx.errors == {}
+    got = events[0][1]
+    assert np.abs(got.points - plan.points).max() <= 0.005 + 1e-9
+    assert got.plan_seq == 7 and got.scene_seq == 1234 and got.status == "OK"
+    assert got.latency_ms == pytest.approx(12.3, abs=0.05)
+    assert got.capture_time_us == (1_767_225_600_123_456 if fd else 1_767_225_600_123_456 & 0xFFFFFFFF)
+    assert np.allclose(got.points, proto.quantize(plan.points))
+
+
+@pytest.mark.parametrize("fd", [False, True])
+def test_counter_wraps(fd):
+    proto, rx = Protocol(fd), PlanReceiver(fd)
+    name = proto.roles["control"]
+    counters = []
+    for _ in range(40):
+        f = proto.pack_control(1, "OK", 5.0, 0.1, 0.01, 200.0)
+        counters.append(f.data[1] & 0x0F)
+        assert rx.feed(f.arbitration_id, f.data)[0][0] == "control"
+    assert counters[:16] == list(range(COUNTER_MODULO)) + [0] and max(counters) == 14
+    assert rx.errors == {} and name in rx.last_counter
+
+
+@pytest.mark.parametrize("fd", [False, True])
+def test_corrupted_frame_is_rejected_and_plan_not_accepted(fd):
+    proto, rx = Protocol(fd), PlanReceiver(fd)
+    frames = proto.pack_plan(_plan())
+    bad = bytearray(frames[3].data)
+    bad[5] ^= 0x10
+    frames[3].data = bytes(bad)
+    assert _feed(rx, frames) == []
+    assert rx.errors["crc"] == 1 and rx.errors["incomplete"] == 1
+    # the next plan goes through
+    assert [k for k, _ in _feed(rx, proto.pack_plan(_plan(8)))] == ["plan"]
+
+
+def test_replayed_old_counter_is_rejected():
+    proto, rx = Protocol(False), PlanReceiver(False)
+    old = proto.pack_control(1, "OK", 5.0, 0.0, 0.0, 200.0)
+    new = proto.pack_control(2, "OK", 5.0, 0.0, 0.0, 200.0)
+    assert rx.feed(old.arbitration_id, old.data) and rx.feed(new.arbitration_id, new.data)
+    assert rx.feed(old.arbitration_id, old.data) == []  # a replay of an older frame
+    assert rx.errors == {"counter": 1}
+
+
+def test_incomplete_plan_is_counted_with_the_loss():
+    proto, rx = Protocol(False), PlanReceiver(False)
+    frames = proto.pack_plan(_plan())
+    del frames[40]
+    assert _feed(rx, frames) == []
+    assert rx.errors["incomplete"] == 1 and rx.lost_frames == 1
+
+
+def test_forged_plan_crc_is_rejected():
+    proto, rx = Protocol(True), PlanReceiver(True)
+    frames = proto.pack_plan(_plan())
+    forged = proto.pack_plan(_plan(seed=5))  # counters advanced: re-frame the forged points consistently
+    body = frames[:1] + forged[1:-1]
+    commit = proto.frame(proto.roles["commit"], {"PLAN_SEQ": 7, "PLAN_CRC": plan_crc(frames[:-1])})
+    rx2 = PlanReceiver(True)
+    rx2.feed(body[0].arbitration_id, body[0].data)
+    for f in body[1:] + [commit]:
+        rx2.feed(f.arbitration_id, f.data)
+    assert rx2.errors.get("plan_crc") == 1 and rx2.plans == 0
+
+
+def test_bus_load_figures():
+    classic = bus_load(False, 10)
+    fd = bus_load(True, 10)
+    assert classic["frames_per_plan"] == 83 and fd["frames_per_plan"] == 8
+    assert 0.15 < classic["load"] < 0.3 and fd["load"] < classic["load"] / 4
+
+
+class _FlakyBus(can.BusABC):
+    """A python-can bus whose transmit buffer is full for the first `fail` sends."""
+
+    def __init__(self, fail: int, **kw):
+        super().__init__(channel="flaky", **kw)
+        self.fail, self.sent = fail, []
+
+    def send(self, msg, timeout=None):
+        if self.fail > 0:
+            self.fail -= 1
+            raise can.CanOperationError("Transmit buffer full")
+        self.sent.append(msg)
+
+    def _recv_internal(self, timeout):
+        return None, False
+
+
+def _status():
+    return {"state": "ACTIVE", "received": 1, "rejected": 0, "deadline_misses": 0, "bundle_hash": "01234567",
+            "precision": "FP32"}
+
+
+def test_sender_facing_a_bus_that_raises_keeps_going_and_counts():
+    buses = []
+
+    def factory():
+        buses.append(_FlakyBus(fail=5 if not buses else 0))
+        return buses[-1]
+
+    proto = Protocol(False)
+    sender = CanSender(proto, factory, _status, cycle_s=0.02, backoff_s=(0.01, 0.05))
+    sender.start()
+    t0 = time.perf_counter()
+    for i in range(5):
+        plan = _plan(i)
+        sender.submit(plan, proto.pack_plan(plan), time.monotonic())  # never blocks
+        time.sleep(0.05)
+    submit_elapsed = time.perf_counter() - t0
+    time.sleep(0.2)
+    sender.stop()
+    st = sender.stats
+    assert st.errors.get("CanOperationError", 0) >= 3 and st.frames_failed >= 3
+    assert st.reopens >= 1 and len(buses) >= 2
+    assert st.plans_sent >= 4 and st.heartbeats_sent > 3
+    rx = PlanReceiver(False)
+    events = [k for m in buses[-1].sent for k, _ in rx.feed(m.arbitration_id, bytes(m.data))]
+    assert events.count("plan") >= 4
+    assert submit_elapsed < 5  # a generous sanity bound, not a timing assertion
+
+
+def test_sender_survives_a_closed_real_bus_and_reopens():
+    kw = {"interface": "virtual", "channel": "tiwm-test-closed"}
+    listener = can.Bus(**kw)
+    proto = Protocol(False)
+    sender = CanSender(proto, lambda: open_bus(kw), _status, cycle_s=0.02, backoff_s=(0.01, 0.05))
+    sender.start()
+    time.sleep(0.1)
+    sender._bus.shutdown()  # the bus closes under the sender (interface gone)
+    time.sleep(0.3)
+    plan = _plan(3)
+    sender.submit(plan, proto.pack_plan(plan), time.monotonic())
+    time.sleep(0.2)
+    sender.stop()
+    assert sender.stats.errors.get("CanOperationError", 0) >= 1 and sender.stats.reopens >= 1
+    rx = PlanReceiver(False)
+    kinds = []
+    while (m := listener.recv(0.05)) is not None:
+        kinds += [k for k, _ in rx.feed(m.arbitration_id, bytes(m.data))]
+    listener.shutdown()
+    assert "plan" in kinds and "heartbeat" in kinds
+
+
+def test_expired_plan_is_never_sent():
+    bus = _FlakyBus(0)
+    proto = Protocol(False)
+    sender = CanSender(proto, lambda: bus, _status, cycle_s=0.02, max_plan_age_s=0.05)
+    sender.start()
+    plan = _plan(1)
+    sender.submit(plan, proto.pack_plan(plan), time.monotonic() - 1.0)  # ready a second ago
+    time.sleep(0.1)
+    sender.stop()
+    assert sender.stats.plans_expired == 1 and sender.stats.plans_sent == 0 and sender.stats.controls_sent == 0
+    assert all(m.arbitration_id not in (0x190, 0x192) for m in bus.sent)
+
+
+def test_default_bus_is_virtual_without_config(monkeypatch, tmp_path):
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.chdir(tmp_path)
+    for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
+        monkeypatch.delenv(var, raising=False)
+
+    class A:
+        interface = channel = bitrate = data_bitrate = None
+        fd = False
+
+    assert bus_kwargs(A) == {"interface": "virtual", "channel": "tiwm"}
+    monkeypatch.setenv("CAN_INTERFACE", "socketcan")
+    assert "interface" not in bus_kwargs(A)  # python-can's environment decides
+
+
+def test_canmon_replays_a_recorded_log(tmp_path):
+    proto = Protocol(False)
+    log = tmp_path / "plans.asc"
+    writer = can.Logger(str(log))
+    frames = proto.pack_plan(_plan(1)) + proto.pack_plan(_plan(2))
+    bad = bytearray(frames[90].data)
+    bad[4] ^= 1
+    frames[90].data = bytes(bad)
+    for i, f in enumerate(frames):
+        writer.on_message_received(can.Message(timestamp=i * 0.001, arbitration_id=f.arbitration_id, data=f.data,
+                                               is_extended_id=False))
+    writer.stop()
+    res = subprocess.run([sys.executable, "-m", "tiwm.io.canmon", "--replay", str(log), "--json"],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    lines = [json.loads(x) for x in res.stdout.splitlines()]
+    summary = lines[-1]
+    assert [x["event"] for x in lines].count("plan") == 1
+    # the corrupted frame fails its CRC; the next frame of that message then shows the gap
+    assert summary["errors"] == {"crc": 1, "counter": 1, "incomplete": 1} and summary["lost_frames"] == 1
+
+
+NETNS = shutil.which("unshare") and shutil.which("ip")
+
+
+def _in_namespace(script: str, timeout: float = 90) -> subprocess.CompletedProcess:
+    return subprocess.run(["unshare", "-n", "bash", "-c",
+                           "set -e; ip link set lo up; ip route add 224.0.0.0/4 dev lo; " + script],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def namespace_available() -> str | None:
+    if not NETNS:
+        return "unshare/ip not installed"
+    res = _in_namespace("true", 20)
+    return None if res.returncode == 0 else f"cannot create a network namespace: {res.stderr.strip()[:200]}"
+
+
+@pytest.mark.parametrize("fd", [False, True])
+def test_cross_process_plans_over_udp_multicast_in_a_private_namespace(fd, tmp_path):
+    why = namespace_available()
+    if why:
+        pytest.skip(why)
+    py = sys.executable
+    mon_out = tmp_path / "mon.json"
+    fd_flag = "--fd" if fd else ""
+    script = (f"{py} -m tiwm.io.canmon -i udp_multicast -c 239.74.163.2 {fd_flag} --json --duration 4 "
+              f"--log {tmp_path}/bus.blf > {mon_out} & MON=$!; sleep 0.5; "
+              f"{py} {HERE}/can_sender_proc.py udp_multicast 239.74.163.2 {'fd' if fd else 'classic'} 10; wait $MON")
+    res = _in_namespace(script)
+    assert res.returncode == 0, res.stderr[-3000:]
+    sent = json.loads(res.stdout.strip().splitlines()[-1])
+    events = [json.loads(x) for x in mon_out.read_text().splitlines()]
+    plans = [e for e in events if e["event"] == "plan"]
+    summary = events[-1]
+    assert len(plans) == 10 and summary["errors"] == {} and summary["lost_frames"] == 0
+    assert summary["heartbeats"] > 5
+    for got, want in zip(plans, sent["plans"]):
+        assert np.allclose(got["points"], want, atol=1e-6)
+    # the recorded log decodes offline to the same plans
+    res = subprocess.run([py, "-m", "tiwm.io.canmon", "--replay", str(tmp_path / "bus.blf"), "--json"]
+                         + (["--fd"] if fd else []), capture_output=True, text=True, timeout=60)
+    replayed = [json.loads(x) for x in res.stdout.splitlines()]
+    assert [e["plan_seq"] for e in replayed if e["event"] == "plan"] == list(range(10))
