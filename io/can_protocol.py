@@ -39,6 +39,10 @@ MESSAGE_SETS = {
 }
 
 _crc8 = crc.Calculator(crc.Crc8.SAEJ1850, optimized=True)  # poly 0x1D, init 0xFF, xorout 0xFF
+# The same CRC as a byte table for the hot path (83 frames a plan): the register update for
+# each byte value, taken from the library's zero-init variant of the same polynomial.
+_zero = crc.Calculator(crc.Crc8.SAEJ1850_ZERO, optimized=True)
+_TABLE = tuple(_zero.checksum(bytes([i])) for i in range(256))
 
 
 class ProtocolError(ValueError):
@@ -59,8 +63,13 @@ def crc8_j1850(data: bytes) -> int:
 
 
 def e2e_crc(data_id: int, payload: bytes) -> int:
-    """CRC over data ID (low, high) and bytes 1..n-1 of the frame."""
-    return crc8_j1850(bytes((data_id & 0xFF, data_id >> 8)) + bytes(payload[1:]))
+    """CRC-8 SAE J1850 over data ID (low, high) and bytes 1..n-1 of the frame (table-driven)."""
+    table = _TABLE
+    reg = table[0xFF ^ (data_id & 0xFF)]
+    reg = table[reg ^ (data_id >> 8)]
+    for b in memoryview(payload)[1:]:
+        reg = table[reg ^ b]
+    return reg ^ 0xFF
 
 
 @dataclass
@@ -118,7 +127,8 @@ class Protocol:
         msg = self.msgs[name]
         counter = self.counters[name]
         self.counters[name] = (counter + 1) % COUNTER_MODULO
-        data = bytearray(msg.encode({**values, "CRC": 0, "COUNTER": counter}, strict=True))
+        # values are clipped to the DBC's ranges by the callers, so the cheaper non-strict encode is exact
+        data = bytearray(msg.encode({**values, "CRC": 0, "COUNTER": counter}, strict=False))
         data[0] = e2e_crc(self.data_id[name], data)
         return Frame(msg.frame_id, bytes(data), name)
 

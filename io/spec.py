@@ -103,7 +103,7 @@ class Spec(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         try:
             spec = msgspec.convert(data, cls)
         except msgspec.ValidationError as exc:
-            raise SpecError(f"invalid spec: {exc}") from None
+            raise SpecError(f"invalid spec: {str(exc).replace('`$', '`spec')}") from None
         spec.check()
         return spec
 

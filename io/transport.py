@@ -80,11 +80,21 @@ def make_config(endpoints: list[str] | None = None, mode: str | None = None, con
             conf.insert_json5("connect/endpoints", json.dumps(endpoints or [DEFAULT_ENDPOINT]))
         if listen:
             conf.insert_json5("listen/endpoints", json.dumps(listen))
+        elif config_file is None and (mode or DEFAULT_MODE) == "peer" and all(
+                _is_loopback(e) for e in (endpoints or [DEFAULT_ENDPOINT])):
+            # A peer's default listener advertises every interface; where only loopback exists (a
+            # network namespace) peers then fail to reach each other directly and lose data.
+            conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
         if config_file is None or scouting:
             conf.insert_json5("scouting/multicast/enabled", "true" if scouting else "false")
     except Exception as exc:
         raise TransportError(f"invalid zenoh option: {exc}") from None
     return conf
+
+
+def _is_loopback(endpoint: str) -> bool:
+    host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0].strip("[]")
+    return host in ("127.0.0.1", "localhost", "::1") or host.startswith("127.")
 
 
 def config_from_args(args, listen: list[str] | None = None):

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import json
 import random
-import shutil
 import subprocess
 import sys
 import time
@@ -14,6 +13,7 @@ import cantools
 import numpy as np
 import pytest
 
+from netns import namespace_unavailable, run_in_namespace
 from tiwm.io.can_bus import CanSender, bus_kwargs, open_bus
 from tiwm.io.can_protocol import (COUNTER_MODULO, MESSAGE_SETS, Plan, PlanReceiver, Protocol, bus_load, crc8_j1850,
                                   dbc_path, e2e_crc, plan_crc)
@@ -285,25 +285,9 @@ def test_canmon_replays_a_recorded_log(tmp_path):
     assert summary["errors"] == {"crc": 1, "counter": 1, "incomplete": 1} and summary["lost_frames"] == 1
 
 
-NETNS = shutil.which("unshare") and shutil.which("ip")
-
-
-def _in_namespace(script: str, timeout: float = 90) -> subprocess.CompletedProcess:
-    return subprocess.run(["unshare", "-n", "bash", "-c",
-                           "set -e; ip link set lo up; ip route add 224.0.0.0/4 dev lo; " + script],
-                          capture_output=True, text=True, timeout=timeout)
-
-
-def namespace_available() -> str | None:
-    if not NETNS:
-        return "unshare/ip not installed"
-    res = _in_namespace("true", 20)
-    return None if res.returncode == 0 else f"cannot create a network namespace: {res.stderr.strip()[:200]}"
-
-
 @pytest.mark.parametrize("fd", [False, True])
 def test_cross_process_plans_over_udp_multicast_in_a_private_namespace(fd, tmp_path):
-    why = namespace_available()
+    why = namespace_unavailable()
     if why:
         pytest.skip(why)
     py = sys.executable
@@ -312,7 +296,7 @@ def test_cross_process_plans_over_udp_multicast_in_a_private_namespace(fd, tmp_p
     script = (f"{py} -m tiwm.io.canmon -i udp_multicast -c 239.74.163.2 {fd_flag} --json --duration 4 "
               f"--log {tmp_path}/bus.blf > {mon_out} & MON=$!; sleep 0.5; "
               f"{py} {HERE}/can_sender_proc.py udp_multicast 239.74.163.2 {'fd' if fd else 'classic'} 10; wait $MON")
-    res = _in_namespace(script)
+    res = run_in_namespace(script)
     assert res.returncode == 0, res.stderr[-3000:]
     sent = json.loads(res.stdout.strip().splitlines()[-1])
     events = [json.loads(x) for x in mon_out.read_text().splitlines()]

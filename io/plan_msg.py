@@ -1,0 +1,50 @@
+"""What the runtime publishes on Zenoh: tiwm/<vehicle>/plan and tiwm/<vehicle>/status (msgpack)."""
+from __future__ import annotations
+
+import msgspec
+
+PLAN_VERSION = 1
+
+
+class PlanMessage(msgspec.Struct, forbid_unknown_fields=True):
+    version: int
+    plan_seq: int
+    scene_seq: int  # frame id: the newest scene in the history
+    capture_time_ns: int
+    status: str  # OK / DEGRADED / LATE (CAN status names)
+    points: bytes  # float32 LE (x, y) pairs, m, ego frame of the scene, at dt, 2dt, ...
+    headings: bytes  # float32 LE, rad, per point (median method)
+    point_dt: float
+    latency_ms: float  # scene arrival to plan ready
+    frame_age_ms: float  # capture time to plan ready (wall clocks)
+    stages_ms: dict[str, float]  # decode, raster, encode, plan, post
+    outliers_replaced: int
+    bundle_hash: str
+
+
+class StatusMessage(msgspec.Struct, forbid_unknown_fields=True):
+    version: int
+    state: str  # INIT WARMING ACTIVE DEGRADED STALE FAULT STOPPED
+    time_ns: int
+    counters: dict[str, int]
+    rejected: dict[str, int]  # by reason
+    drop_ratio: float  # smoothed share of scenes missing from the stream (seq gaps)
+    bundle_hash: str
+    precision: str
+    last_plan_seq: int
+    uptime_s: float
+
+
+_enc = msgspec.msgpack.Encoder()
+
+
+def encode(msg) -> bytes:
+    return _enc.encode(msg)
+
+
+def decode_plan(data: bytes) -> PlanMessage:
+    return msgspec.msgpack.decode(data, type=PlanMessage)
+
+
+def decode_status(data: bytes) -> StatusMessage:
+    return msgspec.msgpack.decode(data, type=StatusMessage)

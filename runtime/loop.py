@@ -1,0 +1,320 @@
+"""The on-vehicle loop, top to bottom: receive, decode, rasterize, encode the newest frame,
+plan over the token ring, post-process, emit on CAN and Zenoh.
+
+Every plan is stamped with its frame id (scene seq), frame age, latency and stage times.
+States: INIT -> WARMING -> ACTIVE, with DEGRADED, STALE and FAULT (README, "State machine").
+Every received scene ends in exactly one bucket:
+    received = dropped (queue overflow) + rejected (by reason) + unplanned (by reason) + planned
+"""
+from __future__ import annotations
+
+import collections
+import gc
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tiwm.io import plan_msg
+from tiwm.io.can_protocol import Plan
+from tiwm.io.raster import Rasterizer
+from tiwm.io.scene import SceneError, SceneOrder, decode_map, decode_scene, points_to_bytes
+from tiwm.io.transport import BoundedSubscriber, Keys, fetch_map
+
+from .postprocess import InvalidPlan, postprocess
+from .ring import TokenRing
+
+STAGES = ("decode", "raster", "encode", "plan", "post", "pack", "send")
+DEFAULT_BUDGET_MS = 25.0
+STALE_PERIODS = 3  # watchdog: no scene for this many expected periods -> STALE
+RESET_PERIODS = 3  # a capture-time gap longer than this many periods resets the ring
+DEGRADE_DROP_RATIO = 0.2  # openpilot degrades above 20 % dropped frames
+DROP_EMA_ALPHA = 0.1
+STATUS_PERIOD_S = 0.1
+MAP_RETRY_S = 1.0
+MAP_FETCH_TIMEOUT_S = 0.5  # a new map stalls one tick at most this long (it is then flagged late)
+QUEUE_CAPACITY = 8
+
+
+@dataclass
+class RuntimeConfig:
+    vehicle: str
+    budget_ms: float = DEFAULT_BUDGET_MS
+    max_rate_hz: float = 20.0
+    warmup_runs: int = 5
+    freeze_gc: bool = True
+    keep_records: int = 100_000
+
+
+@dataclass
+class Counters:
+    planned: int = 0
+    late: int = 0
+    rejected: dict = field(default_factory=dict)
+    unplanned: dict = field(default_factory=dict)
+    resets: int = 0
+    faults: int = 0
+    outliers_replaced: int = 0
+
+    def reject(self, reason: str) -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+    def skip(self, reason: str) -> None:
+        self.unplanned[reason] = self.unplanned.get(reason, 0) + 1
+
+
+class Stopwatch:
+    def __init__(self):
+        self.t = time.perf_counter()
+        self.ms: dict[str, float] = {}
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.ms[stage] = (now - self.t) * 1e3
+        self.t = now
+
+
+class Runtime:
+    def __init__(self, engine, session, sender, protocol, config: RuntimeConfig, log=print):
+        self.engine, self.session, self.sender, self.proto, self.cfg = engine, session, sender, protocol, config
+        self.spec = engine.spec
+        self.log = log
+        self.keys = Keys(config.vehicle)
+        self.bundle_hash = engine.bundle.short_hash
+        self.precision = "INT8" if engine.bundle.precision == "int8" else "FP32"
+        h, t = self.spec.history, self.spec.tokens
+        self.ring = TokenRing(h.frames, h.stride_s, h.tolerance_s, t.count, t.dim, config.max_rate_hz)
+        self.rasterizer = Rasterizer(self.spec)
+        self.bev = np.zeros(self.spec.raster_shape, np.float32)
+        self.order = SceneOrder()
+        self.counters = Counters()
+        self.state = "INIT"
+        self.records: collections.deque = collections.deque(maxlen=config.keep_records)
+        self.maps: dict[tuple[str, int], object] = {}
+        self._map_last_try: dict = {}
+        self._last_capture_ns: int | None = None
+        self._last_seq: int | None = None
+        self._periods: collections.deque = collections.deque(maxlen=16)
+        self.drop_ratio = 0.0
+        self._last_arrival: float | None = None  # the watchdog starts with the first scene
+        self._plan_seq = 0
+        self._started = time.monotonic()
+        self._next_status = 0.0
+        self.sub = BoundedSubscriber(session, self.keys.scene, QUEUE_CAPACITY)
+        self.plan_pub = session.declare_publisher(self.keys.plan)
+        self.status_pub = session.declare_publisher(self.keys.status)
+
+    # --- status -------------------------------------------------------------------------------
+    @property
+    def expected_period_s(self) -> float:
+        return float(np.median(self._periods)) if self._periods else self.spec.history.stride_s
+
+    def heartbeat(self) -> dict:
+        """What the CAN heartbeat carries (called from the sender thread)."""
+        return {"state": self.state, "received": self.sub.received,
+                "rejected": sum(self.counters.rejected.values()), "deadline_misses": self.counters.late,
+                "bundle_hash": self.bundle_hash, "precision": self.precision}
+
+    def counter_snapshot(self) -> dict[str, int]:
+        c = self.counters
+        return {"received": self.sub.received, "dropped": self.sub.dropped, "pending": self.sub.pending(),
+                "rejected": sum(c.rejected.values()), "unplanned": sum(c.unplanned.values()), "planned": c.planned,
+                "late": c.late, "plans_sent": self.sender.stats.plans_sent, "resets": c.resets, "faults": c.faults,
+                "restarts": self.order.restarts, "resyncs": self.order.resyncs,
+                "can_frames_failed": self.sender.stats.frames_failed, "can_reopens": self.sender.stats.reopens,
+                **{f"unplanned_{k}": v for k, v in c.unplanned.items()}}
+
+    def publish_status(self) -> None:
+        msg = plan_msg.StatusMessage(
+            version=plan_msg.PLAN_VERSION, state=self.state, time_ns=time.time_ns(), counters=self.counter_snapshot(),
+            rejected=dict(self.counters.rejected), drop_ratio=self.drop_ratio, bundle_hash=self.bundle_hash,
+            precision=self.precision, last_plan_seq=self._plan_seq - 1, uptime_s=time.monotonic() - self._started)
+        try:
+            self.status_pub.put(plan_msg.encode(msg))
+        except Exception:  # a closing session must not take the loop down
+            pass
+
+    def _set_state(self, state: str) -> None:
+        if state != self.state:
+            self.log(f"tiwm-runtime: state {self.state} -> {state}")
+            self.state = state
+            if state in ("STALE", "FAULT", "WARMING"):
+                self.sender.withdraw()
+
+    # --- maps: fetched once per (map_id, version), only when a scene names a new one -----------
+    def _map_for(self, key: tuple[str, int]):
+        """The cached map, or one bounded get on the map key (rate-limited per key)."""
+        if key in self.maps:
+            return self.maps[key]
+        now = time.monotonic()
+        if now - self._map_last_try.get(key, -1e9) < MAP_RETRY_S:
+            return None
+        self._map_last_try[key] = now
+        data = fetch_map(self.session, self.keys.map, timeout=MAP_FETCH_TIMEOUT_S)
+        if data is None:
+            self.log(f"tiwm-runtime: map {key[0]} v{key[1]} is not served on {self.keys.map}")
+            return None
+        try:
+            m = decode_map(data)
+        except SceneError as exc:
+            self.log(f"tiwm-runtime: rejected map: {exc}")
+            return None
+        self.maps[(m.map_id, m.map_version)] = m
+        return self.maps.get(key)
+
+    # --- one tick -------------------------------------------------------------------------------
+    def tick(self, payload: bytes, arrival_ns: int, arrival_wall_ns: int) -> None:
+        c, sw = self.counters, Stopwatch()
+        try:
+            scene = decode_scene(payload)
+            if scene.header.vehicle_id != self.cfg.vehicle:
+                raise SceneError("vehicle", f"vehicle {scene.header.vehicle_id!r} is not {self.cfg.vehicle!r}",
+                                 "$.header.vehicle_id")
+            key = (scene.header.map_id, scene.header.map_version)
+            if self.rasterizer.map_key != key:
+                map_data = self._map_for(key)
+                if map_data is None:
+                    raise SceneError("map_unavailable", f"map {key[0]} v{key[1]} is not available",
+                                     "$.header.map_id")
+                self.rasterizer.set_map(map_data)
+            restarts, resyncs = self.order.restarts, self.order.resyncs
+            self.order.check(scene.header)
+        except SceneError as exc:
+            c.reject(exc.reason)
+            return
+        h = scene.header
+        # --- the stream's timing: period, drops, gaps -------------------------------------------
+        if self._last_capture_ns is not None:
+            gap_s = (h.capture_time_ns - self._last_capture_ns) / 1e9
+            period = self.expected_period_s
+            restarted = self.order.restarts != restarts or self.order.resyncs != resyncs
+            if restarted or gap_s > RESET_PERIODS * period:
+                self.ring.clear()
+                c.resets += 1
+                self._periods.clear()
+            else:
+                missed = max(0, round(gap_s / period) - 1)
+                for _ in range(missed):
+                    self.drop_ratio += DROP_EMA_ALPHA * (1.0 - self.drop_ratio)
+                self.drop_ratio += DROP_EMA_ALPHA * (0.0 - self.drop_ratio)
+                if missed == 0:
+                    self._periods.append(gap_s)
+        self._last_capture_ns, self._last_seq = h.capture_time_ns, h.seq
+        sw.lap("decode")
+        # --- rasterize the newest frame in its own ego frame, encode it once, ring it -------------
+        self.rasterizer.rasterize(scene, out=self.bev)
+        sw.lap("raster")
+        try:
+            tokens = self.engine.encode(self.bev)
+        except Exception as exc:  # ORT failure: count, fault, keep serving
+            c.faults += 1
+            c.skip("inference_error")
+            self.log(f"tiwm-runtime: encoder failed: {exc}")
+            self._set_state("FAULT")
+            return
+        self.ring.push(h.capture_time_ns, h.seq, tokens)
+        sw.lap("encode")
+        # --- plan only over a complete strided history -------------------------------------------
+        history, seqs = self.ring.history(h.capture_time_ns)
+        if history is None:
+            needed = (self.spec.history.frames - 1) * self.spec.history.stride_s - self.spec.history.tolerance_s
+            warming = self.ring.span_s() < needed
+            c.skip("warming" if warming else "history_gap")
+            self._set_state("WARMING" if warming else "DEGRADED")
+            return
+        try:
+            raw = self.engine.plan(history)
+            sw.lap("plan")
+            points, headings, replaced = postprocess(raw, self.spec.trajectory.dt_s)
+        except InvalidPlan as exc:
+            c.faults += 1
+            c.skip("invalid_plan")
+            self.log(f"tiwm-runtime: plan rejected: {exc}")
+            self._set_state("FAULT")
+            return
+        except Exception as exc:
+            c.faults += 1
+            c.skip("inference_error")
+            self.log(f"tiwm-runtime: planner failed: {exc}")
+            self._set_state("FAULT")
+            return
+        sw.lap("post")
+        ready_ns = time.monotonic_ns()
+        latency_ms = (ready_ns - arrival_ns) / 1e6
+        late = latency_ms > self.cfg.budget_ms
+        degraded = self.drop_ratio > DEGRADE_DROP_RATIO
+        status = "LATE" if late else ("DEGRADED" if degraded else "OK")
+        plan = Plan(self._plan_seq, h.seq, h.capture_time_ns, status, points, self.spec.trajectory.dt_s, latency_ms)
+        frames = self.proto.pack_plan(plan)
+        sw.lap("pack")
+        self.sender.submit(plan, frames, ready_ns / 1e9)
+        sw.lap("send")
+        c.planned += 1
+        c.late += late
+        c.outliers_replaced += replaced
+        self._set_state("DEGRADED" if degraded else "ACTIVE")
+        frame_age_ms = (time.time_ns() - h.capture_time_ns) / 1e6
+        msg = plan_msg.PlanMessage(
+            version=plan_msg.PLAN_VERSION, plan_seq=self._plan_seq, scene_seq=h.seq, capture_time_ns=h.capture_time_ns,
+            status=status, points=points_to_bytes(points), headings=np.asarray(headings, "<f4").tobytes(),
+            point_dt=self.spec.trajectory.dt_s, latency_ms=latency_ms, frame_age_ms=frame_age_ms,
+            stages_ms={k: round(v, 4) for k, v in sw.ms.items()}, outliers_replaced=replaced,
+            bundle_hash=self.bundle_hash)
+        try:
+            self.plan_pub.put(plan_msg.encode(msg))
+        except Exception:
+            pass
+        self.records.append({"plan_seq": self._plan_seq, "scene_seq": h.seq, "latency_ms": latency_ms,
+                             "late": late, "history_seqs": seqs, **sw.ms})
+        self._plan_seq += 1
+
+    # --- the loop -----------------------------------------------------------------------------
+    def warm_up(self) -> None:
+        self.engine.warm_up(self.cfg.warmup_runs)
+        self.rasterizer.rasterize(_empty_scene(self.cfg.vehicle), out=self.bev)
+        if self.cfg.freeze_gc:
+            gc.collect()
+            gc.freeze()  # everything allocated so far is permanent: keep it out of collections
+            gc.disable()  # collect young objects when idle instead (below), never mid-tick
+        self._set_state("WARMING")
+
+    def run(self, stop: threading.Event) -> None:
+        self.warm_up()
+        while not stop.is_set():
+            now = time.monotonic()
+            watchdog_s = STALE_PERIODS * self.expected_period_s
+            deadline = self._next_status if self._last_arrival is None else min(
+                self._next_status, self._last_arrival + watchdog_s)
+            item = self.sub.get(timeout=max(0.0, deadline - now))
+            now = time.monotonic()
+            if item is not None:
+                self._last_arrival = now
+                if self.state == "STALE":
+                    self._set_state("WARMING")
+                self.tick(*item)
+            elif self._last_arrival is not None and now - self._last_arrival >= watchdog_s \
+                    and self.state != "STALE":
+                self._set_state("STALE")
+            if now >= self._next_status:
+                self.publish_status()
+                self._next_status = now + STATUS_PERIOD_S
+            if self.cfg.freeze_gc and self.sub.pending() == 0:
+                gc.collect(0)
+
+    def close(self) -> None:
+        self._set_state("STOPPED")
+        self.publish_status()
+        self.sub.close()
+        for pub in (self.plan_pub, self.status_pub):
+            try:
+                pub.undeclare()
+            except Exception:
+                pass
+        gc.enable()
+
+
+def _empty_scene(vehicle: str):
+    from tiwm.io.scene import Header, Pose, Scene
+
+    return Scene(Header(1, vehicle, 0, 1, "warmup", 0), Pose(0.0, 0.0, 0.0), [], b"")

@@ -1,0 +1,64 @@
+"""Post-processing of a planned trajectory: outlier filtering and heading by a median method
+(the paper keeps post-processing to these two for a downstream LQR), plus validation."""
+from __future__ import annotations
+
+import numpy as np
+
+WINDOW = 5  # points (0.5 s at 0.1 s) for the median filters
+OUTLIER_M = 1.0  # a point this far from its median-filtered position is replaced
+MAX_ABS_M = 300.0  # beyond the CAN range and any 8 s drive
+MAX_SPEED_MPS = 60.0
+MIN_STEP_M = 0.02  # shorter steps have no usable direction: hold the previous heading
+
+
+class InvalidPlan(ValueError):
+    """A model output that must not be sent (NaN/Inf, out of range, impossible speed)."""
+
+
+def _median_filter(values: np.ndarray, window: int) -> np.ndarray:
+    pad = window // 2
+    padded = np.concatenate([np.repeat(values[:1], pad, axis=0), values, np.repeat(values[-1:], pad, axis=0)])
+    stacked = np.lib.stride_tricks.sliding_window_view(padded, window, axis=0)
+    return np.median(stacked, axis=-1)
+
+
+def validate(points: np.ndarray, dt: float) -> None:
+    if not np.isfinite(points).all():
+        raise InvalidPlan("trajectory has NaN or Inf")
+    if np.abs(points).max() > MAX_ABS_M:
+        raise InvalidPlan(f"trajectory leaves +-{MAX_ABS_M:.0f} m")
+    steps = np.linalg.norm(np.diff(np.vstack([[0.0, 0.0], points]), axis=0), axis=1)
+    if steps.max() / dt > MAX_SPEED_MPS:
+        raise InvalidPlan(f"trajectory implies {steps.max() / dt:.0f} m/s")
+
+
+def filter_outliers(points: np.ndarray) -> tuple[np.ndarray, int]:
+    """Replace points far from the median-filtered path; returns (points, replaced count)."""
+    smooth = _median_filter(points, WINDOW)
+    bad = np.linalg.norm(points - smooth, axis=1) > OUTLIER_M
+    if not bad.any():
+        return points, 0
+    out = points.copy()
+    out[bad] = smooth[bad]
+    return out, int(bad.sum())
+
+
+def headings(points: np.ndarray) -> np.ndarray:
+    """Heading per point: the median of the segment directions in a window, unwrapped."""
+    path = np.vstack([[0.0, 0.0], points])
+    seg = np.diff(path, axis=0)
+    length = np.linalg.norm(seg, axis=1)
+    raw = np.arctan2(seg[:, 1], seg[:, 0])
+    last = 0.0
+    for i in range(len(raw)):  # hold the heading where the vehicle barely moves
+        if length[i] < MIN_STEP_M:
+            raw[i] = last
+        last = raw[i]
+    return _median_filter(np.unwrap(raw), WINDOW)
+
+
+def postprocess(points: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, int]:
+    pts = np.asarray(points, np.float64)
+    validate(pts, dt)
+    pts, replaced = filter_outliers(pts)
+    return pts, headings(pts), replaced

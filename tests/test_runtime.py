@@ -1,0 +1,121 @@
+"""tiwm-runtime: bundle refusal, late router, and the loop's parts (ring, post-processing)."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from helpers import endpoint, spawn, spawn_router, stop, wait_for, zenoh_session
+from tiwm.io import plan_msg
+from tiwm.io.transport import Keys
+from tiwm.runtime.postprocess import InvalidPlan, headings, postprocess
+from tiwm.runtime.ring import TokenRing
+
+
+def _wait(proc, timeout) -> bool:
+    try:
+        proc.wait(timeout)
+        return True
+    except subprocess.TimeoutExpired:
+        return False
+
+
+def _run_runtime(*args, timeout=60):
+    """Run tiwm-runtime until it exits by itself (it should, refusing); stop it otherwise."""
+    proc = spawn("tiwm-runtime", *args)
+    if not _wait(proc, timeout):
+        return stop(proc)
+    out, err = proc.communicate()
+    return proc.returncode, out, err
+
+
+def test_tampered_bundle_is_refused(fp32_bundle, tmp_path):
+    bad = tmp_path / "b"
+    shutil.copytree(fp32_bundle, bad)
+    data = bytearray((bad / "encoder.onnx").read_bytes())
+    data[-100] ^= 0x01
+    (bad / "encoder.onnx").write_bytes(bytes(data))
+    rc, out, err = _run_runtime("--model", str(bad), "--zenoh", endpoint())
+    assert rc == 2 and "refusing bundle" in err and "encoder.onnx sha256" in err and "Traceback" not in err
+
+
+def test_spec_mismatch_is_refused_naming_the_field(fp32_bundle, tmp_path):
+    bad = tmp_path / "b"
+    shutil.copytree(fp32_bundle, bad)
+    m = json.loads((bad / "manifest.json").read_text())
+    m["spec"]["tokens"]["dim"] = 128
+    (bad / "manifest.json").write_text(json.dumps(m))
+    rc, out, err = _run_runtime("--model", str(bad), "--zenoh", endpoint())
+    assert rc == 2 and "spec.tokens.dim" in err and "Traceback" not in err
+    m["spec"]["raster"]["orientation"] = "north-up"
+    (bad / "manifest.json").write_text(json.dumps(m))
+    rc, out, err = _run_runtime("--model", str(bad), "--zenoh", endpoint())
+    assert rc == 2 and "spec.raster.orientation" in err
+
+
+def test_missing_bundle_is_a_clear_error(tmp_path):
+    rc, out, err = _run_runtime("--model", str(tmp_path / "nothing"), "--zenoh", endpoint())
+    assert rc == 2 and "manifest.json is missing" in err and "Traceback" not in err
+
+
+def test_router_that_starts_after_the_runtime_is_reached(fp32_bundle):
+    ep = endpoint()
+    runtime = spawn("tiwm-runtime", "--model", str(fp32_bundle), "--zenoh", ep)
+    try:
+        assert not _wait(runtime, 3), runtime.communicate()  # still running without a router
+        router = spawn_router(ep)
+        try:
+            plans = []
+            with zenoh_session(ep) as s:
+                sub = s.declare_subscriber(Keys("ego").plan, lambda smp: plans.append(
+                    plan_msg.decode_plan(smp.payload.to_bytes())))
+                pub = spawn("tiwm-scenes", "--zenoh", ep, "--rate", "10", "--count", "25", "--quiet")
+                assert wait_for(lambda: len(plans) >= 5, 30), "no plans reached the late router"
+                stop(pub, 20)
+                sub.undeclare()
+            assert plans[0].scene_seq == 15 and plans[0].latency_ms > 0
+            assert set(plans[0].stages_ms) == {"decode", "raster", "encode", "plan", "post", "pack", "send"}
+        finally:
+            stop(router)
+    finally:
+        rc, out, err = stop(runtime, 20)
+    assert rc == 0 and "Traceback" not in err and "STOPPED" in out
+
+
+def test_ring_picks_the_strided_history_and_reports_gaps():
+    ring = TokenRing(4, 0.5, 0.05, 2, 3, max_rate_hz=10)
+    assert ring.capacity == 17
+    t0 = 10**18
+    for k in range(16):
+        ring.push(t0 + k * 10**8, k, np.full((2, 3), k, np.float32))
+    hist, seqs = ring.history(t0 + 15 * 10**8)
+    assert seqs == [0, 5, 10, 15] and hist[:, 0, 0].tolist() == [0, 5, 10, 15]
+    ring2 = TokenRing(4, 0.5, 0.05, 2, 3, max_rate_hz=10)
+    for k in [0, 1, 2, 3, 4, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15]:  # scene 5 dropped
+        ring2.push(t0 + k * 10**8, k, np.zeros((2, 3), np.float32))
+    hist, missing = ring2.history(t0 + 15 * 10**8)
+    assert hist is None and missing == [2]  # t - 1.0 s is absent: no plan from a gapped history
+    two_hz = TokenRing(4, 0.5, 0.05, 2, 3, max_rate_hz=2)
+    assert two_hz.capacity == 4 + 1  # 4 frames at 2 Hz, one of slack
+
+
+def test_postprocess_filters_outliers_and_takes_median_headings():
+    t = np.arange(1, 81) * 0.1
+    straight = np.stack([10 * t, np.zeros_like(t)], axis=1)
+    spiked = straight.copy()
+    spiked[40, 1] = 3.0
+    pts, hdg, replaced = postprocess(spiked, 0.1)
+    assert replaced == 1 and abs(pts[40, 1]) < 1e-9
+    assert np.allclose(hdg, 0.0, atol=1e-9)
+    arc = np.stack([20 * np.sin(t / 4), 20 * (1 - np.cos(t / 4))], axis=1)  # 5 m/s on a 20 m radius
+    h = headings(arc)
+    assert np.allclose(h[5:-5], (t / 4)[5:-5] - 0.05 / 4, atol=0.02)
+    still = np.zeros((80, 2))
+    assert np.allclose(headings(still), 0.0)
+    with pytest.raises(InvalidPlan, match="NaN"):
+        postprocess(np.full((80, 2), np.nan), 0.1)
+    with pytest.raises(InvalidPlan, match="m/s"):
+        postprocess(straight + np.where(t[:, None] > 1.0, [10.0, 0.0], 0.0), 0.1)  # a 10 m jump in 0.1 s
