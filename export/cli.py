@@ -38,16 +38,28 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"I/O spec preset; default: the checkpoint's, or {DEFAULT_PRESET!r}")
     p.add_argument("--out", type=Path, default=Path("build/tiwm"), help="bundle directory (default build/tiwm)")
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
-    p.add_argument("--int8", action="store_true", help="also quantize to INT8 (not available yet)")
+    q = p.add_argument_group("int8")
+    q.add_argument("--int8", action="store_true", help="quantize to INT8: static QDQ encoder, a measured planner "
+                   "choice, accuracy against fp32 on held-out scenes (the fp32 reference goes to OUT/fp32)")
+    q.add_argument("--calibration", default=None, metavar="synthetic:N|FILE",
+                   help="calibration scenes: N synthetic scene sequences or a tiwm-record file (default synthetic:24)")
+    q.add_argument("--calib-method", choices=("minmax", "entropy", "percentile"), default="minmax",
+                   help="activation range calibration (default minmax)")
+    q.add_argument("--max-drift-m", type=float, default=None,
+                   help="fail when the int8 trajectory drifts more than this from fp32 (mean over all points; "
+                   "default 0.1 m)")
+    q.add_argument("--allow-drift", action="store_true", help="keep a bundle that fails the drift gate (recorded)")
+    q.add_argument("--eval-scenes", type=int, default=12, help="held-out synthetic scene sequences for the "
+                   "accuracy report (default 12; recordings use their last 30%%)")
+    q.add_argument("--cores", type=int, default=2, help="cores for the fp32/int8 speed check (default 2)")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.int8:
-        print("tiwm-export: error: --int8 is not implemented in this version; export fp32 and see the README",
-              file=sys.stderr)
-        return 2
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not args.int8 and (args.calibration or args.max_drift_m is not None or args.allow_drift):
+        parser.error("--calibration, --max-drift-m and --allow-drift need --int8")
     try:
         return _export(args)
     except (SpecError, ValueError, OSError) as exc:
@@ -88,7 +100,7 @@ def _export(args) -> int:
     stage("model", f"TIWM {params['total'] / 1e6:.2f} M parameters (encoder {params['encoder'] / 1e6:.2f} M, "
           f"planner {params['planner'] / 1e6:.2f} M), spec {spec.preset!r}, weights: {weights}")
 
-    out: Path = args.out
+    out: Path = args.out / "fp32" if args.int8 else args.out
     out.mkdir(parents=True, exist_ok=True)
     paths = onnx_export.export_graphs(model, out, args.opset)
     stage("trace", ", ".join(f"{p.name} {p.stat().st_size / 1e6:.1f} MB" for p in paths.values()))
@@ -123,7 +135,59 @@ def _export(args) -> int:
         print(f"tiwm-export: error: ONNX Runtime differs from torch by more than {report['tolerance']:.0e}; "
               f"the bundle in {out} is marked unverified", file=sys.stderr)
         return 1
+    if args.int8:
+        return _int8(args, out, manifest, stage, random_init=ck_sha is None)
     stage("done", f"bundle {out} ({', '.join(GRAPHS[r][0] for r in GRAPHS)}, manifest.json)")
+    return 0
+
+
+def _int8(args, fp32_dir: Path, fp32_manifest: dict, stage, random_init: bool) -> int:
+    import json
+    import shutil
+
+    from tiwm.calibration.accuracy import format_report
+    from tiwm.calibration.data import CalibrationError
+
+    from . import int8, onnx_export
+
+    out: Path = args.out
+    spec = preset(fp32_manifest["spec"]["preset"])
+    max_drift = args.max_drift_m if args.max_drift_m is not None else int8.DEFAULT_MAX_DRIFT_M
+    try:
+        q = int8.quantize(fp32_dir, out, spec, args.calibration or int8.DEFAULT_CALIBRATION, args.calib_method,
+                          max_drift, args.cores, stage, args.eval_scenes)
+    except CalibrationError as exc:
+        print(f"tiwm-export: error: {exc}", file=sys.stderr)
+        return 2
+    shutil.copyfile(fp32_dir / "full.onnx", out / "full.onnx")  # the monolithic fp32 graph, for comparison
+    passed, verdict = int8.gate(q, max_drift)
+    q["gate"] = {"max_drift_m": max_drift, "metric": "mean displacement over all 80 points vs fp32",
+                 "passed": passed, "allowed_anyway": bool(args.allow_drift and not passed), "verdict": verdict}
+    if random_init:
+        q["note"] = ("RANDOM-INIT weights: these drift figures describe an untrained network whose trajectories "
+                     "are near zero; they do not describe a trained model")
+    print(format_report(q), flush=True)
+    if "note" in q:
+        print(f"NOTE: {q['note']}", flush=True)
+    planner_precision = {"fp32": "fp32", "dynamic": "int8-dynamic", "static": "int8"}[q["choices"]["planner"]["choice"]]
+    files = {}
+    for role, precision in (("encoder", "int8"), ("planner", planner_precision), ("full", "fp32")):
+        name = GRAPHS[role][0]
+        inputs, outputs = onnx_export.graph_io(out / name)
+        files[name] = {"role": role, "sha256": sha256_file(out / name), "precision": precision,
+                       "opset": fp32_manifest["files"][name]["opset"], "inputs": inputs, "outputs": outputs}
+    manifest = {**fp32_manifest, "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+                "files": files, "quantization": q,
+                "reference": {"bundle": "fp32", "manifest_sha256": sha256_file(fp32_dir / "manifest.json")}}
+    if not passed and not args.allow_drift:
+        (out / "int8_report.json").write_text(json.dumps(q, indent=2))
+        (out / "manifest.json").unlink(missing_ok=True)
+        print(f"tiwm-export: error: {verdict}. No manifest was written, so {out} is not a loadable bundle; "
+              f"the report is in {out / 'int8_report.json'}", file=sys.stderr)
+        return 1
+    write_manifest(out, manifest)
+    stage("done", f"int8 bundle {out} ({verdict}{'; ALLOWED by --allow-drift' if not passed else ''}), "
+          f"fp32 reference in {fp32_dir}")
     return 0
 
 

@@ -1,0 +1,37 @@
+"""Side-by-side timing: variants interleaved A B C A B C ... so that drift on a shared machine
+hits them all alike; a warm-up is discarded. Used by the int8 speed check and the benchmark."""
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from typing import Callable
+
+
+@contextlib.contextmanager
+def pinned(cores: int):
+    """Run on the first `cores` CPUs this process may use (restored afterwards)."""
+    before = os.sched_getaffinity(0)
+    chosen = sorted(before)[:cores]
+    os.sched_setaffinity(0, chosen)
+    try:
+        yield chosen
+    finally:
+        os.sched_setaffinity(0, before)
+
+
+def interleaved(variants: dict[str, Callable[[], object]], reps: int, warmup: int = 3,
+                progress=None) -> dict[str, list[float]]:
+    """Milliseconds per call for each variant, measured in rounds that run every variant once."""
+    for _ in range(warmup):
+        for fn in variants.values():
+            fn()
+    times: dict[str, list[float]] = {k: [] for k in variants}
+    for _ in range(reps):
+        for name, fn in variants.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append((time.perf_counter() - t0) * 1e3)
+        if progress:
+            progress(1)
+    return times

@@ -1,0 +1,251 @@
+"""tiwm-train: train TIWM on synthetic scene sequences, rasterized exactly as the runtime does.
+
+Efficiency on 2 CPU cores: a batch is a few consecutive-frame sequences; every frame is
+encoded once and the 4-frame windows are built from the shared token tensor (consecutive
+windows share 3 of their 4 frames). bf16 autocast where the CPU has AMX (or on a GPU).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from tiwm.io.dataset import RasterSequences, synthetic_sequences
+from tiwm.io.spec import DEFAULT_PRESET, PRESETS, preset
+
+from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from .model import TIWM, ModelConfig, intent_alignment_loss, trajectory_loss
+
+TRAIN_SEEDS_FROM = 0  # scene seeds [0, N) train; validation and evaluation use disjoint ranges
+VAL_SEEDS_FROM = 1_000_000
+EVAL_SEEDS_FROM = 2_000_000
+SEQ_LEN = 16  # frames at the history stride per sequence (8 s at 2 Hz) -> 13 windows
+
+
+def cpu_has_amx() -> bool:
+    try:
+        return "amx_bf16" in Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+
+
+def load_or_make(spec, seeds: list[int], length: int, cache: Path | None, desc: str) -> RasterSequences:
+    """Rasterized sequences, cached as uint8 (rasters are in [0, 1]) so reruns skip the simulator."""
+    from tqdm import tqdm
+
+    if cache is not None:
+        path = cache / f"{desc}-{spec.preset}-{seeds[0]}-{len(seeds)}x{length}.npz"
+        if path.is_file():
+            z = np.load(path)
+            return RasterSequences(z["frames"].astype(np.float32) / 255.0, z["futures"], z["valid"], list(z["seeds"]))
+    with tqdm(total=len(seeds), desc=f"rasterizing {desc} scenes", leave=False) as bar:
+        seqs = synthetic_sequences(spec, seeds, length, progress=bar.update)
+    if cache is not None:
+        cache.mkdir(parents=True, exist_ok=True)
+        np.savez(path, frames=np.round(seqs.frames * 255).astype(np.uint8), futures=seqs.futures, valid=seqs.valid,
+                 seeds=np.array(seqs.seeds))
+        seqs.frames = np.round(seqs.frames * 255).astype(np.uint8).astype(np.float32) / 255.0  # same as reloaded
+    return seqs
+
+
+def windows_forward(model: TIWM, bev: torch.Tensor, frames: int, return_all: bool = False):
+    """bev [B, T, C, H, W] -> trajectories of every window [B, T-F+1, P, 2] (each frame encoded once)."""
+    b, t = bev.shape[:2]
+    tokens = model.encoder(bev.flatten(0, 1)).view(b, t, model.spec.tokens.count, model.spec.tokens.dim)
+    wins = torch.stack([tokens[:, k - frames + 1: k + 1] for k in range(frames - 1, t)], dim=1)  # [B, W, F, N, D]
+    out = model.planner.forward_all(wins.flatten(0, 1))
+    traj = out["trajectory"].view(b, t - frames + 1, -1, 2)
+    if return_all:
+        return traj, out, tokens
+    return traj
+
+
+def ade_fde(pred: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
+    d = np.linalg.norm(pred - gt, axis=-1)
+    return float(d.mean()), float(d[..., -1].mean())
+
+
+@torch.no_grad()
+def evaluate_model(model: TIWM, seqs: RasterSequences, device, autocast: bool, batch: int = 2) -> dict:
+    model.eval()
+    f = model.spec.history.frames
+    preds, gts = [], []
+    for i in range(0, len(seqs.frames), batch):
+        bev = torch.from_numpy(seqs.frames[i: i + batch]).to(device)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
+            traj = windows_forward(model, bev, f).float().cpu().numpy()
+        fut, val = seqs.futures[i: i + batch, f - 1:], seqs.valid[i: i + batch, f - 1:]
+        preds.append(traj[val])
+        gts.append(fut[val])
+    pred, gt = np.concatenate(preds), np.concatenate(gts)
+    ade, fde = ade_fde(pred, gt)
+    return {"ade_m": ade, "fde_m": fde, "windows": int(len(pred))}
+
+
+def _augment_mirror(bev: torch.Tensor, fut: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mirror left-right for half the sequences: flip raster columns, negate y of the future."""
+    flip = torch.rand(bev.shape[0], generator=gen) < 0.5
+    if flip.any():
+        bev = bev.clone()
+        fut = fut.clone()
+        bev[flip] = bev[flip].flip(-1)
+        fut[flip, ..., 1] = -fut[flip, ..., 1]
+    return bev, fut
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="tiwm-train", description="Train TIWM on synthetic scene sequences.")
+    p.add_argument("--out", type=Path, default=Path("build/train"), help="run directory (checkpoints, log)")
+    p.add_argument("--spec", choices=sorted(PRESETS), default=DEFAULT_PRESET)
+    p.add_argument("--seed", type=int, default=0, help="seed for weights, batches and augmentation")
+    p.add_argument("--train-scenes", type=int, default=400, help="training scene sequences (seeds 0..N-1)")
+    p.add_argument("--val-scenes", type=int, default=24, help="validation sequences (disjoint seeds)")
+    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--batch", type=int, default=2, help="sequences per step (each gives 13 windows)")
+    p.add_argument("--lr", type=float, default=5e-4)
+    p.add_argument("--weight-decay", type=float, default=1e-4)
+    p.add_argument("--intent-loss", type=float, default=0.0, help="weight of the ablation intent-alignment loss")
+    p.add_argument("--augment", action="store_true", help="mirror augmentation")
+    p.add_argument("--bf16", choices=("auto", "on", "off"), default="auto", help="bf16 autocast (auto: AMX or GPU)")
+    p.add_argument("--val-every", type=int, default=250)
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--init", type=Path, help="start from a checkpoint's weights")
+    p.add_argument("--cache", type=Path, default=Path("build/cache"), help="rasterized dataset cache")
+    p.add_argument("--ddp", type=int, default=1, help="data-parallel processes (torch.distributed, gloo/nccl)")
+    p.add_argument("--threads", type=int, default=0, help="torch threads per process (0: cores / processes)")
+    p.add_argument("--max-minutes", type=float, help="stop (and checkpoint) after this wall time")
+    return p
+
+
+def _setup_ddp(rank: int, world: int) -> None:
+    os.environ.setdefault("MASTER_ADDR", "127.0.0.1")
+    os.environ.setdefault("MASTER_PORT", "29511")
+    dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo", rank=rank, world_size=world)
+
+
+def train(args, rank: int = 0, world: int = 1) -> dict:
+    from tqdm import tqdm
+
+    if world > 1:
+        _setup_ddp(rank, world)
+    torch.manual_seed(args.seed)
+    threads = args.threads or max(1, (os.cpu_count() or 2) // world)
+    torch.set_num_threads(threads)
+    device = torch.device(f"cuda:{rank}" if torch.cuda.is_available() else "cpu")
+    autocast = args.bf16 == "on" or (args.bf16 == "auto" and (device.type == "cuda" or cpu_has_amx()))
+    spec = preset(args.spec)
+    args.out.mkdir(parents=True, exist_ok=True)
+    last = args.out / "last.pt"
+    model = TIWM(spec, ModelConfig()).to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    step, history = 0, []
+    if args.init:
+        init_model, _ = load_checkpoint(args.init, spec)
+        model.load_state_dict(init_model.state_dict())
+    if args.resume and last.is_file():
+        state = torch.load(last, map_location="cpu", weights_only=True)
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state["state_dict"].items()})
+        opt.load_state_dict(state["meta"]["optimizer"])
+        step, history = int(state["meta"]["step"]), list(state["meta"]["history"])
+    net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
+    seeds = list(range(TRAIN_SEEDS_FROM, TRAIN_SEEDS_FROM + args.train_scenes))
+    data = load_or_make(spec, seeds, SEQ_LEN, args.cache, "train")
+    val = load_or_make(spec, list(range(VAL_SEEDS_FROM, VAL_SEEDS_FROM + args.val_scenes)), SEQ_LEN, args.cache, "val")
+    f = spec.history.frames
+    shard = np.arange(rank, len(data.frames), world)
+    gen = torch.Generator().manual_seed(args.seed * 1000 + rank + step)
+    rng = np.random.default_rng(args.seed * 1000 + rank + step)
+    sched = lambda s: 0.5 * (1 + math.cos(math.pi * min(s, args.steps) / args.steps))  # noqa: E731
+    t0 = time.monotonic()
+    val_ade = float("nan")
+    bar = tqdm(total=args.steps, initial=step, desc="tiwm-train", disable=rank != 0, dynamic_ncols=True)
+    while step < args.steps:
+        idx = rng.choice(shard, size=args.batch, replace=False)
+        bev = torch.from_numpy(data.frames[idx])
+        fut = torch.from_numpy(data.futures[idx, f - 1:])
+        valid = torch.from_numpy(data.valid[idx, f - 1:])
+        if args.augment:
+            bev, fut = _augment_mirror(bev, fut, gen)
+        bev, fut, valid = bev.to(device), fut.to(device), valid.to(device)
+        for g in opt.param_groups:
+            g["lr"] = args.lr * sched(step)
+        net.train()
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
+            traj, out, tokens = windows_forward(model if world == 1 else net.module, bev, f, return_all=True)
+        loss = trajectory_loss(traj.float()[valid], fut[valid])
+        if args.intent_loss > 0 and tokens.shape[1] > f:
+            intent = out["intent"].view(traj.shape[0], traj.shape[1], *out["intent"].shape[1:])[:, :-1]
+            loss = loss + intent_alignment_loss(intent.float(), tokens[:, f:].float().detach(), args.intent_loss)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+        opt.step()
+        step += 1
+        if rank == 0 and (step % args.val_every == 0 or step == args.steps):
+            val_ade = evaluate_model(model, val, device, autocast)["ade_m"]
+            history.append({"step": step, "loss": float(loss), "val_ade_m": val_ade,
+                            "minutes": (time.monotonic() - t0) / 60})
+            _save(last, model, opt, step, history, args, autocast)
+        bar.set_postfix(loss=f"{float(loss):.3f}", val_ade=f"{val_ade:.2f}")
+        bar.update(1)
+        if args.max_minutes and (time.monotonic() - t0) / 60 >= args.max_minutes:
+            if rank == 0:
+                _save(last, model, opt, step, history, args, autocast)
+            break
+    bar.close()
+    result = {}
+    if rank == 0:
+        result = evaluate_model(model, val, device, autocast)
+        result.update(step=step, minutes=(time.monotonic() - t0) / 60)
+        _save(last, model, opt, step, history, args, autocast)
+        (args.out / "train_log.json").write_text(json.dumps({"history": history, "final_val": result}, indent=1))
+    if world > 1:
+        dist.destroy_process_group()
+    return result
+
+
+def _save(path: Path, model: TIWM, opt, step: int, history: list, args, autocast: bool) -> None:
+    meta = {"step": step, "history": history, "optimizer": opt.state_dict(),
+            "training": {"data": f"synthetic scenes, seeds {TRAIN_SEEDS_FROM}..{TRAIN_SEEDS_FROM + args.train_scenes - 1}, "
+                                 f"{SEQ_LEN} frames at 2 Hz each", "steps": step, "batch_sequences": args.batch,
+                         "lr": args.lr, "seed": args.seed, "augment": args.augment, "intent_loss": args.intent_loss,
+                         "bf16": autocast, "processes": args.ddp}}
+    tmp = path.with_suffix(".tmp")
+    save_checkpoint(tmp, model, meta)
+    tmp.replace(path)
+
+
+def _ddp_worker(rank: int, world: int, args) -> None:
+    train(args, rank, world)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.ddp > 1:
+            import torch.multiprocessing as mp
+
+            os.environ["MASTER_PORT"] = str(29511 + os.getpid() % 500)
+            mp.spawn(_ddp_worker, args=(args.ddp, args), nprocs=args.ddp, join=True)
+            log = json.loads((args.out / "train_log.json").read_text())
+            result = log["final_val"]
+        else:
+            result = train(args)
+    except CheckpointError as exc:
+        print(f"tiwm-train: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"tiwm-train: step {result['step']}, validation ADE {result['ade_m']:.3f} m, FDE {result['fde_m']:.3f} m "
+          f"over {result['windows']} windows; checkpoint {args.out / 'last.pt'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,125 @@
+"""tiwm-export --int8: same I/O contract, an honest report, a gate that can fail, disjoint data."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+
+pytest.importorskip("torch")
+
+from tiwm.calibration.data import CalibrationError, load_sets  # noqa: E402
+from tiwm.io.bundle import load_bundle  # noqa: E402
+from tiwm.io.spec import preset  # noqa: E402
+
+CAL = "synthetic:3"
+EVAL = 4
+
+
+def _export(out, *extra):
+    return subprocess.run([sys.executable, "-m", "tiwm.export.cli", "--random-init", "--int8", "--out", str(out),
+                           "--calibration", CAL, "--eval-scenes", str(EVAL), *extra],
+                          capture_output=True, text=True, timeout=900)
+
+
+@pytest.fixture(scope="module")
+def int8_bundle(tmp_path_factory):
+    out = tmp_path_factory.mktemp("int8") / "b"
+    res = _export(out, "--max-drift-m", "1.0")
+    assert res.returncode == 0, res.stderr[-3000:]
+    return out, res.stdout
+
+
+def test_int8_bundle_has_the_fp32_io_contract(int8_bundle):
+    out, _ = int8_bundle
+    q, f = load_bundle(out, roles=("encoder", "planner", "full")), load_bundle(out / "fp32")
+    assert q.spec == f.spec
+    for name in ("encoder.onnx", "planner.onnx", "full.onnx"):
+        assert q.manifest["files"][name]["inputs"] == f.manifest["files"][name]["inputs"]
+        assert q.manifest["files"][name]["outputs"] == f.manifest["files"][name]["outputs"]
+    assert q.manifest["files"]["encoder.onnx"]["precision"] == "int8"
+    ops = {n.op_type for n in __import__("onnx").load(str(out / "encoder.onnx")).graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops
+    from tiwm.runtime.engine import Engine
+
+    eng = Engine(q)
+    tokens = eng.encode(np.zeros(q.spec.raster_shape, np.float32))
+    assert tokens.shape == (16, 256)
+    assert eng.plan(np.zeros((4, 16, 256), np.float32)).shape == (80, 2)
+
+
+def test_report_recomputed_independently(int8_bundle):
+    out, stdout = int8_bundle
+    m = json.loads((out / "manifest.json").read_text())
+    q = m["quantization"]
+    assert "RANDOM-INIT" in q["note"] and "SQNR encoder tokens" in stdout
+    _, ev, _ = load_sets(preset("tiwm"), CAL, EVAL)
+    run = lambda path, feed: ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, feed)[0]  # noqa
+    enc_f = np.concatenate([run(out / "fp32/encoder.onnx", {"bev": ev.rasters[i: i + 1]}) for i in range(len(ev.rasters))])
+    enc_q = np.concatenate([run(out / "encoder.onnx", {"bev": ev.rasters[i: i + 1]}) for i in range(len(ev.rasters))])
+    traj_f = np.concatenate([run(out / "fp32/planner.onnx", {"tokens": enc_f[w][None]}) for w in ev.windows])
+    traj_q = np.concatenate([run(out / "planner.onnx", {"tokens": enc_q[w][None]}) for w in ev.windows])
+    d = np.linalg.norm(traj_f - traj_q, axis=-1)
+    drift = q["accuracy"]["trajectory_drift_m"]
+    assert drift["all_points"]["mean"] == pytest.approx(d.mean(), rel=1e-4, abs=1e-7)
+    assert drift["all_points"]["max"] == pytest.approx(d.max(), rel=1e-4, abs=1e-7)
+    assert drift["final_point"]["p95"] == pytest.approx(np.percentile(d[:, -1], 95), rel=1e-4, abs=1e-7)
+    sqnr = 20 * np.log10(np.linalg.norm(enc_f) / np.linalg.norm(enc_f - enc_q))
+    assert q["accuracy"]["sqnr_db"]["encoder_tokens"] == pytest.approx(sqnr, abs=1e-3)
+    cos = (enc_f * enc_q).sum(-1) / (np.linalg.norm(enc_f, axis=-1) * np.linalg.norm(enc_q, axis=-1))
+    assert q["accuracy"]["token_cosine"]["min"] == pytest.approx(cos.min(), abs=1e-6)
+    assert q["choices"]["planner"]["choice"] in ("fp32", "dynamic", "static") and q["choices"]["planner"]["reason"]
+    assert set(q["choices"]["planner"]["measured"]) == {"fp32", "dynamic", "static"}
+    assert q["speed"]["encoder_speedup"] > 0 and q["worst_tensors"]
+    assert q["gate"]["passed"] is True and q["gate"]["max_drift_m"] == 1.0
+
+
+def test_gate_fails_on_an_impossible_threshold(tmp_path):
+    res = _export(tmp_path / "b", "--max-drift-m", "0")
+    assert res.returncode == 1 and "exceeds --max-drift-m 0" in res.stderr and "Hint" in res.stderr
+    assert not (tmp_path / "b" / "manifest.json").exists()
+    report = json.loads((tmp_path / "b" / "int8_report.json").read_text())
+    assert report["gate"]["passed"] is False and "Traceback" not in res.stderr
+
+
+def test_calibration_and_evaluation_are_disjoint(int8_bundle):
+    out, _ = int8_bundle
+    split = json.loads((out / "manifest.json").read_text())["quantization"]["split"]
+    assert split["rule"] == "disjoint seed ranges"
+    cal, ev, _ = load_sets(preset("tiwm"), "synthetic:5", 5)
+    assert not set(cal.scenes) & set(ev.scenes)
+    assert cal.windows.max() < len(cal.rasters) and ev.windows.max() < len(ev.rasters)
+
+
+def test_recording_split_is_disjoint_in_time(tmp_path):
+    from tiwm.io.recording import RecordingWriter
+    from tiwm.io.scene import encode
+    from tiwm.io.synthetic import generate
+
+    world, samples = generate(seed=8, count=60, rate_hz=10)
+    path = tmp_path / "rec.tiwm"
+    with RecordingWriter(path, "ego", 1) as rec:
+        rec.add("map", 0, encode(world.to_message()))
+        for i, s in enumerate(samples):
+            rec.add("scene", i * 10**8, encode(s.scene))
+    cal, ev, split = load_sets(preset("tiwm"), str(path))
+    assert not set(cal.scenes) & set(ev.scenes) and max(cal.scenes) < min(ev.scenes)
+    # 10 Hz: a window needs the frame 1.5 s (15 frames) back, inside its own side of the split
+    assert len(cal.rasters) == 42 and len(cal.windows) == 42 - 15
+    assert len(ev.rasters) == 18 and len(ev.windows) == 18 - 15
+    assert "first 70%" in split["rule"]
+
+
+def test_malformed_calibration_file_is_a_clear_error(tmp_path):
+    bad = tmp_path / "cal.tiwm"
+    bad.write_bytes(b"garbage")
+    with pytest.raises(CalibrationError, match="not a tiwm recording"):
+        load_sets(preset("tiwm"), str(bad))
+    with pytest.raises(CalibrationError, match="synthetic:N"):
+        load_sets(preset("tiwm"), "synthetic:many")
+    res = subprocess.run([sys.executable, "-m", "tiwm.export.cli", "--random-init", "--int8", "--out",
+                          str(tmp_path / "o"), "--calibration", str(bad)], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 2 and "not a tiwm recording" in res.stderr and "Traceback" not in res.stderr
