@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import pytest
 
+from helpers import INT8_CALIBRATION, INT8_EVAL_SCENES
+
 
 @pytest.fixture(scope="session")
 def fp32_bundle(tmp_path_factory):
@@ -13,3 +15,18 @@ def fp32_bundle(tmp_path_factory):
     out = tmp_path_factory.mktemp("bundle") / "tiwm"
     assert main(["--random-init", "--out", str(out)]) == 0
     return out
+
+
+@pytest.fixture(scope="session")
+def int8_bundle(tmp_path_factory):
+    """A random-init int8 bundle (fp32 reference in ./fp32) through the real CLI; (path, stdout)."""
+    pytest.importorskip("torch")
+    import subprocess
+    import sys
+
+    out = tmp_path_factory.mktemp("int8") / "b"
+    res = subprocess.run([sys.executable, "-m", "tiwm.export.cli", "--random-init", "--int8", "--out", str(out),
+                          "--calibration", INT8_CALIBRATION, "--eval-scenes", str(INT8_EVAL_SCENES),
+                          "--max-drift-m", "1.0"], capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return out, res.stdout

@@ -10,6 +10,8 @@ import time
 from pathlib import Path
 
 BIN = Path(sys.executable).parent
+INT8_CALIBRATION = "synthetic:3"  # small sets keep CI fast; the defaults are larger
+INT8_EVAL_SCENES = 4
 
 
 def free_port() -> int:

@@ -15,22 +15,13 @@ from tiwm.calibration.data import CalibrationError, load_sets  # noqa: E402
 from tiwm.io.bundle import load_bundle  # noqa: E402
 from tiwm.io.spec import preset  # noqa: E402
 
-CAL = "synthetic:3"
-EVAL = 4
+from helpers import INT8_CALIBRATION as CAL, INT8_EVAL_SCENES as EVAL  # noqa: E402
 
 
 def _export(out, *extra):
     return subprocess.run([sys.executable, "-m", "tiwm.export.cli", "--random-init", "--int8", "--out", str(out),
                            "--calibration", CAL, "--eval-scenes", str(EVAL), *extra],
                           capture_output=True, text=True, timeout=900)
-
-
-@pytest.fixture(scope="module")
-def int8_bundle(tmp_path_factory):
-    out = tmp_path_factory.mktemp("int8") / "b"
-    res = _export(out, "--max-drift-m", "1.0")
-    assert res.returncode == 0, res.stderr[-3000:]
-    return out, res.stdout
 
 
 def test_int8_bundle_has_the_fp32_io_contract(int8_bundle):

@@ -1,0 +1,1 @@
+"""tiwm.bench: the latency benchmark suite (tiwm-bench)."""

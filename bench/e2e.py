@@ -1,0 +1,232 @@
+"""End-to-end harness: a real tiwm-router and tiwm-runtime in their own processes; this process
+puts scenes on Zenoh and receives the runtime's CAN frames on udp_multicast, so each plan's
+latency runs from the Zenoh put of its scene to the arrival of its last CAN frame here.
+
+udp_multicast must never leave the machine: run this inside a private network namespace
+(`python -m tiwm.bench.e2e` re-executes itself under `unshare -n` when it can).
+It also serves the soak test: per-minute latency percentiles and RSS.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+
+from tiwm.io.can_protocol import PlanReceiver
+from tiwm.io.scene import encode
+from tiwm.io.synthetic import iter_scenes
+from tiwm.io.transport import Keys, MapServer, make_config, open_session
+
+BIN = Path(sys.executable).parent
+GROUP = "239.74.163.2"
+NS_MARK = "TIWM_BENCH_IN_NAMESPACE"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _proc_status(pid: int) -> dict[str, int]:
+    out = {}
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith(("VmRSS", "VmHWM")):
+                out[line.split(":")[0]] = int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return out
+
+
+def _cpu_seconds(pid: int) -> float:
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except OSError:
+        return float("nan")
+
+
+def percentiles(values) -> dict:
+    v = np.asarray(list(values), float)
+    if len(v) == 0:
+        return {"n": 0}
+    return {"n": int(len(v)), "p50": float(np.percentile(v, 50)), "p90": float(np.percentile(v, 90)),
+            "p99": float(np.percentile(v, 99)), "p99.9": float(np.percentile(v, 99.9)), "max": float(v.max())}
+
+
+def run(bundle: Path, rate_hz: float, seconds: float, agents: int = 64, map_polygons: int = 300, seed: int = 11,
+        budget_ms: float = 25.0, runtime_args: tuple[str, ...] = (), progress=None) -> dict:
+    """Stream `seconds` of scenes at `rate_hz` through a runtime process; returns every figure."""
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    tmp = Path(os.environ.get("TMPDIR", "/tmp")) / f"tiwm-e2e-{os.getpid()}-{time.monotonic_ns()}"
+    tmp.mkdir(parents=True)
+    stats_path = tmp / "runtime.json"
+    router = subprocess.Popen([str(BIN / "tiwm-router"), "--listen", ep], stdout=subprocess.DEVNULL, env=env)
+    runtime = None
+    bus = None
+    try:
+        _wait_port(ep)
+        runtime = subprocess.Popen([str(BIN / "tiwm-runtime"), "--zenoh", ep, "--model", str(bundle), "-i",
+                                    "udp_multicast", "-c", GROUP, "--budget-ms", str(budget_ms), "--stats-json",
+                                    str(stats_path), "--quiet", *runtime_args],
+                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        bus = can.Bus(interface="udp_multicast", channel=GROUP)
+        rx = PlanReceiver(fd="--fd" in runtime_args)
+        arrivals: dict[int, int] = {}
+        stop_rx = threading.Event()
+
+        def receive():
+            while not stop_rx.is_set():
+                msg = bus.recv(timeout=0.1)
+                if msg is None:
+                    continue
+                for kind, value in rx.feed(msg.arbitration_id, bytes(msg.data), msg.timestamp):
+                    if kind == "plan":
+                        arrivals[value.scene_seq] = time.monotonic_ns()
+
+        rx_thread = threading.Thread(target=receive, daemon=True)
+        rx_thread.start()
+        vehicles = agents - agents // 4
+        world, gen = iter_scenes(seed, rate_hz, "ego", vehicles=vehicles, pedestrians=agents - vehicles,
+                                 map_polygons=map_polygons, base_time_ns=time.time_ns())
+        count = int(seconds * rate_hz)
+        payloads = [encode(next(gen)) for _ in range(count)]
+        puts: dict[int, int] = {}
+        rss: list[tuple[float, int]] = []
+        with open_session(make_config([ep], "client")) as session:
+            keys = Keys("ego")
+            server = MapServer(session, keys.map, encode(world.to_message()))
+            pub = session.declare_publisher(keys.scene)
+            _wait_warm(runtime, pub)
+            cpu0, t0 = _cpu_seconds(runtime.pid), time.monotonic()
+            for i, payload in enumerate(payloads):
+                delay = t0 + i / rate_hz - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                puts[i] = time.monotonic_ns()
+                pub.put(payload)
+                if i % max(1, int(rate_hz * 10)) == 0:
+                    rss.append((time.monotonic() - t0, _proc_status(runtime.pid).get("VmRSS", 0)))
+                if progress:
+                    progress(1)
+            time.sleep(1.0)
+            cpu1 = _cpu_seconds(runtime.pid)
+            status = _proc_status(runtime.pid)
+            rss.append((time.monotonic() - t0, status.get("VmRSS", 0)))
+            pub.undeclare()
+            server.close()
+        stop_rx.set()
+        rx_thread.join(timeout=2)
+        runtime.send_signal(signal.SIGINT)
+        out, err = runtime.communicate(timeout=30)
+        stats = json.loads(stats_path.read_text()) if stats_path.is_file() else {}
+    finally:
+        if bus is not None:
+            bus.shutdown()
+        for p in (runtime, router):
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                try:
+                    p.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+        shutil.rmtree(tmp, ignore_errors=True)
+    e2e = {seq: (arrivals[seq] - puts[seq]) / 1e6 for seq in arrivals if seq in puts}
+    records = stats.get("records", [])
+    planned = stats.get("counters", {}).get("planned", 0)
+    minutes = {}
+    for seq, ms in e2e.items():
+        minutes.setdefault(int((puts[seq] - puts[0]) / 60e9), []).append(ms)
+    return {
+        "rate_hz": rate_hz, "seconds": seconds, "agents": agents, "map_polygons": map_polygons, "scenes": count,
+        "plans_received": len(e2e), "end_to_end_ms": percentiles(e2e.values()),
+        "runtime_latency_ms": percentiles(r["latency_ms"] for r in records),
+        "stages_ms": {s: percentiles(r[s] for r in records if s in r)
+                      for s in ("decode", "raster", "encode", "plan", "post", "pack", "send")},
+        "deadline_misses": sum(1 for r in records if r["late"]), "budget_ms": budget_ms,
+        "peak_rss_mb": status.get("VmHWM", 0) / 2**20,
+        "cpu_ms_per_tick": (cpu1 - cpu0) * 1e3 / max(1, count),
+        "counters": stats.get("counters", {}), "can_errors": rx.errors, "can_lost_frames": rx.lost_frames,
+        "rss_mb_over_time": [(round(t, 1), v / 2**20) for t, v in rss],
+        "per_minute": {m: percentiles(v) for m, v in sorted(minutes.items())},
+        "planned": planned, "runtime_stderr": err[-2000:],
+        "e2e_samples_ms": [round(v, 3) for v in e2e.values()],
+    }
+
+
+def _wait_port(ep: str, timeout: float = 20.0) -> None:
+    host, port = ep.split("/", 1)[1].rsplit(":", 1)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex((host, int(port))) == 0:
+                return
+        time.sleep(0.05)
+    raise RuntimeError("tiwm-router did not start")
+
+
+def _wait_warm(runtime: subprocess.Popen, pub, timeout: float = 120.0) -> None:
+    """The runtime is subscribed (matching) and has had time to warm up."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if runtime.poll() is not None:
+            raise RuntimeError(f"tiwm-runtime exited: {runtime.communicate()[1][-2000:]}")
+        if pub.matching_status.matching:
+            time.sleep(1.0)  # warm-up inferences run after the subscription is declared
+            return
+        time.sleep(0.05)
+    raise RuntimeError("tiwm-runtime did not subscribe")
+
+
+def namespace_unavailable() -> str | None:
+    if os.environ.get(NS_MARK):
+        return None
+    if not (shutil.which("unshare") and shutil.which("ip")):
+        return "unshare/ip are not installed"
+    res = subprocess.run(["unshare", "-n", "true"], capture_output=True, text=True)
+    return None if res.returncode == 0 else f"no private network namespace: {res.stderr.strip()[:200]}"
+
+
+def run_isolated(out: Path, timeout: float, **kwargs) -> dict:
+    """run() inside a fresh private network namespace; the result comes back through `out`."""
+    if os.environ.get(NS_MARK):
+        result = run(**kwargs)
+        out.write_text(json.dumps(result))
+        return result
+    args = [sys.executable, "-m", "tiwm.bench.e2e", "--out", str(out), "--json-args", json.dumps(
+        {k: (str(v) if isinstance(v, Path) else v) for k, v in kwargs.items()})]
+    script = "ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec " + " ".join(shlex.quote(a) for a in args)
+    res = subprocess.run(["unshare", "-n", "bash", "-c", script], env=dict(os.environ, **{NS_MARK: "1"}),
+                         capture_output=True, text=True, timeout=timeout)
+    if res.returncode != 0:
+        raise RuntimeError(f"end-to-end run failed: {res.stderr[-3000:]}")
+    return json.loads(out.read_text())
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--json-args", required=True)
+    a = p.parse_args()
+    kwargs = json.loads(a.json_args)
+    kwargs["bundle"] = Path(kwargs["bundle"])
+    kwargs["runtime_args"] = tuple(kwargs.get("runtime_args", ()))
+    a.out.write_text(json.dumps(run(**kwargs)))
+
+
+if __name__ == "__main__":
+    main()

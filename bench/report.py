@@ -1,0 +1,133 @@
+"""The benchmark's Markdown table and PNG plots."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+STAGES = ("decode", "raster", "encode", "plan", "post", "pack", "send")
+
+
+def _f(v, nd=2):
+    return "-" if v is None else f"{v:.{nd}f}"
+
+
+def markdown(r: dict) -> str:
+    m = r["machine"]
+    lines = [f"### tiwm-bench {'(quick)' if r['quick'] else ''}", "",
+             f"CPU: {m['cpu']}, cores used {m['cores_used']}; flags: "
+             + ", ".join(k for k, v in m["flags"].items() if v)
+             + "; " + ", ".join(f"{k} {v}" for k, v in m["versions"].items() if v), "",
+             "**Per tick, variants interleaved on the same scenes (ms)**", "",
+             "| variant | p50 | p90 | p99 | p99.9 | max | speed-up vs torch-full (p50) |",
+             "|---|---|---|---|---|---|---|"]
+    for name, v in r["variants"].items():
+        lines.append(f"| {name} | {_f(v['p50'])} | {_f(v['p90'])} | {_f(v['p99'])} | {_f(v['p99.9'])} | "
+                     f"{_f(v['max'])} | {_f(v.get('speedup_vs_torch_full_p50'), 1)}x |")
+    e = r["efficiency"]
+    lines += ["", "**Encoder efficiency against a large MatMul on the same cores**", "",
+              "| | encoder p50 ms | encoder GMAC/s | MatMul 1024³ GMAC/s | efficiency |", "|---|---|---|---|---|"]
+    for k in ("int8", "fp32"):
+        lines.append(f"| {k} | {_f(e[f'encoder_{k}_p50_ms'])} | {_f(e[f'encoder_{k}_gmacs'], 0)} | "
+                     f"{_f(e[f'{k}_matmul_gmacs'], 0)} | {e[f'encoder_{k}_efficiency']:.0%} |")
+    lines.append(f"\nEncoder: {e['encoder_gmac_per_frame']:.2f} GMAC per frame.")
+    if "end_to_end" in r:
+        main = r["end_to_end"]["main"]
+        lines += ["", f"**Runtime process end to end (int8, 10 Hz, 64 agents, 300 map polygons, "
+                  f"{main['plans_received']} plans)**", "",
+                  "| stage | p50 | p90 | p99 | p99.9 | max |", "|---|---|---|---|---|---|"]
+        for s in STAGES:
+            v = main["stages_ms"].get(s, {})
+            if v.get("n"):
+                lines.append(f"| {s} | {_f(v['p50'])} | {_f(v['p90'])} | {_f(v['p99'])} | {_f(v['p99.9'])} | "
+                             f"{_f(v['max'])} |")
+        for label, key in (("arrival to plan ready", "runtime_latency_ms"),
+                           ("Zenoh put to last CAN frame (other process)", "end_to_end_ms")):
+            v = main[key]
+            lines.append(f"| **{label}** | {_f(v['p50'])} | {_f(v['p90'])} | {_f(v['p99'])} | {_f(v['p99.9'])} | "
+                         f"{_f(v['max'])} |")
+        lines += ["", f"Deadline misses: {main['deadline_misses']} of {main['planned']} against "
+                  f"{main['budget_ms']:g} ms; peak RSS {main['peak_rss_mb']:.0f} MB; "
+                  f"CPU {main['cpu_ms_per_tick']:.1f} ms per tick; CAN errors {main['can_errors'] or 'none'}."]
+        sc = r.get("scaling", {})
+        if any(len(v) > 1 for v in sc.values()):
+            lines += ["", "**Scaling: end-to-end p50 / p99 (ms)**", "", "| dimension | value | p50 | p99 |",
+                      "|---|---|---|---|"]
+            for dim, vals in sc.items():
+                for x, v in vals.items():
+                    lines.append(f"| {dim} | {x} | {_f(v.get('p50'))} | {_f(v.get('p99'))} |")
+        if "soak" in r["end_to_end"]:
+            soak = r["end_to_end"]["soak"]
+            rss = [v for _, v in soak["rss_mb_over_time"]]
+            lines += ["", f"**Soak: {soak['seconds'] / 60:.0f} min at 10 Hz**, RSS {rss[0]:.0f} -> {rss[-1]:.0f} MB",
+                      "", "| minute | plans | p50 | p99 | max |", "|---|---|---|---|---|"]
+            for minute, v in soak["per_minute"].items():
+                lines.append(f"| {minute} | {v['n']} | {_f(v['p50'])} | {_f(v['p99'])} | {_f(v['max'])} |")
+    if "goals" in r:
+        lines += ["", "**Goals**", ""]
+        for k, g in r["goals"].items():
+            val = g.get("value_ms", g.get("value"))
+            lines.append(f"- {k}: {_f(val)} -> {'met' if g['met'] else 'MISSED'}")
+    for k, n in r["notes"].items():
+        lines.append(f"- note ({k}): {n}")
+    return "\n".join(lines) + "\n"
+
+
+def plots(r: dict, out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for name, samples in r["variant_samples_ms"].items():
+        x = np.sort(samples)
+        ax.plot(x, np.arange(1, len(x) + 1) / len(x), label=f"{name} (p50 {np.median(x):.1f} ms)")
+    ax.set_xscale("log")
+    ax.set_xlabel("tick latency (ms, log scale)")
+    ax.set_ylabel("fraction of ticks")
+    ax.set_title("Latency CDF per variant, 2 cores, interleaved")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    paths.append(out / "latency_cdf.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+    if "end_to_end" in r:
+        main = r["end_to_end"]["main"]
+        fig, ax = plt.subplots(figsize=(8, 3.2))
+        left = 0.0
+        colors = plt.cm.tab10.colors
+        for i, s in enumerate(STAGES):
+            v = main["stages_ms"].get(s, {}).get("p50", 0.0)
+            ax.barh(["runtime tick (p50)"], [v], left=left, color=colors[i], label=f"{s} {v:.2f} ms")
+            left += v
+        e2e_p50 = main["end_to_end_ms"].get("p50") or 0
+        ax.barh(["put to last CAN frame (p50)"], [e2e_p50], color="grey", label=f"end to end {e2e_p50:.2f} ms")
+        ax.set_xlabel("ms")
+        ax.set_title("Where the milliseconds go (int8 bundle, 10 Hz, 64 agents, 300 polygons)")
+        ax.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.25))
+        fig.tight_layout()
+        paths.append(out / "stages.png")
+        fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
+        plt.close(fig)
+        sc = r.get("scaling", {})
+        if any(len(v) > 1 for v in sc.values()):
+            fig, axes = plt.subplots(1, 3, figsize=(11, 3.4))
+            for ax, (dim, label) in zip(axes, (("agents", "agents"), ("map_polygons", "map polygons"),
+                                               ("rate_hz", "replanning rate (Hz)"))):
+                vals = sc.get(dim, {})
+                xs = [float(x) for x in vals]
+                for q, style in (("p50", "o-"), ("p99", "s--")):
+                    ax.plot(xs, [v.get(q, np.nan) for v in vals.values()], style, label=q)
+                ax.set_xlabel(label)
+                ax.set_ylabel("end to end (ms)")
+                ax.grid(True, alpha=0.3)
+                ax.legend(fontsize=8)
+            fig.suptitle("Scaling of the end-to-end latency (int8 runtime process)")
+            fig.tight_layout()
+            paths.append(out / "scaling.png")
+            fig.savefig(paths[-1], dpi=120)
+            plt.close(fig)
+    return paths

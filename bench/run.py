@@ -1,0 +1,319 @@
+"""tiwm-bench: where every millisecond of a tick goes on 2 cores, against what a user would
+otherwise run, measured side by side in one run.
+
+Variants (same recorded synthetic scene sequence, interleaved A B C ... per round):
+  torch-full   torch eager, re-encoding all 4 frames every tick (the paper's model as is)
+  torch-ring   torch eager, encoding only the newest frame (token ring)
+  ort-full     ONNX Runtime fp32 full.onnx (4 frames every tick)
+  ort-ring     ONNX Runtime fp32 encoder + planner with the ring
+  int8-ring    ONNX Runtime int8 bundle with the ring (the product)
+  openvino-*   OpenVINO on the same ONNX (fp32, int8) with the ring, where it installs
+Then the real runtime process end to end, stage by stage, scaling and (optionally) a soak.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tiwm.calibration.speed import interleaved, pinned
+from tiwm.io.dataset import synthetic_sequences
+from tiwm.io.spec import Spec
+
+from . import e2e
+from .report import markdown, plots
+
+CORES = 2
+
+def machine_info() -> dict:
+    import onnxruntime
+
+    flags, model = set(), platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+            if line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    versions = {"python": platform.python_version(), "numpy": np.__version__, "onnxruntime": onnxruntime.__version__}
+    for mod in ("torch", "openvino", "cv2", "zenoh", "can", "cantools", "msgspec"):
+        try:
+            m = __import__(mod)
+            versions[mod] = getattr(m, "__version__", "installed")
+        except ImportError:
+            versions[mod] = None
+    return {"cpu": model, "cores_used": sorted(os.sched_getaffinity(0)), "logical_cpus": os.cpu_count(),
+            "flags": {f: f in flags for f in ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_int8", "amx_bf16")},
+            "versions": versions, "kernel": platform.release()}
+
+
+def _ort(path: Path, threads: int = CORES):
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    opts.log_severity_level = 3
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+
+def _ring_tick(encode_fn, plan_fn, cache: list, bev: np.ndarray):
+    """One ring tick: encode only the newest frame, plan over the cached three plus it."""
+    tokens = encode_fn(bev)
+    cache.extend([tokens] * (4 - len(cache)) if len(cache) < 3 else [tokens])  # steady state from tick one
+    del cache[:-4]
+    return plan_fn(np.stack(cache))
+
+
+def build_variants(fp32: Path, int8: Path | None, frames: np.ndarray, notes: dict) -> dict:
+    """Callables that each run one tick on the next frame of the recorded sequence."""
+    variants: dict = {}
+    cursor = {"i": 0}
+
+    def next_frame():
+        cursor["i"] = (cursor["i"] + 1) % (len(frames) - 4)
+        return cursor["i"] + 3
+
+    try:
+        import torch
+
+        from tiwm.export.model import TIWM, ModelConfig
+
+        torch.set_num_threads(CORES)
+        manifest = json.loads((fp32 / "manifest.json").read_text())
+        # the same architecture as the bundle (latency does not depend on the weights' values)
+        model = TIWM(Spec.from_dict(manifest["spec"]), ModelConfig.from_dict(manifest["model"]["config"])).eval()
+        tframes = torch.from_numpy(frames)
+        tcache: list = []
+
+        def torch_full():
+            k = next_frame()
+            with torch.inference_mode():
+                return model(tframes[k - 3: k + 1][None])
+
+        def torch_ring():
+            k = next_frame()
+            with torch.inference_mode():
+                tokens = model.encoder(tframes[k: k + 1])[0]
+                tcache.extend([tokens] * (4 - len(tcache)) if len(tcache) < 3 else [tokens])
+                del tcache[:-4]
+                return model.planner(torch.stack(tcache)[None])
+
+        variants["torch-full"], variants["torch-ring"] = torch_full, torch_ring
+    except ImportError:
+        notes["torch"] = "torch is not installed (pip install '.[export]'): torch variants skipped"
+    full, enc, plan = _ort(fp32 / "full.onnx"), _ort(fp32 / "encoder.onnx"), _ort(fp32 / "planner.onnx")
+
+    def ort_full():
+        k = next_frame()
+        return full.run(None, {"bev_history": frames[k - 3: k + 1][None]})
+
+    fp_cache: list = []
+    variants["ort-full"] = ort_full
+    variants["ort-ring"] = lambda: _ring_tick(lambda b: enc.run(None, {"bev": b[None]})[0][0],
+                                              lambda t: plan.run(None, {"tokens": t[None]}),
+                                              fp_cache, frames[next_frame()])
+    if int8 is not None:
+        qenc, qplan = _ort(int8 / "encoder.onnx"), _ort(int8 / "planner.onnx")
+        q_cache: list = []
+        variants["int8-ring"] = lambda: _ring_tick(lambda b: qenc.run(None, {"bev": b[None]})[0][0],
+                                                   lambda t: qplan.run(None, {"tokens": t[None]}),
+                                                   q_cache, frames[next_frame()])
+    try:
+        import openvino as ov
+
+        core = ov.Core()
+        cfg = {"INFERENCE_NUM_THREADS": str(CORES), "PERFORMANCE_HINT": "LATENCY"}
+        for name, bundle in (("openvino-fp32-ring", fp32), ("openvino-int8-ring", int8)):
+            if bundle is None:
+                continue
+            ce = core.compile_model(str(bundle / "encoder.onnx"), "CPU", cfg)
+            cp = core.compile_model(str(bundle / "planner.onnx"), "CPU", cfg)
+            cache: list = []
+            variants[name] = (lambda ce=ce, cp=cp, cache=cache: _ring_tick(
+                lambda b: ce([b[None]])[0][0], lambda t: cp([t[None]])[0], cache, frames[next_frame()]))
+    except ImportError:
+        notes["openvino"] = "OpenVINO is not installed (pip install '.[openvino]'): its variants are absent"
+    except Exception as exc:  # a model OpenVINO cannot compile is reported, not fatal
+        notes["openvino"] = f"OpenVINO could not run these graphs: {type(exc).__name__}: {exc}"
+    return variants
+
+
+def gemm_roofline(reps: int = 20) -> dict:
+    """MAC/s of a large int8 (U8S8) and fp32 MatMul that ONNX Runtime runs on the same cores."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    m = k = n = 1024
+    rng = np.random.default_rng(0)
+    out = {}
+    tmp = Path(os.environ.get("TMPDIR", "/tmp"))
+    # int8: MatMulInteger U8 x S8 -> int32, the op MLAS runs on VNNI/AMX
+    g = helper.make_graph([helper.make_node("MatMulInteger", ["a", "b"], ["y"])], "mm8",
+                          [helper.make_tensor_value_info("a", TensorProto.UINT8, [m, k])],
+                          [helper.make_tensor_value_info("y", TensorProto.INT32, [m, n])],
+                          [helper.make_tensor("b", TensorProto.INT8, [k, n],
+                                              rng.integers(-100, 100, (k, n)).astype(np.int8).tobytes(), raw=True)])
+    p8 = tmp / "tiwm-gemm-int8.onnx"
+    onnx.save(helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)]), str(p8))
+    g = helper.make_graph([helper.make_node("MatMul", ["a", "b"], ["y"])], "mm32",
+                          [helper.make_tensor_value_info("a", TensorProto.FLOAT, [m, k])],
+                          [helper.make_tensor_value_info("y", TensorProto.FLOAT, [m, n])],
+                          [helper.make_tensor("b", TensorProto.FLOAT, [k, n],
+                                              rng.standard_normal((k, n)).astype(np.float32).tobytes(), raw=True)])
+    p32 = tmp / "tiwm-gemm-fp32.onnx"
+    onnx.save(helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)]), str(p32))
+    s8, s32 = _ort(p8), _ort(p32)
+    a8 = rng.integers(0, 255, (m, k)).astype(np.uint8)
+    a32 = rng.standard_normal((m, k)).astype(np.float32)
+    t = interleaved({"int8": lambda: s8.run(None, {"a": a8}), "fp32": lambda: s32.run(None, {"a": a32})}, reps)
+    for name in ("int8", "fp32"):
+        out[f"{name}_matmul_gmacs"] = m * n * k / (np.median(t[name]) / 1e3) / 1e9
+    return out
+
+
+def encoder_macs(fp32_encoder: Path) -> int:
+    """Multiply-accumulates of one frame through the encoder (Conv, MatMul, Gemm), from the graph."""
+    import onnx
+    from onnx import numpy_helper, shape_inference
+
+    model = onnx.load(str(fp32_encoder))
+    for inp in model.graph.input:  # batch 1
+        inp.type.tensor_type.shape.dim[0].dim_value = 1
+    model = shape_inference.infer_shapes(model)
+    shapes = {v.name: [d.dim_value for d in v.type.tensor_type.shape.dim]
+              for v in list(model.graph.value_info) + list(model.graph.input) + list(model.graph.output)}
+    inits = {t.name: numpy_helper.to_array(t).shape for t in model.graph.initializer}
+    total = 0
+    for node in model.graph.node:
+        if node.op_type == "Conv":
+            w = inits[node.input[1]]
+            out = shapes.get(node.output[0])
+            if out:
+                total += int(np.prod(out)) * int(np.prod(w[1:]))
+        elif node.op_type in ("MatMul", "Gemm"):
+            a = shapes.get(node.input[0]) or list(inits.get(node.input[0], ()))
+            b = shapes.get(node.input[1]) or list(inits.get(node.input[1], ()))
+            if a and b:
+                total += int(np.prod(a)) * int(b[-1])
+    return total
+
+
+def _summary(times: list[float]) -> dict:
+    return e2e.percentiles(times)
+
+
+def run_suite(args) -> int:
+    from tqdm import tqdm
+
+    quick = args.quick
+    rounds = args.rounds or (10 if quick else 300)
+    seconds = args.seconds or (5.0 if quick else 30.0)
+    args.out.mkdir(parents=True, exist_ok=True)
+    for needed in (args.fp32, args.int8):
+        if not (needed / "manifest.json").is_file():
+            print(f"tiwm-bench: error: no bundle at {needed}; run tiwm-export --int8 --out {args.int8} first",
+                  file=sys.stderr)
+            return 2
+    result: dict = {"quick": quick, "budget_ms": args.budget_ms, "notes": {}}
+    with pinned(CORES) as cores:
+        result["machine"] = machine_info()
+        result["machine"]["cores_used"] = cores
+        spec = Spec.from_dict(json.loads((args.fp32 / "manifest.json").read_text())["spec"])
+        # the recorded sequence: one synthetic scene stream at 2 Hz, rasterized once
+        seq = synthetic_sequences(spec, [77], 12 if quick else 24, vehicles=48, pedestrians=16)
+        frames = seq.frames[0]
+        variants = build_variants(args.fp32, args.int8, frames, result["notes"])
+        with tqdm(total=rounds, desc="variants (interleaved)", dynamic_ncols=True) as bar:
+            times = interleaved(variants, rounds, warmup=3 if quick else 10, progress=bar.update)
+        result["variants"] = {name: _summary(t) for name, t in times.items()}
+        base = result["variants"].get("torch-full", {}).get("p50")
+        for name, v in result["variants"].items():
+            v["speedup_vs_torch_full_p50"] = base / v["p50"] if base else None
+        result["variant_samples_ms"] = {k: [round(x, 3) for x in v] for k, v in times.items()}
+        macs = encoder_macs(args.fp32 / "encoder.onnx")
+        roof = gemm_roofline(10 if quick else 40)
+        enc = {"fp32": _ort(args.fp32 / "encoder.onnx"), "int8": _ort(args.int8 / "encoder.onnx")}
+        bev = frames[:1]
+        et = interleaved({k: (lambda s=s: s.run(None, {"bev": bev})) for k, s in enc.items()}, 20 if quick else 100)
+        eff = {"encoder_gmac_per_frame": macs / 1e9, **roof}
+        for k in ("int8", "fp32"):
+            eff[f"encoder_{k}_p50_ms"] = float(np.median(et[k]))
+            eff[f"encoder_{k}_gmacs"] = macs / (eff[f"encoder_{k}_p50_ms"] / 1e3) / 1e9
+            eff[f"encoder_{k}_efficiency"] = eff[f"encoder_{k}_gmacs"] / roof[f"{k}_matmul_gmacs"]
+        result["efficiency"] = eff
+    why = e2e.namespace_unavailable()
+    if why:
+        result["notes"]["end_to_end"] = f"skipped: {why}"
+    else:
+        runs = [("main", dict(rate_hz=10.0, seconds=seconds, agents=64, map_polygons=300))]
+        if not quick:
+            runs += [(f"agents-{a}", dict(rate_hz=10.0, seconds=seconds / 2, agents=a, map_polygons=300))
+                     for a in (0, 16, 256)]
+            runs += [(f"map-{m}", dict(rate_hz=10.0, seconds=seconds / 2, agents=64, map_polygons=m))
+                     for m in (50, 1000)]
+            runs += [(f"rate-{r:g}", dict(rate_hz=r, seconds=max(seconds / 2, 8 / r * 4), agents=64,
+                                          map_polygons=300)) for r in (2.0, 20.0)]
+        if args.soak:
+            runs.append(("soak", dict(rate_hz=10.0, seconds=args.soak * 60, agents=64, map_polygons=300)))
+        result["end_to_end"] = {}
+        for name, kw in tqdm(runs, desc="end to end (runtime process)", dynamic_ncols=True):
+            result["end_to_end"][name] = e2e.run_isolated(args.out / f"e2e-{name}.json", timeout=kw["seconds"] + 300,
+                                                           bundle=args.int8.resolve(), budget_ms=args.budget_ms, **kw)
+        main_run = result["end_to_end"]["main"]
+        scaling = {"agents": {}, "map_polygons": {}, "rate_hz": {}}
+        for name, r in result["end_to_end"].items():
+            if name == "main":
+                scaling["agents"][64] = scaling["map_polygons"][300] = scaling["rate_hz"][10.0] = r["end_to_end_ms"]
+            elif name.startswith("agents-"):
+                scaling["agents"][r["agents"]] = r["end_to_end_ms"]
+            elif name.startswith("map-"):
+                scaling["map_polygons"][r["map_polygons"]] = r["end_to_end_ms"]
+            elif name.startswith("rate-"):
+                scaling["rate_hz"][r["rate_hz"]] = r["end_to_end_ms"]
+        result["scaling"] = {k: dict(sorted(v.items())) for k, v in scaling.items()}
+        result["goals"] = goals(result, main_run)
+    (args.out / "bench.json").write_text(json.dumps(result, indent=1, default=str))
+    md = markdown(result)
+    (args.out / "bench.md").write_text(md)
+    pngs = plots(result, args.out)
+    print(md)
+    print(f"tiwm-bench: wrote {args.out / 'bench.json'}, {args.out / 'bench.md'} and {', '.join(p.name for p in pngs)}")
+    return 0
+
+
+def goals(result: dict, main_run: dict) -> dict:
+    v = result["variants"]
+    e2e_p99 = main_run["end_to_end_ms"].get("p99")
+    speed = v.get("int8-ring", {}).get("speedup_vs_torch_full_p50")
+    eff = result["efficiency"]["encoder_int8_efficiency"]
+    return {"end_to_end_p99_le_15ms": {"value_ms": e2e_p99, "met": e2e_p99 is not None and e2e_p99 <= 15.0},
+            "speedup_ge_10x_vs_torch_full_p50": {"value": speed, "met": speed is not None and speed >= 10.0},
+            "encoder_int8_efficiency_ge_50pct": {"value": eff, "met": eff >= 0.5}}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="tiwm-bench", description="Latency benchmark on 2 cores: variants side by "
+                                "side, the runtime end to end by stage, efficiency, scaling, soak.")
+    p.add_argument("--fp32", type=Path, default=Path("build/tiwm-int8/fp32"), help="fp32 bundle")
+    p.add_argument("--int8", type=Path, default=Path("build/tiwm-int8"), help="int8 bundle")
+    p.add_argument("--out", type=Path, default=Path("build/bench"), help="output folder (JSON, Markdown, PNG)")
+    p.add_argument("--quick", action="store_true", help="a smoke run in well under 90 s")
+    p.add_argument("--rounds", type=int, default=None, help="interleaved rounds per variant")
+    p.add_argument("--seconds", type=float, default=None, help="end-to-end run length at 10 Hz (s)")
+    p.add_argument("--soak", type=float, default=0.0, metavar="MIN", help="also soak N minutes at 10 Hz")
+    p.add_argument("--budget-ms", type=float, default=25.0, help="deadline for the runtime's ticks")
+    return run_suite(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

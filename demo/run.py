@@ -1,0 +1,135 @@
+"""tiwm-demo: router, synthetic scene stream, runtime and CAN monitor, on the embedded default.
+
+CAN crosses processes on udp_multicast, which must never leave this machine, so the demo
+re-runs itself inside a private network namespace (root, `unshare -n`) where only loopback
+exists. Without one, the runtime's CAN stays in-process (virtual) and the plans are shown
+from the Zenoh plan topic instead, and the demo says so.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+BIN = Path(sys.executable).parent
+ENDPOINT = "tcp/127.0.0.1:7447"
+CAN = ["-i", "udp_multicast", "-c", "239.74.163.2"]
+NS_MARK = "TIWM_DEMO_IN_NAMESPACE"
+
+
+def _tool(name: str) -> str:
+    return str(BIN / name)
+
+
+def _ensure_bundle(bundle: Path, int8: bool) -> None:
+    if (bundle / "manifest.json").is_file():
+        print(f"tiwm-demo: using bundle {bundle}", flush=True)
+        return
+    print(f"tiwm-demo: exporting the embedded default model to {bundle} (once)", flush=True)
+    cmd = [_tool("tiwm-export"), "--out", str(bundle)] + (["--int8"] if int8 else [])
+    subprocess.run(cmd, check=True)
+
+
+def _namespace_ok() -> bool:
+    if not (shutil.which("unshare") and shutil.which("ip")):
+        return False
+    res = subprocess.run(["unshare", "-n", "true"], capture_output=True)
+    return res.returncode == 0
+
+
+def _wait_port(timeout: float = 20.0) -> None:
+    import socket
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", 7447)) == 0:
+                return
+        time.sleep(0.05)
+    raise RuntimeError("tiwm-router did not start")
+
+
+def _run_parts(bundle: Path, duration: float, rate: float, can_cross: bool) -> int:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    procs = []
+
+    def start(*cmd, **kw):
+        p = subprocess.Popen(list(cmd), env=env, **kw)
+        procs.append(p)
+        return p
+
+    try:
+        start(_tool("tiwm-router"), "--listen", ENDPOINT, stdout=subprocess.DEVNULL)
+        _wait_port()
+        can_args = CAN if can_cross else []
+        if can_cross:
+            mon = start(_tool("tiwm-canmon"), *can_args)
+        runtime = start(_tool("tiwm-runtime"), "--zenoh", ENDPOINT, "--model", str(bundle), *can_args,
+                        stdout=subprocess.PIPE, text=True)
+        warmed = threading.Event()
+
+        def pump():  # echo the runtime's lines as they come; note when it has warmed up
+            for line in runtime.stdout:
+                print(line, end="", flush=True)
+                if "-> WARMING" in line:
+                    warmed.set()
+            warmed.set()
+
+        echo = threading.Thread(target=pump, daemon=True)
+        echo.start()
+        warmed.wait(120)
+        if not can_cross:
+            start(sys.executable, "-m", "tiwm.demo.plans", ENDPOINT)
+        scenes = start(_tool("tiwm-scenes"), "--zenoh", ENDPOINT, "--rate", str(rate), "--count",
+                       str(int(duration * rate)), "--quiet")
+        scenes.wait()
+        time.sleep(0.5)
+        runtime.send_signal(signal.SIGTERM)
+        runtime.wait(timeout=20)
+        echo.join(timeout=5)
+        time.sleep(0.3)
+        return runtime.returncode
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="tiwm-demo", description="Run the whole chain on the embedded default: "
+                                "tiwm-router, tiwm-scenes, tiwm-runtime and tiwm-canmon.")
+    p.add_argument("--model", type=Path, default=Path("build/tiwm-int8"), help="bundle (exported if missing)")
+    p.add_argument("--fp32", action="store_true", help="export/use an fp32 bundle instead of int8")
+    p.add_argument("--duration", type=float, default=20.0, help="seconds of scenes (default 20)")
+    p.add_argument("--rate", type=float, default=10.0, help="scene rate in Hz (default 10)")
+    args = p.parse_args(argv)
+    if args.fp32 and args.model == Path("build/tiwm-int8"):
+        args.model = Path("build/tiwm")
+    if os.environ.get(NS_MARK):
+        return _run_parts(args.model, args.duration, args.rate, can_cross=True)
+    _ensure_bundle(args.model, not args.fp32)
+    if _namespace_ok():
+        print("tiwm-demo: running inside a private network namespace (CAN on udp_multicast stays on loopback)",
+              flush=True)
+        script = ("ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec "
+                  + " ".join([sys.executable, "-m", "tiwm.demo.run", "--model", str(args.model), "--duration",
+                              str(args.duration), "--rate", str(args.rate)]))
+        return subprocess.call(["unshare", "-n", "bash", "-c", script], env=dict(os.environ, **{NS_MARK: "1"}))
+    print("tiwm-demo: no private network namespace here (needs root and unshare): CAN stays in-process "
+          "(virtual) and plans are shown from the Zenoh plan topic", flush=True)
+    return _run_parts(args.model, args.duration, args.rate, can_cross=False)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,63 @@
+"""tiwm-bench: --quick writes valid JSON with every variant; the harness's clocks are honest."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+
+from tiwm.calibration.speed import interleaved
+from tiwm.runtime.loop import Stopwatch
+
+VARIANTS = {"torch-full", "torch-ring", "ort-full", "ort-ring", "int8-ring"}
+
+
+def test_quick_run_writes_valid_json_with_every_variant(int8_bundle, tmp_path):
+    bundle, _ = int8_bundle
+    res = subprocess.run([sys.executable, "-m", "tiwm.bench.run", "--quick", "--fp32", str(bundle / "fp32"),
+                          "--int8", str(bundle), "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    r = json.loads((tmp_path / "bench.json").read_text())
+    assert VARIANTS <= set(r["variants"])
+    for name, v in r["variants"].items():
+        assert v["n"] >= 10 and 0 < v["p50"] <= v["p90"] <= v["p99"] <= v["p99.9"] <= v["max"], name
+    assert r["machine"]["cores_used"] and "avx512_vnni" in r["machine"]["flags"]
+    assert r["efficiency"]["encoder_gmac_per_frame"] > 1.5  # ResNet-18 at 224 px is ~1.8-2 GMAC
+    assert (tmp_path / "bench.md").read_text().startswith("### tiwm-bench")
+    assert (tmp_path / "latency_cdf.png").stat().st_size > 10_000
+    if "end_to_end" in r:
+        main = r["end_to_end"]["main"]
+        assert main["plans_received"] > 0 and main["end_to_end_ms"]["p50"] > 0
+        assert set(main["stages_ms"]) == {"decode", "raster", "encode", "plan", "post", "pack", "send"}
+        assert main["can_errors"] == {} and (tmp_path / "stages.png").is_file()
+        assert set(r["goals"]) == {"end_to_end_p99_le_15ms", "speedup_ge_10x_vs_torch_full_p50",
+                                   "encoder_int8_efficiency_ge_50pct"}
+    else:
+        assert "end_to_end" in r["notes"]
+
+
+def test_interleaved_reports_a_known_sleep_in_its_variant():
+    times = interleaved({"sleep": lambda: time.sleep(0.005), "noop": lambda: None}, reps=10, warmup=1)
+    assert len(times["sleep"]) == len(times["noop"]) == 10
+    assert min(times["sleep"]) >= 5.0  # sleep never returns early
+    assert max(times["noop"]) < min(times["sleep"])
+
+
+def test_runtime_stopwatch_puts_a_sleep_in_its_stage():
+    sw = Stopwatch()
+    sw.lap("decode")
+    time.sleep(0.01)
+    sw.lap("raster")
+    sw.lap("encode")
+    assert sw.ms["raster"] >= 10.0
+    assert sw.ms["decode"] < sw.ms["raster"] and sw.ms["encode"] < sw.ms["raster"]
+
+
+@pytest.mark.parametrize("value", [1, 2])
+def test_percentiles_are_ordered(value):
+    from tiwm.bench.e2e import percentiles
+
+    p = percentiles([value] * 5 + [10 * value])
+    assert p["n"] == 6 and p["p50"] == value and p["max"] == 10 * value
