@@ -25,8 +25,7 @@ from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .model import TIWM, ModelConfig, intent_alignment_loss, trajectory_loss
 
 TRAIN_SEEDS_FROM = 0  # scene seeds [0, N) train; validation and evaluation use disjoint ranges
-VAL_SEEDS_FROM = 1_000_000
-EVAL_SEEDS_FROM = 2_000_000
+VAL_SEEDS_FROM = 1_000_000  # tiwm-eval uses 2_000_000.. (export/evaluate.py)
 SEQ_LEN = 16  # frames at the history stride per sequence (8 s at 2 Hz) -> 13 windows
 
 

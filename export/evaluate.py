@@ -1,0 +1,100 @@
+"""tiwm-eval: ADE and FDE over 8 s on held-out synthetic scenes, for a checkpoint or a bundle."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from tiwm.io.dataset import synthetic_sequences
+from tiwm.io.spec import Spec
+
+EVAL_SEEDS_FROM = 2_000_000  # disjoint from training (0..), validation (1e6..) and int8 (3e6.., 4e6..)
+EVAL_FRAMES = 16
+
+
+def _metrics(pred: np.ndarray, gt: np.ndarray) -> dict:
+    d = np.linalg.norm(pred - gt, axis=-1)  # [W, P]
+    return {"ade_m": float(d.mean()), "fde_m": float(d[:, -1].mean()),
+            "ade_p95_m": float(np.percentile(d.mean(axis=1), 95)), "fde_p95_m": float(np.percentile(d[:, -1], 95)),
+            "windows": int(len(d))}
+
+
+def _bundle_predictions(bundle_dir: Path, bev: np.ndarray) -> np.ndarray:
+    import onnxruntime as ort
+
+    from tiwm.io.bundle import load_bundle
+
+    b = load_bundle(bundle_dir)
+    enc = ort.InferenceSession(str(b.path("encoder")), providers=["CPUExecutionProvider"])
+    plan = ort.InferenceSession(str(b.path("planner")), providers=["CPUExecutionProvider"])
+    out = []
+    for seq in bev:  # [T, C, H, W]: encode each frame once, plan every window
+        tokens = np.stack([enc.run(None, {"bev": seq[i: i + 1]})[0][0] for i in range(len(seq))])
+        f = b.spec.history.frames
+        out.append(np.stack([plan.run(None, {"tokens": tokens[k - f + 1: k + 1][None]})[0][0]
+                             for k in range(f - 1, len(seq))]))
+    return np.stack(out)
+
+
+def _checkpoint_predictions(path: Path, bev: np.ndarray) -> np.ndarray:
+    import torch
+
+    from .checkpoint import load_checkpoint
+    from .train import windows_forward
+
+    model, _ = load_checkpoint(path)
+    with torch.no_grad():
+        return np.stack([windows_forward(model, torch.from_numpy(s[None]), model.spec.history.frames)[0].numpy()
+                         for s in bev])
+
+
+def evaluate(spec: Spec, predict, scenes: int, seeds_from: int = EVAL_SEEDS_FROM) -> dict:
+    seqs = synthetic_sequences(spec, list(range(seeds_from, seeds_from + scenes)), EVAL_FRAMES)
+    f = spec.history.frames
+    pred = predict(seqs.frames)  # [S, W, P, 2]
+    gt, valid = seqs.futures[:, f - 1:], seqs.valid[:, f - 1:]
+    result = _metrics(pred[valid], gt[valid])
+    # the trivial baseline a planner must beat: stand still
+    result["stand_still_ade_m"] = _metrics(np.zeros_like(gt[valid]), gt[valid])["ade_m"]
+    result["scenes"] = f"synthetic seeds {seeds_from}..{seeds_from + scenes - 1}, {EVAL_FRAMES} frames at 2 Hz"
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="tiwm-eval", description="ADE/FDE over 8 s on held-out synthetic scenes.")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", type=Path, help="a tiwm checkpoint (needs the export extra)")
+    src.add_argument("--bundle", type=Path, help="a bundle directory (fp32 or int8)")
+    p.add_argument("--scenes", type=int, default=24, help="held-out scene sequences (default 24)")
+    p.add_argument("--json", type=Path, help="also write the figures to this JSON file")
+    args = p.parse_args(argv)
+    try:
+        if args.bundle:
+            from tiwm.io.bundle import load_bundle
+
+            spec = load_bundle(args.bundle).spec
+            result = evaluate(spec, lambda bev: _bundle_predictions(args.bundle, bev), args.scenes)
+            result["model"] = f"bundle {args.bundle}"
+        else:
+            from .checkpoint import load_checkpoint
+
+            spec = load_checkpoint(args.checkpoint)[0].spec
+            result = evaluate(spec, lambda bev: _checkpoint_predictions(args.checkpoint, bev), args.scenes)
+            result["model"] = f"checkpoint {args.checkpoint}"
+    except ValueError as exc:  # BundleError, CheckpointError, SpecError
+        print(f"tiwm-eval: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"{'model':<10}{result['model']}\n{'scenes':<10}{result['scenes']} ({result['windows']} windows)")
+    print(f"{'ADE':<10}{result['ade_m']:.3f} m (p95 {result['ade_p95_m']:.3f})\n"
+          f"{'FDE':<10}{result['fde_m']:.3f} m (p95 {result['fde_p95_m']:.3f})\n"
+          f"{'baseline':<10}standing still: ADE {result['stand_still_ade_m']:.3f} m")
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

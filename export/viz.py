@@ -1,0 +1,115 @@
+"""tiwm-viz: a scene's raster layers with the planned and ground-truth trajectories and the 16
+tokens' spatial attention maps (the paper's attention study), to PNG or an animated GIF."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from tiwm.io.dataset import synthetic_sequences
+from tiwm.io.raster import ego_to_pixel
+
+LAYER_COLOURS = {"ego": (1.0, 0.25, 0.25), "agents": (0.2, 0.6, 1.0), "lane": (0.35, 0.35, 0.35),
+                 "roadmap": (0.35, 0.35, 0.35), "intersection": (0.5, 0.45, 0.25), "stop_line": (1.0, 0.9, 0.1),
+                 "crosswalk": (0.8, 0.8, 0.8), "baseline": (0.2, 0.9, 0.3)}
+
+
+PAINT_ORDER = {"map": 0, "route": 1, "agents": 2, "ego": 3}  # the map below, the ego on top
+
+
+def composite(raster: np.ndarray, spec) -> np.ndarray:
+    """[C, H, W] -> RGB [H, W, 3]: map layers first, then route, agents and ego, over black."""
+    rgb = np.zeros((*raster.shape[1:], 3), np.float32)
+    order = sorted(range(len(spec.raster.channels)), key=lambda i: PAINT_ORDER[spec.raster.channels[i].source])
+    for ch, plane in ((spec.raster.channels[i], raster[i]) for i in order):
+        colour = np.array(LAYER_COLOURS.get(ch.name, (0.7, 0.3, 0.9)), np.float32)
+        a = np.clip(plane, 0, 1)[..., None]
+        rgb = rgb * (1 - a) + colour * a
+    return rgb
+
+
+def _draw(fig, spec, raster, planned, truth, attention, title):
+    gs = fig.add_gridspec(4, 8, width_ratios=[1] * 8)
+    ax = fig.add_subplot(gs[:, :4])
+    ax.imshow(composite(raster, spec))
+    for traj, colour, label in ((truth, "white", "ground truth"), (planned, "magenta", "TIWM plan")):
+        if traj is not None:
+            pix = ego_to_pixel(np.vstack([[0, 0], traj]), spec.raster)
+            ax.plot(pix[:, 0], pix[:, 1], color=colour, lw=1.6, label=label)
+    ax.set_title(title, fontsize=9)
+    ax.legend(loc="lower right", fontsize=7)
+    ax.axis("off")
+    for i in range(16):
+        a = fig.add_subplot(gs[i // 4, 4 + i % 4])
+        a.imshow(composite(raster, spec) * 0.5)
+        att = attention[i]
+        up = np.kron(att / max(att.max(), 1e-9), np.ones((32, 32)))[: raster.shape[1], : raster.shape[2]]
+        a.imshow(up, cmap="inferno", alpha=0.6, extent=(0, raster.shape[2], raster.shape[1], 0))
+        a.set_title(f"token {i}", fontsize=6)
+        a.axis("off")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="tiwm-viz", description="Render raster layers, plan, ground truth and token "
+                                "attention maps for synthetic scenes.")
+    p.add_argument("--checkpoint", type=Path, help="default: the embedded demo model")
+    p.add_argument("--seed", type=int, default=2_000_000, help="scene seed (default: the first held-out seed)")
+    p.add_argument("--frame", type=int, default=6, help="frame index of the scene (>= 3)")
+    p.add_argument("--frames", type=int, default=1, help="render this many consecutive frames (> 1: animation)")
+    p.add_argument("--out", type=Path, default=Path("build/viz.png"), help=".png, or .gif for an animation")
+    args = p.parse_args(argv)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch
+
+    from .checkpoint import CheckpointError, load_checkpoint
+    from .weights import embedded_checkpoint
+
+    ck = args.checkpoint or embedded_checkpoint()
+    if ck is None:
+        print("tiwm-viz: error: no --checkpoint and no embedded demo model", file=sys.stderr)
+        return 2
+    try:
+        model, meta = load_checkpoint(ck)
+    except CheckpointError as exc:
+        print(f"tiwm-viz: error: {exc}", file=sys.stderr)
+        return 2
+    spec = model.spec
+    first = max(args.frame, spec.history.frames - 1)
+    seqs = synthetic_sequences(spec, [args.seed], first + args.frames)
+    bev = torch.from_numpy(seqs.frames[0])
+    with torch.no_grad():
+        tokens, attn = model.encoder.forward_with_attention(bev)
+        frames = []
+        for k in range(first, first + args.frames):
+            plan = model.planner(tokens[k - spec.history.frames + 1: k + 1][None])[0].numpy()
+            frames.append((seqs.frames[0, k], plan, seqs.futures[0, k], attn[k].numpy(), k))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    name = Path(ck).name
+    if args.frames == 1 or args.out.suffix.lower() == ".png":
+        raster, plan, truth, att, k = frames[0]
+        fig = plt.figure(figsize=(12, 6))
+        _draw(fig, spec, raster, plan, truth, att, f"{name}: seed {args.seed}, frame {k}")
+        fig.tight_layout()
+        fig.savefig(args.out, dpi=110)
+    else:
+        from matplotlib.animation import FuncAnimation, PillowWriter
+
+        fig = plt.figure(figsize=(12, 6))
+
+        def update(i):
+            fig.clear()
+            raster, plan, truth, att, k = frames[i]
+            _draw(fig, spec, raster, plan, truth, att, f"{name}: seed {args.seed}, frame {k}")
+
+        FuncAnimation(fig, update, frames=len(frames)).save(args.out, writer=PillowWriter(fps=2))
+    print(f"tiwm-viz: wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
