@@ -104,7 +104,9 @@ def run(bundle: Path, rate_hz: float, seconds: float, agents: int = 64, map_poly
         world, gen = iter_scenes(seed, rate_hz, "ego", vehicles=vehicles, pedestrians=agents - vehicles,
                                  map_polygons=map_polygons, base_time_ns=time.time_ns())
         count = int(seconds * rate_hz)
-        payloads = [encode(next(gen)) for _ in range(count)]
+        scenes = [next(gen) for _ in range(count)]
+        agents_seen = [len(sc.agents) for sc in scenes]
+        payloads = [encode(sc) for sc in scenes]
         puts: dict[int, int] = {}
         rss: list[tuple[float, int]] = []
         with open_session(make_config([ep], "client")) as session:
@@ -153,6 +155,8 @@ def run(bundle: Path, rate_hz: float, seconds: float, agents: int = 64, map_poly
         minutes.setdefault(int((puts[seq] - puts[0]) / 60e9), []).append(ms)
     return {
         "rate_hz": rate_hz, "seconds": seconds, "agents": agents, "map_polygons": map_polygons, "scenes": count,
+        "agents_in_scenes": {"min": min(agents_seen), "max": max(agents_seen)},
+        "map_polygons_in_map": len(world.features),
         "plans_received": len(e2e), "end_to_end_ms": percentiles(e2e.values()),
         "runtime_latency_ms": percentiles(r["latency_ms"] for r in records),
         "stages_ms": {s: percentiles(r[s] for r in records if s in r)

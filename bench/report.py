@@ -31,6 +31,11 @@ def markdown(r: dict) -> str:
         lines.append(f"| {k} | {_f(e[f'encoder_{k}_p50_ms'])} | {_f(e[f'encoder_{k}_gmacs'], 0)} | "
                      f"{_f(e[f'{k}_matmul_gmacs'], 0)} | {e[f'encoder_{k}_efficiency']:.0%} |")
     lines.append(f"\nEncoder: {e['encoder_gmac_per_frame']:.2f} GMAC per frame.")
+    ra = r.get("raster")
+    if ra:
+        lines += ["", f"**Rasterizer, one core** ({ra['agents']} agents, {ra['map_polygons']} map polygons drawn once in "
+                  f"{ra['map_draw_once_ms']:.0f} ms, route): p50 {ra['p50']:.2f} ms, p99 {ra['p99']:.2f} ms, "
+                  f"max {ra['max']:.2f} ms per frame."]
     if "end_to_end" in r:
         main = r["end_to_end"]["main"]
         lines += ["", f"**Runtime process end to end (int8, 10 Hz, 64 agents, 300 map polygons, "

@@ -148,6 +148,23 @@ def build_variants(fp32: Path, int8: Path | None, frames: np.ndarray, notes: dic
     return variants
 
 
+def raster_benchmark(spec: Spec, reps: int) -> dict:
+    """Rasterizing on one core: 64 agents, ~300 map polygons, the route (the issue's target case)."""
+    from tiwm.io.raster import Rasterizer
+    from tiwm.io.synthetic import generate
+
+    world, samples = generate(seed=5, count=8, rate_hz=2, vehicles=48, pedestrians=16, map_polygons=300)
+    rz = Rasterizer(spec)
+    t0 = time.perf_counter()
+    rz.set_map(world.to_message())
+    map_ms = (time.perf_counter() - t0) * 1e3
+    scenes = [s.scene for s in samples]
+    with pinned(1) as core:
+        t = interleaved({"raster": lambda: rz.rasterize(scenes[int(time.perf_counter_ns()) % len(scenes)])}, reps)
+    return {"core": core, "agents": len(scenes[0].agents), "map_polygons": len(world.features),
+            "map_draw_once_ms": map_ms, **e2e.percentiles(t["raster"])}
+
+
 def gemm_roofline(reps: int = 20) -> dict:
     """MAC/s of a large int8 (U8S8) and fp32 MatMul that ONNX Runtime runs on the same cores."""
     import onnx
@@ -251,6 +268,7 @@ def run_suite(args) -> int:
             eff[f"encoder_{k}_gmacs"] = macs / (eff[f"encoder_{k}_p50_ms"] / 1e3) / 1e9
             eff[f"encoder_{k}_efficiency"] = eff[f"encoder_{k}_gmacs"] / roof[f"{k}_matmul_gmacs"]
         result["efficiency"] = eff
+        result["raster"] = raster_benchmark(spec, 50 if quick else 500)
     why = e2e.namespace_unavailable()
     if why:
         result["notes"]["end_to_end"] = f"skipped: {why}"

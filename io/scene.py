@@ -8,6 +8,7 @@ raises one SceneError carrying a reason code and the path of the bad field.
 from __future__ import annotations
 
 import math
+import re
 from typing import Literal
 
 import msgspec
@@ -116,12 +117,21 @@ def _typed_decode(decoder, payload: bytes, limit: int):
     try:
         return decoder.decode(payload)
     except msgspec.ValidationError as exc:
-        text = str(exc)
-        path = text.rsplit(" - at `", 1)[1].rstrip("`") if " - at `" in text else "$"
-        reason = "version" if "schema_version" in path else "type"
-        raise SceneError(reason, text.split(" - at `")[0], path) from None
+        message, path = _split_location(str(exc))
+        reason = "version" if path.endswith("schema_version") else "type"
+        raise SceneError(reason, message, path) from None
     except msgspec.DecodeError as exc:
         raise SceneError("msgpack", f"not a valid msgpack document: {exc}") from None
+
+
+def _split_location(text: str) -> tuple[str, str]:
+    """msgspec says "... - at `$.a[0].b`" or "... - at `key` in `$.a`"; return (message, path)."""
+    message, sep, where = text.rpartition(" - at ")
+    if not sep:
+        return text, "$"
+    parts = re.findall(r"`([^`]*)`", where)
+    path = parts[-1] if parts else "$"
+    return (f"{message} (a map key)" if where.startswith("`key`") else message), path
 
 
 def _finite_in(value: float, lo: float, hi: float, path: str) -> None:

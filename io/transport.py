@@ -19,7 +19,8 @@ from pathlib import Path
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_VEHICLE = "ego"
-DEFAULT_MODE = "peer"  # a peer opens even when the router is not up yet, and connects once it is
+DEFAULT_MODE = "peer"
+RECONNECT = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}  # a peer opens even when the router is not up yet, and connects once it is
 
 
 class TransportError(RuntimeError):
@@ -87,6 +88,9 @@ def make_config(endpoints: list[str] | None = None, mode: str | None = None, con
             conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
         if config_file is None or scouting:
             conf.insert_json5("scouting/multicast/enabled", "true" if scouting else "false")
+        if config_file is None and mode != "router":
+            # reconnect quickly after a router restart (zenoh's default backs off to 4 s)
+            conf.insert_json5("connect/retry", json.dumps(RECONNECT))
     except Exception as exc:
         raise TransportError(f"invalid zenoh option: {exc}") from None
     return conf

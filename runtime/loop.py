@@ -33,6 +33,7 @@ DEGRADE_DROP_RATIO = 0.2  # openpilot degrades above 20 % dropped frames
 DROP_EMA_ALPHA = 0.1
 STATUS_PERIOD_S = 0.1
 MAP_RETRY_S = 1.0
+RATE_LIMIT_SHARE = 0.9  # scenes closer than 0.9 / max_rate to the last encoded one are not encoded
 MAP_FETCH_TIMEOUT_S = 0.5  # a new map stalls one tick at most this long (it is then flagged late)
 QUEUE_CAPACITY = 8
 
@@ -184,6 +185,10 @@ class Runtime:
             c.reject(exc.reason)
             return
         h = scene.header
+        if self._last_capture_ns is not None and \
+                0 < h.capture_time_ns - self._last_capture_ns < RATE_LIMIT_SHARE * 1e9 / self.cfg.max_rate_hz:
+            c.skip("rate_limited")  # faster than the ring is sized for: decimate, keep CPU bounded
+            return
         # --- the stream's timing: period, drops, gaps -------------------------------------------
         if self._last_capture_ns is not None:
             gap_s = (h.capture_time_ns - self._last_capture_ns) / 1e9

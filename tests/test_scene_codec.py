@@ -78,6 +78,9 @@ def test_wrong_types_name_the_path():
     raw["surprise"] = 1
     assert _reason(msgspec.msgpack.encode(raw)).reason == "type"
     assert _reason(b"\x93\x01\x02\x03").reason == "type"  # an array, not a map
+    # regression (found by fuzzing): a non-string map key has a clean path, not a fragment
+    e = _reason(b"\x81\x01\x02")
+    assert e.reason == "type" and e.path == "$" and "map key" in e.message
     assert _reason("text").reason == "type"
 
 

@@ -1,0 +1,76 @@
+"""Coverage-guided fuzzing (atheris/libFuzzer) of the scene decoder and the CAN plan receiver.
+
+    python tests/fuzz/fuzz_decoders.py scene|can RUNS OUT.json [libFuzzer flags]
+
+Seeds are valid payloads; libFuzzer mutates them and random bytes. Any exception other than
+the decoder's own typed rejection is a crash (libFuzzer stops and reports it). At RUNS cases
+the rejection reasons are written to OUT.json and the process exits 0.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+from collections import Counter
+
+import atheris
+
+with atheris.instrument_imports():
+    from tiwm.io import can_protocol, scene
+    from tiwm.io.synthetic import generate
+
+TARGET, RUNS, OUT = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+counts: Counter = Counter()
+receiver = can_protocol.PlanReceiver(fd=False)
+
+
+def _finish():
+    with open(OUT, "w") as f:
+        json.dump({"target": TARGET, "cases": sum(counts.values()), "outcomes": dict(counts),
+                   "receiver_errors": receiver.errors if TARGET == "can" else None,
+                   "max_rss_kb": int(open("/proc/self/status").read().split("VmHWM:")[1].split()[0])}, f)
+    os._exit(0)
+
+
+def scene_input(data: bytes) -> None:
+    try:
+        scene.decode_scene(data)
+        counts["accepted"] += 1
+    except scene.SceneError as exc:
+        counts[exc.reason] += 1
+    if sum(counts.values()) >= RUNS:
+        _finish()
+
+
+def can_input(data: bytes) -> None:
+    if len(data) < 2:
+        counts["short"] += 1
+        return
+    events = receiver.feed(0x180 + data[0] % 0x40, data[1:])
+    counts["events" if events else "no_event"] += 1
+    if sum(counts.values()) >= RUNS:
+        _finish()
+
+
+def seeds() -> str:
+    d = tempfile.mkdtemp(prefix=f"tiwm-fuzz-{TARGET}-")
+    world, samples = generate(seed=1, count=6, rate_hz=2)
+    if TARGET == "scene":
+        items = [scene.encode(s.scene) for s in samples]
+    else:
+        import numpy as np
+
+        proto = can_protocol.Protocol(False)
+        plan = can_protocol.Plan(1, 2, 10**18, "OK", np.cumsum(np.ones((80, 2)), axis=0), 0.1, 5.0)
+        items = [bytes([f.arbitration_id - 0x180]) + f.data for f in proto.pack_plan(plan)[:20]]
+    for i, item in enumerate(items):
+        with open(os.path.join(d, f"seed{i}"), "wb") as f:
+            f.write(item)
+    return d
+
+
+if __name__ == "__main__":
+    corpus = seeds()
+    atheris.Setup([sys.argv[0], corpus, *sys.argv[4:]], scene_input if TARGET == "scene" else can_input)
+    atheris.Fuzz()

@@ -1,0 +1,291 @@
+"""Reliability: fuzzing, bad traffic, time faults, CPU starvation, router restart, soak.
+
+Long variants: TIWM_LONG=1 (hypothesis 100k cases, a 5-minute soak).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import msgspec
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from netns import namespace_unavailable, run_in_namespace
+from tiwm.io.bundle import load_bundle
+from tiwm.io.can_bus import CanSender, open_bus
+from tiwm.io.can_protocol import PlanReceiver, Protocol
+from tiwm.io.scene import SceneError, decode_scene, encode
+from tiwm.io.synthetic import iter_scenes
+from tiwm.io.transport import MapServer, make_config, open_session
+
+HERE = Path(__file__).parent
+LONG = bool(os.environ.get("TIWM_LONG"))
+KNOWN_REASONS = {"accepted", "msgpack", "type", "version", "nonfinite", "range", "count", "size"}
+
+
+# --- fuzzing ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("target", ["scene", "can"])
+def test_coverage_guided_fuzzing_finds_no_crash(target, tmp_path):
+    pytest.importorskip("atheris")
+    out = tmp_path / "fuzz.json"
+    runs = 100_000
+    res = subprocess.run([sys.executable, str(HERE / "fuzz" / "fuzz_decoders.py"), target, str(runs), str(out),
+                          "-rss_limit_mb=1024", "-timeout=10", f"-max_len={65536 if target == 'scene' else 65}"],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]  # libFuzzer exits non-zero on a crash, hang or OOM
+    report = json.loads(out.read_text())
+    assert report["cases"] == runs and report["max_rss_kb"] < 1024 * 1024
+    if target == "scene":
+        assert set(report["outcomes"]) <= KNOWN_REASONS and report["outcomes"].get("accepted", 0) > 0
+        assert len(set(report["outcomes"]) - {"accepted"}) >= 4  # the mutations reach deep validation
+    else:
+        assert report["receiver_errors"]["crc"] > 0 and report["receiver_errors"]["unknown_id"] > 0
+
+
+def _valid_payloads():
+    _, gen = iter_scenes(seed=2, rate_hz=10, base_time_ns=10**18)
+    return [encode(next(gen)) for _ in range(3)]
+
+
+VALID = _valid_payloads()
+
+
+@settings(max_examples=100_000 if LONG else 3000, deadline=None, suppress_health_check=list(HealthCheck))
+@given(st.sampled_from(VALID), st.lists(st.tuples(st.integers(0, 10_000), st.integers(0, 255)), max_size=8),
+       st.integers(0, 10_000), st.binary(max_size=64))
+def test_mutated_scenes_are_rejected_with_a_reason_or_valid(base, flips, cut, insert):
+    data = bytearray(base)
+    for pos, value in flips:
+        data[pos % len(data)] = value
+    data = bytes(data[: max(1, len(data) - cut % 200)]) + insert
+    try:
+        s = decode_scene(data)
+    except SceneError as exc:
+        assert exc.reason in KNOWN_REASONS and exc.path.startswith("$")
+        return
+    # whatever passes decode is finite and in range
+    assert all(math.isfinite(v) for a in s.agents for v in (a.x, a.y, a.yaw, a.length, a.width, a.vx, a.vy))
+
+
+@settings(max_examples=2000, deadline=None)
+@given(st.binary(max_size=2048))
+def test_random_bytes_never_crash_the_decoder(data):
+    try:
+        decode_scene(data)
+    except SceneError as exc:
+        assert exc.reason in KNOWN_REASONS
+
+
+# --- the loop under faults, with real ONNX Runtime, a real Zenoh session and a real CAN bus -----------
+class Rig:
+    """A Runtime wired to real parts; scenes are fed straight into its tick()."""
+
+    def __init__(self, bundle_dir, channel: str, budget_ms: float = 1000.0):
+        from tiwm.runtime.engine import Engine
+        from tiwm.runtime.loop import Runtime, RuntimeConfig
+
+        self.session = open_session(make_config(mode="peer", listen=["tcp/127.0.0.1:0"]))
+        self.world, self.gen = iter_scenes(seed=3, rate_hz=10, base_time_ns=10**18)
+        self.server = MapServer(self.session, "tiwm/ego/map", encode(self.world.to_message()))
+        self.listener = can.Bus(interface="virtual", channel=channel)
+        self.proto = Protocol(False)
+        kw = {"interface": "virtual", "channel": channel}
+        self.sender = CanSender(self.proto, lambda: open_bus(kw), lambda: self.runtime.heartbeat(), cycle_s=0.05)
+        self.runtime = Runtime(Engine(load_bundle(bundle_dir)), self.session, self.sender, self.proto,
+                               RuntimeConfig(vehicle="ego", budget_ms=budget_ms, freeze_gc=False), log=lambda m: None)
+        self.runtime.warm_up()
+        self.sender.start()
+        self.ticks = 0
+        self.states: list[str] = []
+
+    def scene(self):
+        return next(self.gen)
+
+    def feed(self, payload: bytes) -> None:
+        self.runtime.tick(payload, time.monotonic_ns(), time.time_ns())
+        self.ticks += 1
+        if not self.states or self.states[-1] != self.runtime.state:
+            self.states.append(self.runtime.state)
+
+    def feed_scene(self, scene) -> None:
+        self.feed(encode(scene))
+
+    def accounted(self) -> int:
+        c = self.runtime.counters
+        return c.planned + sum(c.rejected.values()) + sum(c.unplanned.values())
+
+    def can_plans(self) -> list:
+        time.sleep(0.3)
+        rx, plans = PlanReceiver(False), []
+        while (m := self.listener.recv(0.05)) is not None:
+            plans += [v for k, v in rx.feed(m.arbitration_id, bytes(m.data)) if k == "plan"]
+        self.can_errors = rx.errors
+        return plans
+
+    def close(self):
+        self.sender.stop()
+        self.runtime.close()
+        self.server.close()
+        self.listener.shutdown()
+        self.session.close()
+
+
+@pytest.fixture()
+def rig(fp32_bundle, request):
+    r = Rig(fp32_bundle, f"tiwm-{request.node.name}")
+    yield r
+    r.close()
+
+
+def _bad_payloads(scene) -> dict[str, bytes]:
+    raw = msgspec.to_builtins(scene)
+    out = {"garbage": b"\x00\xffnot msgpack", "truncated": encode(scene)[:100], "giant": b"\x00" * (2 << 20)}
+    nan = json.loads(json.dumps(raw))
+    nan["agents"][0]["vx"] = float("nan")
+    out["nan"] = msgspec.msgpack.encode(nan)
+    far = json.loads(json.dumps(raw))
+    far["ego"]["x"] = 1e12
+    out["out_of_range"] = msgspec.msgpack.encode(far)
+    old = json.loads(json.dumps(raw))
+    old["header"]["schema_version"] = 0
+    out["old_version"] = msgspec.msgpack.encode(old)
+    other_map = json.loads(json.dumps(raw))
+    other_map["header"]["map_id"] = "elsewhere"
+    out["wrong_map"] = msgspec.msgpack.encode(other_map)
+    return {k: v if isinstance(v, bytes) else v for k, v in out.items()}
+
+
+def test_bad_traffic_interleaved_with_a_valid_stream(rig):
+    valid = [rig.scene() for _ in range(40)]
+    expected_reasons = {"garbage": "msgpack", "truncated": "msgpack", "giant": "size", "nan": "nonfinite",
+                        "out_of_range": "range", "old_version": "version", "wrong_map": "map_unavailable"}
+    sent_bad = 0
+    for i, s in enumerate(valid):
+        rig.feed_scene(s)
+        for name, payload in _bad_payloads(s).items():  # a second publisher floods the key with bad ones
+            if (i + len(name)) % 3 == 0:
+                rig.feed(payload)
+                sent_bad += 1
+    c = rig.runtime.counters
+    assert c.planned == 40 - 15  # every valid scene after warm-up, none from a bad one
+    assert sum(c.rejected.values()) == sent_bad and set(c.rejected) <= set(expected_reasons.values())
+    assert rig.accounted() == rig.ticks == 40 + sent_bad
+    plans = rig.can_plans()
+    assert [p.scene_seq for p in plans] == [s.header.seq for s in valid[15:]] and rig.can_errors == {}
+    assert rig.runtime.state == "ACTIVE"
+
+
+def test_time_faults_never_plan_from_a_wrong_history(rig):
+    scenes = [rig.scene() for _ in range(120)]
+    feed = rig.feed_scene
+    for s in scenes[:20]:
+        feed(s)
+    assert rig.runtime.state == "ACTIVE" and rig.runtime.counters.planned == 5
+    feed(scenes[18])  # duplicate
+    feed(scenes[10])  # reordered
+    assert rig.runtime.counters.rejected == {"order": 2}
+    # clock jumps forward by 5 s: the ring is reset and the runtime warms up again
+    jump = 5 * 10**9
+    for s in scenes[20:40]:
+        s.header.capture_time_ns += jump
+        feed(s)
+    assert rig.runtime.counters.resets == 1 and rig.runtime.counters.unplanned["warming"] == 15 + 15
+    assert rig.runtime.state == "ACTIVE"
+    # the clock is set back by 10 s: rejected until 5 scenes agree, then a new epoch
+    for s in scenes[40:60]:
+        s.header.capture_time_ns += jump - 10 * 10**9
+        feed(s)
+    assert rig.runtime.order.resyncs == 1 and rig.runtime.counters.rejected["order"] == 2 + 4
+    assert rig.runtime.counters.resets == 2 and rig.runtime.state == "ACTIVE"
+    # one scene lost from the stream: no plan while the hole is inside the 1.5 s window
+    base = scenes[60].header.capture_time_ns
+    for i, s in enumerate(scenes[60:100]):
+        s.header.capture_time_ns = base + i * 10**8 + 20 * 10**9
+        if i != 20:
+            feed(s)
+    gaps = rig.runtime.counters.unplanned["history_gap"]
+    assert gaps == 4 and "DEGRADED" in rig.states and rig.runtime.state == "ACTIVE"
+    # a publisher at 3x the expected rate (30 Hz): decimated to the ring's rate, still planning
+    before = rig.runtime.counters.planned
+    base = scenes[99].header.capture_time_ns + 10**9
+    for i, s in enumerate(scenes[100:120] + [rig.scene() for _ in range(40)]):
+        s.header.capture_time_ns = base + round(i * 1e9 / 30)
+        feed(s)
+    assert rig.runtime.counters.unplanned["rate_limited"] > 20
+    assert rig.runtime.counters.planned > before and rig.runtime.state == "ACTIVE"
+    assert rig.accounted() == rig.ticks
+    plans = rig.can_plans()
+    assert len(plans) == rig.runtime.counters.planned and rig.can_errors == {}
+
+
+def test_cpu_starvation_flags_late_plans_and_none_as_on_time(fp32_bundle):
+    burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    rig = Rig(fp32_bundle, "tiwm-starved", budget_ms=15.0)
+    try:
+        for _ in range(40):
+            rig.feed_scene(rig.scene())
+            time.sleep(0.02)
+    finally:
+        for b in burners:
+            b.kill()
+    try:
+        plans = rig.can_plans()
+        c = rig.runtime.counters
+        assert c.planned == 25 and len(plans) == 25
+        assert c.late > 0 and c.late == sum(p.status == "LATE" for p in plans)
+        for p in plans:
+            assert (p.status == "LATE") == (p.latency_ms > 15.0 + 0.05) or abs(p.latency_ms - 15.0) <= 0.1
+        # after the load is gone, plans are on time again
+        for _ in range(5):
+            rig.feed_scene(rig.scene())
+        assert rig.runtime.state == "ACTIVE" and rig.accounted() == rig.ticks
+    finally:
+        rig.close()
+
+
+# --- processes: router restart, soak --------------------------------------------------------------
+def _namespace_or_skip():
+    why = namespace_unavailable()
+    if why:
+        pytest.skip(why)
+
+
+def test_router_killed_and_restarted(fp32_bundle, tmp_path):
+    _namespace_or_skip()
+    out = tmp_path / "restart.json"
+    res = run_in_namespace(f"{sys.executable} {HERE}/restart_driver.py {fp32_bundle} {out}", timeout=300)
+    assert res.returncode == 0, res.stderr[-4000:]
+    r = json.loads(out.read_text())
+    assert r["stale_seen_during_outage"], r["heartbeat_states"]
+    assert r["resumed_after_s"] is not None and r["resumed_after_s"] <= 2.0, r
+    assert r["final_state"] == "ACTIVE" and r["runtime_rc"] == 0
+    c = r["counters"]
+    assert c["received"] == c["dropped"] + c["rejected"] + c["unplanned"] + c["planned"] + c["pending"]
+
+
+def test_soak_at_10hz(int8_bundle, tmp_path):
+    _namespace_or_skip()
+    from tiwm.bench import e2e
+
+    bundle, _ = int8_bundle
+    seconds = 300 if LONG else 60
+    r = e2e.run_isolated(tmp_path / "soak.json", timeout=seconds + 300, bundle=bundle, rate_hz=10.0,
+                         seconds=seconds, agents=64, map_polygons=300)
+    c = r["counters"]
+    assert r["plans_received"] == c["planned"] == r["scenes"] - 15  # no plan lost
+    assert c["received"] == r["scenes"] and c["rejected"] == 0 and c["dropped"] == 0
+    assert r["can_errors"] == {} and r["can_lost_frames"] == 0
+    rss = [v for _, v in r["rss_mb_over_time"]]
+    growth = max(rss[len(rss) // 4:]) - rss[len(rss) // 4]  # after warm-up allocations settle
+    assert growth < 10.0, r["rss_mb_over_time"]
+    (tmp_path / "soak-summary.json").write_text(json.dumps({k: r[k] for k in ("end_to_end_ms", "per_minute")}))
