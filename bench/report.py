@@ -54,6 +54,12 @@ def markdown(r: dict) -> str:
         lines += ["", f"Deadline misses: {main['deadline_misses']} of {main['planned']} against "
                   f"{main['budget_ms']:g} ms; peak RSS {main['peak_rss_mb']:.0f} MB; "
                   f"CPU {main['cpu_ms_per_tick']:.1f} ms per tick; CAN errors {main['can_errors'] or 'none'}."]
+        spin = r["end_to_end"].get("main-spin")
+        if spin:
+            lines += ["", "**ONNX Runtime spinning (same run, `--spin`)**: end to end p50 / p99 "
+                      f"{_f(spin['end_to_end_ms']['p50'])} / {_f(spin['end_to_end_ms']['p99'])} ms with spinning vs "
+                      f"{_f(main['end_to_end_ms']['p50'])} / {_f(main['end_to_end_ms']['p99'])} ms without; CPU "
+                      f"{spin['cpu_ms_per_tick']:.1f} vs {main['cpu_ms_per_tick']:.1f} ms per tick."]
         sc = r.get("scaling", {})
         if any(len(v) > 1 for v in sc.values()):
             lines += ["", "**Scaling: end-to-end p50 / p99 (ms)**", "", "| dimension | value | p50 | p99 |",

@@ -274,7 +274,9 @@ def run_suite(args) -> int:
         result["notes"]["end_to_end"] = f"skipped: {why}"
     else:
         runs = [("main", dict(rate_hz=10.0, seconds=seconds, agents=64, map_polygons=300))]
-        if not quick:
+        if not quick:  # spinning measured with the Zenoh and CAN threads alive, as deployed
+            runs += [("main-spin", dict(rate_hz=10.0, seconds=seconds, agents=64, map_polygons=300,
+                                        runtime_args=("--spin",)))]
             runs += [(f"agents-{a}", dict(rate_hz=10.0, seconds=seconds / 2, agents=a, map_polygons=300))
                      for a in (0, 16, 256)]
             runs += [(f"map-{m}", dict(rate_hz=10.0, seconds=seconds / 2, agents=64, map_polygons=m))
@@ -290,6 +292,8 @@ def run_suite(args) -> int:
         main_run = result["end_to_end"]["main"]
         scaling = {"agents": {}, "map_polygons": {}, "rate_hz": {}}
         for name, r in result["end_to_end"].items():
+            if name == "main-spin":
+                continue
             if name == "main":
                 scaling["agents"][64] = scaling["map_polygons"][300] = scaling["rate_hz"][10.0] = r["end_to_end_ms"]
             elif name.startswith("agents-"):

@@ -164,6 +164,12 @@ class Runtime:
         self.maps[(m.map_id, m.map_version)] = m
         return self.maps.get(key)
 
+    def _fault(self, reason: str, message: str) -> None:
+        self.counters.faults += 1
+        self.counters.skip(reason)
+        self.log(f"tiwm-runtime: {message}")
+        self._set_state("FAULT")
+
     # --- one tick -------------------------------------------------------------------------------
     def tick(self, payload: bytes, arrival_ns: int, arrival_wall_ns: int) -> None:
         c, sw = self.counters, Stopwatch()
@@ -213,11 +219,7 @@ class Runtime:
         try:
             tokens = self.engine.encode(self.bev)
         except Exception as exc:  # ORT failure: count, fault, keep serving
-            c.faults += 1
-            c.skip("inference_error")
-            self.log(f"tiwm-runtime: encoder failed: {exc}")
-            self._set_state("FAULT")
-            return
+            return self._fault("inference_error", f"encoder failed: {exc}")
         self.ring.push(h.capture_time_ns, h.seq, tokens)
         sw.lap("encode")
         # --- plan only over a complete strided history -------------------------------------------
@@ -233,17 +235,9 @@ class Runtime:
             sw.lap("plan")
             points, headings, replaced = postprocess(raw, self.spec.trajectory.dt_s)
         except InvalidPlan as exc:
-            c.faults += 1
-            c.skip("invalid_plan")
-            self.log(f"tiwm-runtime: plan rejected: {exc}")
-            self._set_state("FAULT")
-            return
-        except Exception as exc:
-            c.faults += 1
-            c.skip("inference_error")
-            self.log(f"tiwm-runtime: planner failed: {exc}")
-            self._set_state("FAULT")
-            return
+            return self._fault("invalid_plan", f"plan rejected: {exc}")
+        except Exception as exc:  # ORT failure: count, fault, keep serving
+            return self._fault("inference_error", f"planner failed: {exc}")
         sw.lap("post")
         ready_ns = time.monotonic_ns()
         latency_ms = (ready_ns - arrival_ns) / 1e6

@@ -49,12 +49,11 @@ def headings(points: np.ndarray) -> np.ndarray:
     seg = np.diff(path, axis=0)
     length = np.linalg.norm(seg, axis=1)
     raw = np.arctan2(seg[:, 1], seg[:, 0])
-    last = 0.0
-    for i in range(len(raw)):  # hold the heading where the vehicle barely moves
-        if length[i] < MIN_STEP_M:
-            raw[i] = last
-        last = raw[i]
-    return _median_filter(np.unwrap(raw), WINDOW)
+    moving = length >= MIN_STEP_M
+    # hold the last moving segment's heading where the vehicle barely moves (0 before any motion)
+    last_moving = np.maximum.accumulate(np.where(moving, np.arange(len(raw)), -1))
+    held = np.where(last_moving >= 0, raw[np.maximum(last_moving, 0)], 0.0)
+    return _median_filter(np.unwrap(held), WINDOW)
 
 
 def postprocess(points: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, int]:

@@ -40,11 +40,12 @@ def test_coverage_guided_fuzzing_finds_no_crash(target, tmp_path):
     out = tmp_path / "fuzz.json"
     runs = 100_000
     res = subprocess.run([sys.executable, str(HERE / "fuzz" / "fuzz_decoders.py"), target, str(runs), str(out),
-                          "-rss_limit_mb=1024", "-timeout=10", f"-max_len={65536 if target == 'scene' else 65}"],
-                         capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stderr[-3000:]  # libFuzzer exits non-zero on a crash, hang or OOM
+                          "-rss_limit_mb=2048", "-timeout=10", f"-max_len={65536 if target == 'scene' else 65}"],
+                         capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    errors = [line for line in res.stderr.splitlines() if "ERROR" in line or "SUMMARY" in line]
+    assert res.returncode == 0, "\n".join(errors) + res.stderr[-3000:]  # non-zero on a crash, hang or OOM
     report = json.loads(out.read_text())
-    assert report["cases"] == runs and report["max_rss_kb"] < 1024 * 1024
+    assert report["cases"] == runs and report["max_rss_kb"] < 512 * 1024  # bounded memory
     if target == "scene":
         assert set(report["outcomes"]) <= KNOWN_REASONS and report["outcomes"].get("accepted", 0) > 0
         assert len(set(report["outcomes"]) - {"accepted"}) >= 4  # the mutations reach deep validation
