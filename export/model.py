@@ -15,6 +15,9 @@ from tiwm.io.spec import Spec
 
 # Finite, so that calibration statistics and int8 stay finite (DESIGN.md).
 MASK_NEG = -1.0e4
+# The head predicts trajectories in units of 10 m: 8 s futures span tens of metres, and a unit-scale
+# output would make SmoothL1's bounded gradient crawl towards them.
+OUTPUT_SCALE_M = 10.0
 
 
 @dataclass(frozen=True)
@@ -76,7 +79,12 @@ class ResNet18(nn.Module):
 
 
 class FrameEncoder(nn.Module):
-    """Sparse Token Learner: T = sum_hw Softmax_hw(phi(X)) * X, phi = Conv2(ReLU(Conv1(X)))."""
+    """Sparse Token Learner: T = sum_hw Softmax_hw(phi(X)) * X, phi = Conv2(ReLU(Conv1(X))).
+
+    Each token also carries where it looked: the centroid of its attention map (x, y in
+    [-1, 1]). Pooling alone is blind to position, and without ego status the planner reads the
+    ego's motion from how the scene moves between frames. (A documented addition to the paper.)
+    """
 
     def __init__(self, spec: Spec, cfg: ModelConfig):
         super().__init__()
@@ -85,14 +93,18 @@ class FrameEncoder(nn.Module):
         c = ResNet18.out_channels
         self.phi = nn.Sequential(nn.Conv2d(c, cfg.learner_hidden, 1), nn.ReLU(),
                                  nn.Conv2d(cfg.learner_hidden, n, 1))
-        self.proj = nn.Linear(c, d)  # tokens live in the planner's width D
+        h = w = spec.raster.height // 32
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
+        self.register_buffer("grid", torch.stack([xs.flatten(), ys.flatten()], dim=1), persistent=False)  # [hw, 2]
+        self.proj = nn.Linear(c + 2, d)  # tokens live in the planner's width D
 
     def forward_with_attention(self, bev: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = self.backbone(bev)  # [B, C, h, w]
         b, c, h, w = x.shape
         attn = torch.softmax(self.phi(x).flatten(2), dim=-1)  # [B, N, hw]
-        tokens = torch.bmm(attn, x.flatten(2).transpose(1, 2))  # [B, N, C]
-        return self.proj(tokens), attn.view(b, -1, h, w)
+        pooled = torch.bmm(attn, x.flatten(2).transpose(1, 2))  # [B, N, C]
+        where = attn @ self.grid  # [B, N, 2] attention centroids
+        return self.proj(torch.cat([pooled, where], dim=-1)), attn.view(b, -1, h, w)
 
     def forward(self, bev: torch.Tensor) -> torch.Tensor:
         return self.forward_with_attention(bev)[0]
@@ -140,7 +152,7 @@ class IntentPlanner(nn.Module):
         memory = torch.cat([belief[:, -1], intent], dim=1)  # [B_t, I_{t+1}]
         refined, _ = self.cross_attn(fused, memory, memory, need_weights=False)
         z = self.fuse_norm(fused + refined)[:, 0]
-        trajectory = self.head(z).view(b, self.points, 2)
+        trajectory = self.head(z).view(b, self.points, 2) * OUTPUT_SCALE_M
         return {"trajectory": trajectory, "belief": belief, "intent": intent, "primitive_weights": weights}
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:

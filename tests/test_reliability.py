@@ -4,6 +4,7 @@ Long variants: TIWM_LONG=1 (hypothesis 100k cases, a 5-minute soak).
 """
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -149,37 +150,42 @@ def rig(fp32_bundle, request):
 
 
 def _bad_payloads(scene) -> dict[str, bytes]:
-    raw = msgspec.to_builtins(scene)
+    raw = msgspec.to_builtins(scene, builtin_types=(bytes,))
     out = {"garbage": b"\x00\xffnot msgpack", "truncated": encode(scene)[:100], "giant": b"\x00" * (2 << 20)}
-    nan = json.loads(json.dumps(raw))
-    nan["agents"][0]["vx"] = float("nan")
-    out["nan"] = msgspec.msgpack.encode(nan)
-    far = json.loads(json.dumps(raw))
-    far["ego"]["x"] = 1e12
-    out["out_of_range"] = msgspec.msgpack.encode(far)
-    old = json.loads(json.dumps(raw))
-    old["header"]["schema_version"] = 0
-    out["old_version"] = msgspec.msgpack.encode(old)
-    other_map = json.loads(json.dumps(raw))
-    other_map["header"]["map_id"] = "elsewhere"
-    out["wrong_map"] = msgspec.msgpack.encode(other_map)
-    return {k: v if isinstance(v, bytes) else v for k, v in out.items()}
+
+    def variant(path: tuple, value) -> bytes:
+        d = copy.deepcopy(raw)
+        node = d
+        for key in path[:-1]:
+            node = node[key]
+        node[path[-1]] = value
+        return msgspec.msgpack.encode(d)
+
+    out["nan"] = variant(("agents", 0, "vx"), float("nan"))
+    out["out_of_range"] = variant(("ego", "x"), 1e12)
+    out["old_version"] = variant(("header", "schema_version"), 0)
+    out["wrong_map"] = variant(("header", "map_id"), "elsewhere")
+    return out
 
 
 def test_bad_traffic_interleaved_with_a_valid_stream(rig):
     valid = [rig.scene() for _ in range(40)]
-    expected_reasons = {"garbage": "msgpack", "truncated": "msgpack", "giant": "size", "nan": "nonfinite",
-                        "out_of_range": "range", "old_version": "version", "wrong_map": "map_unavailable"}
-    sent_bad = 0
+    sent: dict[str, int] = {}
     for i, s in enumerate(valid):
         rig.feed_scene(s)
         for name, payload in _bad_payloads(s).items():  # a second publisher floods the key with bad ones
             if (i + len(name)) % 3 == 0:
                 rig.feed(payload)
-                sent_bad += 1
+                try:
+                    decode_scene(payload)
+                    reason = "map_unavailable"  # well-formed, but names a map nobody serves
+                except SceneError as exc:
+                    reason = exc.reason
+                sent[reason] = sent.get(reason, 0) + 1
     c = rig.runtime.counters
     assert c.planned == 40 - 15  # every valid scene after warm-up, none from a bad one
-    assert sum(c.rejected.values()) == sent_bad and set(c.rejected) <= set(expected_reasons.values())
+    assert c.rejected == sent and {"msgpack", "size", "nonfinite", "range", "version", "map_unavailable"} <= set(sent)
+    sent_bad = sum(sent.values())
     assert rig.accounted() == rig.ticks == 40 + sent_bad
     plans = rig.can_plans()
     assert [p.scene_seq for p in plans] == [s.header.seq for s in valid[15:]] and rig.can_errors == {}
@@ -215,7 +221,8 @@ def test_time_faults_never_plan_from_a_wrong_history(rig):
         if i != 20:
             feed(s)
     gaps = rig.runtime.counters.unplanned["history_gap"]
-    assert gaps == 4 and "DEGRADED" in rig.states and rig.runtime.state == "ACTIVE"
+    # the ticks 0.5, 1.0 and 1.5 s after the hole each need it: exactly those three get no plan
+    assert gaps == 3 and "DEGRADED" in rig.states and rig.runtime.state == "ACTIVE"
     # a publisher at 3x the expected rate (30 Hz): decimated to the ring's rate, still planning
     before = rig.runtime.counters.planned
     base = scenes[99].header.capture_time_ns + 10**9
