@@ -1,0 +1,60 @@
+"""tiwm-train, tiwm-eval and tiwm-viz on tiny data: resumable, seeded, data-parallel."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+TINY = ["--train-scenes", "3", "--val-scenes", "1", "--val-every", "2", "--batch", "1", "--bf16", "off"]
+
+
+def _train(out, cache, *extra, timeout=600):
+    return subprocess.run([sys.executable, "-m", "tiwm.export.train", "--out", str(out), "--cache", str(cache),
+                           *TINY, *extra], capture_output=True, text=True, timeout=timeout)
+
+
+def test_seeded_runs_reproduce_and_resume(tmp_path):
+    cache = tmp_path / "cache"
+    a = _train(tmp_path / "a", cache, "--steps", "2", "--threads", "1")
+    b = _train(tmp_path / "b", cache, "--steps", "2", "--threads", "1")
+    assert a.returncode == 0 and b.returncode == 0, a.stderr[-2000:] + b.stderr[-2000:]
+    wa = torch.load(tmp_path / "a" / "last.pt", weights_only=True)["state_dict"]
+    wb = torch.load(tmp_path / "b" / "last.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    res = _train(tmp_path / "a", cache, "--steps", "4", "--threads", "1", "--resume")
+    assert res.returncode == 0, res.stderr[-2000:]
+    log = json.loads((tmp_path / "a" / "train_log.json").read_text())
+    assert [h["step"] for h in log["history"]] == [2, 4]  # continued from step 2, not from 0
+    assert "validation ADE" in res.stdout
+
+
+def test_data_parallel_with_two_processes(tmp_path):
+    res = _train(tmp_path / "ddp", tmp_path / "cache", "--steps", "2", "--ddp", "2")
+    assert res.returncode == 0, res.stderr[-3000:]
+    ck = torch.load(tmp_path / "ddp" / "last.pt", weights_only=True)
+    assert ck["meta"]["training"]["processes"] == 2 and ck["meta"]["step"] == 2
+
+
+def test_eval_and_viz(tmp_path, int8_bundle):
+    bundle, _ = int8_bundle
+    out = tmp_path / "eval.json"
+    res = subprocess.run([sys.executable, "-m", "tiwm.export.evaluate", "--bundle", str(bundle), "--scenes", "1",
+                          "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    r = json.loads(out.read_text())
+    assert r["windows"] == 13 and r["ade_m"] > 0 and r["fde_m"] > 0 and r["stand_still_ade_m"] > 0
+    from tiwm.export.checkpoint import save_checkpoint
+    from tiwm.export.model import TIWM
+    from tiwm.io.spec import preset
+
+    ck = tmp_path / "ck.pt"
+    save_checkpoint(ck, TIWM(preset("tiwm")), {})
+    for name, frames in (("v.png", 1), ("v.gif", 2)):
+        res = subprocess.run([sys.executable, "-m", "tiwm.export.viz", "--checkpoint", str(ck), "--frames",
+                              str(frames), "--out", str(tmp_path / name)], capture_output=True, text=True, timeout=300)
+        assert res.returncode == 0, res.stderr
+        assert (tmp_path / name).stat().st_size > 20_000
