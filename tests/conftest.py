@@ -7,7 +7,7 @@ from helpers import INT8_CALIBRATION, INT8_EVAL_SCENES
 
 
 @pytest.fixture(scope="session")
-def fp32_bundle(tmp_path_factory):
+def random_fp32_bundle(tmp_path_factory):
     """A random-init fp32 bundle exported through the real CLI."""
     pytest.importorskip("torch")
     from tiwm.export.cli import main
@@ -18,14 +18,28 @@ def fp32_bundle(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def fp32_bundle(tmp_path_factory):
+    """The embedded demo model as an fp32 bundle: plausible plans for the system tests.
+
+    (Random weights at the trajectory head's 10 m scale imply impossible speeds, which the
+    runtime rightly rejects as invalid plans.)"""
+    pytest.importorskip("torch")
+    from tiwm.export.cli import main
+
+    out = tmp_path_factory.mktemp("demo") / "tiwm"
+    assert main(["--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope="session")
 def int8_bundle(tmp_path_factory):
-    """A random-init int8 bundle (fp32 reference in ./fp32) through the real CLI; (path, stdout)."""
+    """The embedded demo model as an int8 bundle (fp32 reference in ./fp32); (path, stdout)."""
     pytest.importorskip("torch")
     import subprocess
     import sys
 
     out = tmp_path_factory.mktemp("int8") / "b"
-    res = subprocess.run([sys.executable, "-m", "tiwm.export.cli", "--random-init", "--int8", "--out", str(out),
+    res = subprocess.run([sys.executable, "-m", "tiwm.export.cli", "--int8", "--out", str(out),
                           "--calibration", INT8_CALIBRATION, "--eval-scenes", str(INT8_EVAL_SCENES),
                           "--max-drift-m", "1.0"], capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]

@@ -15,14 +15,14 @@ from tiwm.io.bundle import BundleError, load_bundle, sha256_file  # noqa: E402
 from tiwm.io.dataset import synthetic_sequences  # noqa: E402
 
 
-def test_manifest(fp32_bundle):
-    m = json.loads((fp32_bundle / "manifest.json").read_text())
+def test_manifest(random_fp32_bundle):
+    m = json.loads((random_fp32_bundle / "manifest.json").read_text())
     assert m["format"] == "tiwm-bundle" and m["format_version"] == 1
     assert m["model"]["weights"] == "random-init, seed 0"
     assert abs(m["model"]["parameters"]["total"] - 12.45e6) / 12.45e6 <= 0.05
     assert set(m["files"]) == {"encoder.onnx", "planner.onnx", "full.onnx"}
     for name, entry in m["files"].items():
-        assert entry["sha256"] == sha256_file(fp32_bundle / name)
+        assert entry["sha256"] == sha256_file(random_fp32_bundle / name)
         assert entry["precision"] == "fp32" and entry["opset"] == 17
     enc = m["files"]["encoder.onnx"]
     assert enc["inputs"] == [{"name": "bev", "shape": ["batch", 7, 224, 224], "dtype": "float32"}]
@@ -33,18 +33,18 @@ def test_manifest(fp32_bundle):
     for key in ("torch", "onnx", "onnxruntime"):
         assert m["versions"][key]
     # weights inline: nothing but the graphs and the manifest
-    assert sorted(p.name for p in fp32_bundle.iterdir()) == ["encoder.onnx", "full.onnx", "manifest.json",
+    assert sorted(p.name for p in random_fp32_bundle.iterdir()) == ["encoder.onnx", "full.onnx", "manifest.json",
                                                               "planner.onnx"]
 
 
-def test_graphs_match_torch_independently(fp32_bundle):
+def test_graphs_match_torch_independently(random_fp32_bundle):
     """Recompute parity here from the bundle and a freshly seeded model, on other scenes."""
     from tiwm.export.model import TIWM
     from tiwm.io.spec import preset
 
     torch.manual_seed(0)
     model = TIWM(preset("tiwm")).eval()
-    bundle = load_bundle(fp32_bundle, roles=("encoder", "planner", "full"))
+    bundle = load_bundle(random_fp32_bundle, roles=("encoder", "planner", "full"))
     sess = {r: ort.InferenceSession(str(bundle.path(r)), providers=["CPUExecutionProvider"])
             for r in ("encoder", "planner", "full")}
     bev = synthetic_sequences(bundle.spec, [11], 4).frames  # [1, 4, C, H, W]
@@ -59,11 +59,11 @@ def test_graphs_match_torch_independently(fp32_bundle):
     assert np.abs(ort_full - traj).max() <= 1e-4
 
 
-def test_tampered_bundle_is_refused(fp32_bundle, tmp_path):
+def test_tampered_bundle_is_refused(random_fp32_bundle, tmp_path):
     import shutil
 
     copy = tmp_path / "b"
-    shutil.copytree(fp32_bundle, copy)
+    shutil.copytree(random_fp32_bundle, copy)
     with open(copy / "planner.onnx", "r+b") as f:
         f.seek(1000)
         byte = f.read(1)

@@ -46,8 +46,8 @@ def test_report_recomputed_independently(int8_bundle):
     out, stdout = int8_bundle
     m = json.loads((out / "manifest.json").read_text())
     q = m["quantization"]
-    assert "RANDOM-INIT" in q["note"] and "SQNR encoder tokens" in stdout
-    _, ev, _ = load_sets(preset("tiwm"), CAL, EVAL)
+    assert "note" not in q and "SQNR encoder tokens" in stdout  # a trained model: no random-init note
+    _, ev, _ = load_sets(preset("tiwm"), CAL, EVAL)  # the same held-out scenes, rebuilt here
     run = lambda path, feed: ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, feed)[0]  # noqa
     enc_f = np.concatenate([run(out / "fp32/encoder.onnx", {"bev": ev.rasters[i: i + 1]}) for i in range(len(ev.rasters))])
     enc_q = np.concatenate([run(out / "encoder.onnx", {"bev": ev.rasters[i: i + 1]}) for i in range(len(ev.rasters))])
@@ -74,6 +74,7 @@ def test_gate_fails_on_an_impossible_threshold(tmp_path):
     assert not (tmp_path / "b" / "manifest.json").exists()
     report = json.loads((tmp_path / "b" / "int8_report.json").read_text())
     assert report["gate"]["passed"] is False and "Traceback" not in res.stderr
+    assert "RANDOM-INIT" in report["note"]  # the figures say they describe no trained model
 
 
 def test_calibration_and_evaluation_are_disjoint(int8_bundle):
