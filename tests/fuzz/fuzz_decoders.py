@@ -33,22 +33,20 @@ def _finish():
     os._exit(0)
 
 
-def scene_input(data: bytes) -> None:
-    try:
-        scene.decode_scene(data)
-        counts["accepted"] += 1
-    except scene.SceneError as exc:
-        counts[exc.reason] += 1
-    if sum(counts.values()) >= RUNS:
-        _finish()
-
-
-def can_input(data: bytes) -> None:
+def _outcome(data: bytes) -> str:
+    if TARGET == "scene":
+        try:
+            scene.decode_scene(data)
+            return "accepted"
+        except scene.SceneError as exc:
+            return exc.reason
     if len(data) < 2:
-        counts["short"] += 1
-        return
-    events = receiver.feed(0x180 + data[0] % 0x40, data[1:])
-    counts["events" if events else "no_event"] += 1
+        return "short"
+    return "events" if receiver.feed(0x180 + data[0] % 0x40, data[1:]) else "no_event"
+
+
+def one_input(data: bytes) -> None:
+    counts[_outcome(data)] += 1  # every case is counted once, whatever path it took
     if sum(counts.values()) >= RUNS:
         _finish()
 
@@ -72,5 +70,5 @@ def seeds() -> str:
 
 if __name__ == "__main__":
     corpus = seeds()
-    atheris.Setup([sys.argv[0], corpus, *sys.argv[4:]], scene_input if TARGET == "scene" else can_input)
+    atheris.Setup([sys.argv[0], corpus, *sys.argv[4:]], one_input)
     atheris.Fuzz()
