@@ -70,7 +70,6 @@ class MapLayers:
         w, h = (int(math.ceil(v)) + 1 for v in (hi - lo) / self.res)
         if w * h > MAX_MAP_PIXELS:
             raise RasterError(f"map {self.map_id} spans {w}x{h} px at {self.res} m/px, over the memory limit")
-        self.layers = np.zeros((h, w, len(MAP_LAYERS)), np.uint8)
         planes = [np.zeros((h, w), np.uint8) for _ in MAP_LAYERS]
         for f, pts in feats:
             plane = planes[MAP_LAYERS.index(f.layer)]
