@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shlex
 import shutil
 import signal
 import socket
@@ -24,7 +23,9 @@ from pathlib import Path
 import can
 import numpy as np
 
+from tiwm.io import netns
 from tiwm.io.can_protocol import PlanReceiver
+from tiwm.io.netns import wait_listening
 from tiwm.io.scene import encode
 from tiwm.io.synthetic import iter_scenes
 from tiwm.io.transport import Keys, MapServer, make_config, open_session
@@ -79,7 +80,7 @@ def run(bundle: Path, rate_hz: float, seconds: float, agents: int = 64, map_poly
     runtime = None
     bus = None
     try:
-        _wait_port(ep)
+        wait_listening(ep)
         runtime = subprocess.Popen([str(BIN / "tiwm-runtime"), "--zenoh", ep, "--model", str(bundle), "-i",
                                     "udp_multicast", "-c", GROUP, "--budget-ms", str(budget_ms), "--stats-json",
                                     str(stats_path), "--quiet", *runtime_args],
@@ -172,17 +173,6 @@ def run(bundle: Path, rate_hz: float, seconds: float, agents: int = 64, map_poly
     }
 
 
-def _wait_port(ep: str, timeout: float = 20.0) -> None:
-    host, port = ep.split("/", 1)[1].rsplit(":", 1)
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex((host, int(port))) == 0:
-                return
-        time.sleep(0.05)
-    raise RuntimeError("tiwm-router did not start")
-
-
 def _wait_warm(runtime: subprocess.Popen, pub, timeout: float = 120.0) -> None:
     """The runtime is subscribed (matching) and has had time to warm up."""
     deadline = time.monotonic() + timeout
@@ -197,12 +187,8 @@ def _wait_warm(runtime: subprocess.Popen, pub, timeout: float = 120.0) -> None:
 
 
 def namespace_unavailable() -> str | None:
-    if os.environ.get(NS_MARK):
-        return None
-    if not (shutil.which("unshare") and shutil.which("ip")):
-        return "unshare/ip are not installed"
-    res = subprocess.run(["unshare", "-n", "true"], capture_output=True, text=True)
-    return None if res.returncode == 0 else f"no private network namespace: {res.stderr.strip()[:200]}"
+    """None inside the harness's own namespace, or where one can be made."""
+    return None if os.environ.get(NS_MARK) else netns.namespace_unavailable()
 
 
 def run_isolated(out: Path, timeout: float, **kwargs) -> dict:
@@ -213,9 +199,7 @@ def run_isolated(out: Path, timeout: float, **kwargs) -> dict:
         return result
     args = [sys.executable, "-m", "tiwm.bench.e2e", "--out", str(out), "--json-args", json.dumps(
         {k: (str(v) if isinstance(v, Path) else v) for k, v in kwargs.items()})]
-    script = "ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec " + " ".join(shlex.quote(a) for a in args)
-    res = subprocess.run(["unshare", "-n", "bash", "-c", script], env=dict(os.environ, **{NS_MARK: "1"}),
-                         capture_output=True, text=True, timeout=timeout)
+    res = netns.run_in_namespace(netns.command(args), timeout=timeout, env=dict(os.environ, **{NS_MARK: "1"}))
     if res.returncode != 0:
         raise RuntimeError(f"end-to-end run failed: {res.stderr[-3000:]}")
     return json.loads(out.read_text())

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
 import signal
 import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
+
+from tiwm.io.netns import command, namespace_unavailable, run_in_namespace, wait_listening
 
 BIN = Path(sys.executable).parent
 ENDPOINT = "tcp/127.0.0.1:7447"
@@ -36,25 +37,6 @@ def _ensure_bundle(bundle: Path, int8: bool) -> None:
     subprocess.run(cmd, check=True)
 
 
-def _namespace_ok() -> bool:
-    if not (shutil.which("unshare") and shutil.which("ip")):
-        return False
-    res = subprocess.run(["unshare", "-n", "true"], capture_output=True)
-    return res.returncode == 0
-
-
-def _wait_port(timeout: float = 20.0) -> None:
-    import socket
-
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", 7447)) == 0:
-                return
-        time.sleep(0.05)
-    raise RuntimeError("tiwm-router did not start")
-
-
 def _run_parts(bundle: Path, duration: float, rate: float, can_cross: bool) -> int:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     procs = []
@@ -66,10 +48,10 @@ def _run_parts(bundle: Path, duration: float, rate: float, can_cross: bool) -> i
 
     try:
         start(_tool("tiwm-router"), "--listen", ENDPOINT, stdout=subprocess.DEVNULL)
-        _wait_port()
+        wait_listening(ENDPOINT)
         can_args = CAN if can_cross else []
         if can_cross:
-            mon = start(_tool("tiwm-canmon"), *can_args)
+            start(_tool("tiwm-canmon"), *can_args)
         runtime = start(_tool("tiwm-runtime"), "--zenoh", ENDPOINT, "--model", str(bundle), *can_args,
                         stdout=subprocess.PIPE, text=True)
         warmed = threading.Event()
@@ -119,13 +101,13 @@ def main(argv: list[str] | None = None) -> int:
     if os.environ.get(NS_MARK):
         return _run_parts(args.model, args.duration, args.rate, can_cross=True)
     _ensure_bundle(args.model, not args.fp32)
-    if _namespace_ok():
+    if namespace_unavailable() is None:
         print("tiwm-demo: running inside a private network namespace (CAN on udp_multicast stays on loopback)",
               flush=True)
-        script = ("ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec "
-                  + " ".join([sys.executable, "-m", "tiwm.demo.run", "--model", str(args.model), "--duration",
-                              str(args.duration), "--rate", str(args.rate)]))
-        return subprocess.call(["unshare", "-n", "bash", "-c", script], env=dict(os.environ, **{NS_MARK: "1"}))
+        script = command([sys.executable, "-m", "tiwm.demo.run", "--model", str(args.model), "--duration",
+                          str(args.duration), "--rate", str(args.rate)])
+        return run_in_namespace(script, timeout=None, env=dict(os.environ, **{NS_MARK: "1"}),
+                                capture=False).returncode
     print("tiwm-demo: no private network namespace here (needs root and unshare): CAN stays in-process "
           "(virtual) and plans are shown from the Zenoh plan topic", flush=True)
     return _run_parts(args.model, args.duration, args.rate, can_cross=False)

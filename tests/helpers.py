@@ -9,6 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+from tiwm.io.netns import listening  # noqa: E402
+
 BIN = Path(sys.executable).parent
 INT8_CALIBRATION = "synthetic:3"  # small sets keep CI fast; the defaults are larger
 INT8_EVAL_SCENES = 4
@@ -27,6 +29,15 @@ def endpoint() -> str:
 def spawn(tool: str, *args: str, **kw) -> subprocess.Popen:
     return subprocess.Popen([str(BIN / tool), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"), **kw)
+
+
+def finish(proc: subprocess.Popen, timeout: float = 15.0) -> tuple[int, str, str]:
+    """Wait for a process that ends by itself (--count); SIGTERM would race its own shutdown."""
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        pass
+    return stop(proc)
 
 
 def stop(proc: subprocess.Popen, timeout: float = 10.0) -> tuple[int, str, str]:
@@ -55,17 +66,10 @@ def zenoh_session(ep: str, mode: str = "client"):
     return open_session(make_config([ep], mode))
 
 
-def port_open(ep: str) -> bool:
-    host, port = ep.split("/", 1)[1].rsplit(":", 1)
-    with socket.socket() as s:
-        s.settimeout(0.2)
-        return s.connect_ex((host, int(port))) == 0
-
-
 def spawn_router(ep: str) -> subprocess.Popen:
     """tiwm-router on `ep`, returned once it accepts connections."""
     proc = spawn("tiwm-router", "--listen", ep)
-    if not wait_for(lambda: port_open(ep) or proc.poll() is not None, 20):
+    if not wait_for(lambda: listening(ep) or proc.poll() is not None, 20):
         raise RuntimeError("tiwm-router did not start listening")
     if proc.poll() is not None:
         raise RuntimeError(f"tiwm-router exited: {proc.communicate()[1]}")

@@ -13,7 +13,7 @@ import cantools
 import numpy as np
 import pytest
 
-from netns import namespace_unavailable, run_in_namespace
+from tiwm.io.netns import namespace_unavailable, run_in_namespace
 from tiwm.io.can_bus import CanSender, bus_kwargs, open_bus
 from tiwm.io.can_protocol import (COUNTER_MODULO, MESSAGE_SETS, Plan, PlanReceiver, Protocol, bus_load, crc8_j1850,
                                   dbc_path, e2e_crc, plan_crc)

@@ -21,7 +21,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from netns import namespace_unavailable, run_in_namespace
+from tiwm.io.netns import namespace_unavailable, run_in_namespace
 from tiwm.io.bundle import load_bundle
 from tiwm.io.can_bus import CanSender, open_bus
 from tiwm.io.can_protocol import PlanReceiver, Protocol

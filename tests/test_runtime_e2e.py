@@ -10,7 +10,7 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-from netns import namespace_unavailable, run_in_namespace
+from tiwm.io.netns import namespace_unavailable, run_in_namespace
 from tiwm.io.bundle import load_bundle
 from tiwm.io.can_protocol import Protocol
 from tiwm.io.raster import Rasterizer

@@ -5,7 +5,7 @@ import time
 
 import pytest
 
-from helpers import endpoint, spawn, spawn_router, stop, wait_for, zenoh_session
+from helpers import endpoint, finish, spawn, spawn_router, stop, wait_for, zenoh_session
 from tiwm.io.recording import RecordingError, read_recording
 from tiwm.io.scene import decode_map, decode_scene, encode
 from tiwm.io.synthetic import iter_scenes
@@ -105,7 +105,7 @@ def test_cli_router_and_scenes_deliver_20_scenes_and_the_map():
             m = decode_map(fetch_map(s, KEYS.map))
             assert {sc.header.map_id for sc in scenes} == {m.map_id}
             assert [sc.header.seq for sc in scenes] == list(range(20))
-            rc, out, err = stop(pub, timeout=15)
+            rc, out, err = finish(pub)
             assert rc == 0 and "20 scenes published" in out, err
             sub.close()
     finally:
@@ -124,8 +124,8 @@ def test_record_and_replay_reproduce_the_stream(tmp_path):
             pub = spawn("tiwm-scenes", "--zenoh", ep, "--count", "15", "--rate", "10", "--seed", "3")
             live = [sub.get(timeout=10) for _ in range(15)]
             assert all(live)
-            assert stop(pub, 15)[0] == 0
-            rc, out, err = stop(recorder, 15)
+            assert finish(pub)[0] == 0
+            rc, out, err = finish(recorder)
             assert rc == 0 and "wrote 15 scenes and 1 map" in out, err + out
             header, records = read_recording(rec_file)
             assert header.vehicle == "ego"
@@ -136,7 +136,7 @@ def test_record_and_replay_reproduce_the_stream(tmp_path):
             replay = spawn("tiwm-scenes", "--zenoh", ep, "--replay", str(rec_file), "--speed", "4")
             replayed = [sub.get(timeout=10) for _ in range(15)]
             assert [p for p, _, _ in replayed] == recorded
-            assert stop(replay, 15)[0] == 0
+            assert finish(replay)[0] == 0
             sub.close()
     finally:
         stop(router)
