@@ -19,9 +19,10 @@ import numpy as np
 from tiwm.io import plan_msg
 from tiwm.io.can_protocol import Plan
 from tiwm.io.raster import Rasterizer
-from tiwm.io.scene import SceneError, SceneOrder, decode_map, decode_scene, points_to_bytes
-from tiwm.io.transport import BoundedSubscriber, Keys, fetch_map
+from tiwm.io.scene import SceneError, SceneOrder, decode_scene, points_to_bytes
+from tiwm.io.transport import BoundedSubscriber, Keys
 
+from .maps import MapCache
 from .postprocess import InvalidPlan, postprocess
 from .ring import TokenRing
 
@@ -32,9 +33,7 @@ RESET_PERIODS = 3  # a capture-time gap longer than this many periods resets the
 DEGRADE_DROP_RATIO = 0.2  # openpilot degrades above 20 % dropped frames
 DROP_EMA_ALPHA = 0.1
 STATUS_PERIOD_S = 0.1
-MAP_RETRY_S = 1.0
 RATE_LIMIT_SHARE = 0.9  # scenes closer than 0.9 / max_rate to the last encoded one are not encoded
-MAP_FETCH_TIMEOUT_S = 0.5  # a new map stalls one tick at most this long (it is then flagged late)
 QUEUE_CAPACITY = 8
 
 
@@ -92,8 +91,6 @@ class Runtime:
         self.counters = Counters()
         self.state = "INIT"
         self.records: collections.deque = collections.deque(maxlen=config.keep_records)
-        self.maps: dict[tuple[str, int], object] = {}
-        self._map_last_try: dict = {}
         self._last_capture_ns: int | None = None
         self._last_seq: int | None = None
         self._periods: collections.deque = collections.deque(maxlen=16)
@@ -102,6 +99,7 @@ class Runtime:
         self._plan_seq = 0
         self._started = time.monotonic()
         self._next_status = 0.0
+        self.maps = MapCache(session, self.keys.map, log)  # fetched off this thread: never stalls a tick
         self.sub = BoundedSubscriber(session, self.keys.scene, QUEUE_CAPACITY)
         self.plan_pub = session.declare_publisher(self.keys.plan)
         self.status_pub = session.declare_publisher(self.keys.status)
@@ -121,7 +119,9 @@ class Runtime:
         c = self.counters
         return {"received": self.sub.received, "dropped": self.sub.dropped, "pending": self.sub.pending(),
                 "rejected": sum(c.rejected.values()), "unplanned": sum(c.unplanned.values()), "planned": c.planned,
-                "late": c.late, "plans_sent": self.sender.stats.plans_sent, "resets": c.resets, "faults": c.faults,
+                "late": c.late, "plans_sent": self.sender.stats.plans_sent,
+                "plans_failed": self.sender.stats.plans_failed, "plans_superseded": self.sender.stats.plans_superseded,
+                "plans_expired": self.sender.stats.plans_expired, "resets": c.resets, "faults": c.faults,
                 "restarts": self.order.restarts, "resyncs": self.order.resyncs,
                 "can_frames_failed": self.sender.stats.frames_failed, "can_reopens": self.sender.stats.reopens,
                 **{f"unplanned_{k}": v for k, v in c.unplanned.items()}}
@@ -143,27 +143,6 @@ class Runtime:
             if state in ("STALE", "FAULT", "WARMING"):
                 self.sender.withdraw()
 
-    # --- maps: fetched once per (map_id, version), only when a scene names a new one -----------
-    def _map_for(self, key: tuple[str, int]):
-        """The cached map, or one bounded get on the map key (rate-limited per key)."""
-        if key in self.maps:
-            return self.maps[key]
-        now = time.monotonic()
-        if now - self._map_last_try.get(key, -1e9) < MAP_RETRY_S:
-            return None
-        self._map_last_try[key] = now
-        data = fetch_map(self.session, self.keys.map, timeout=MAP_FETCH_TIMEOUT_S)
-        if data is None:
-            self.log(f"tiwm-runtime: map {key[0]} v{key[1]} is not served on {self.keys.map}")
-            return None
-        try:
-            m = decode_map(data)
-        except SceneError as exc:
-            self.log(f"tiwm-runtime: rejected map: {exc}")
-            return None
-        self.maps[(m.map_id, m.map_version)] = m
-        return self.maps.get(key)
-
     def _fault(self, reason: str, message: str) -> None:
         self.counters.faults += 1
         self.counters.skip(reason)
@@ -180,7 +159,7 @@ class Runtime:
                                  "$.header.vehicle_id")
             key = (scene.header.map_id, scene.header.map_version)
             if self.rasterizer.map_key != key:
-                map_data = self._map_for(key)
+                map_data = self.maps.get(key, wait=self.rasterizer.map_key is None)
                 if map_data is None:
                     raise SceneError("map_unavailable", f"map {key[0]} v{key[1]} is not available",
                                      "$.header.map_id")

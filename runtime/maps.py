@@ -1,0 +1,62 @@
+"""Maps by (map_id, version) for the loop: cached, and fetched off the loop's thread.
+
+A scene that names a map the runtime has not got must not stall the loop: the fetch (one
+bounded Zenoh get on the map key) runs on a background thread, one at a time and at most once
+per MAP_RETRY_S per key, and the scene is rejected as map_unavailable meanwhile. Only before
+the first map, when there is nothing else to serve, does the loop wait for the fetch.
+"""
+from __future__ import annotations
+
+import threading
+import time
+
+from tiwm.io.scene import SceneError, decode_map
+from tiwm.io.transport import fetch_map
+
+MAP_RETRY_S = 1.0
+MAP_FETCH_TIMEOUT_S = 0.5
+
+
+class MapCache:
+    def __init__(self, session, key_expr: str, log=lambda msg: None):
+        self.session, self.key_expr, self.log = session, key_expr, log
+        self.maps: dict[tuple[str, int], object] = {}
+        self.fetches = 0
+        self._last_try: dict[tuple[str, int], float] = {}
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+
+    @property
+    def fetching(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def get(self, key: tuple[str, int], wait: bool = False):
+        """The map, or None (a fetch may have started); wait=True blocks up to one fetch."""
+        with self._lock:
+            if key in self.maps:
+                return self.maps[key]
+            idle = self._thread is None or not self._thread.is_alive()
+            if idle and time.monotonic() - self._last_try.get(key, -1e9) >= MAP_RETRY_S:
+                self._last_try[key] = time.monotonic()
+                self.fetches += 1
+                self._thread = threading.Thread(target=self._fetch, args=(key,), name="tiwm-map-fetch",
+                                                daemon=True)
+                self._thread.start()
+            thread = self._thread
+        if wait and thread is not None:
+            thread.join(MAP_FETCH_TIMEOUT_S + 0.5)
+        with self._lock:
+            return self.maps.get(key)
+
+    def _fetch(self, key: tuple[str, int]) -> None:
+        data = fetch_map(self.session, self.key_expr, timeout=MAP_FETCH_TIMEOUT_S)
+        if data is None:
+            self.log(f"tiwm-runtime: map {key[0]} v{key[1]} is not served on {self.key_expr}")
+            return
+        try:
+            m = decode_map(data)
+        except SceneError as exc:
+            self.log(f"tiwm-runtime: rejected map: {exc}")
+            return
+        with self._lock:
+            self.maps[(m.map_id, m.map_version)] = m  # whatever is served now, even if another was asked for
