@@ -1,6 +1,7 @@
 """Test helpers: free ports, CLI processes, small scenes."""
 from __future__ import annotations
 
+import copy
 import os
 import signal
 import socket
@@ -9,7 +10,10 @@ import sys
 import time
 from pathlib import Path
 
-from tiwm.io.netns import listening  # noqa: E402
+import msgspec
+
+from tiwm.io.netns import listening
+from tiwm.io.scene import SceneError, decode_scene, encode
 
 BIN = Path(sys.executable).parent
 INT8_CALIBRATION = "synthetic:3"  # small sets keep CI fast; the defaults are larger
@@ -74,3 +78,32 @@ def spawn_router(ep: str) -> subprocess.Popen:
     if proc.poll() is not None:
         raise RuntimeError(f"tiwm-router exited: {proc.communicate()[1]}")
     return proc
+
+
+def bad_payloads(scene) -> dict[str, bytes]:
+    """One payload per kind of bad traffic, made from a valid scene."""
+    raw = msgspec.to_builtins(scene, builtin_types=(bytes,))
+    out = {"garbage": b"\x00\xffnot msgpack", "truncated": encode(scene)[:100], "giant": b"\x00" * (2 << 20)}
+
+    def variant(path: tuple, value) -> bytes:
+        d = copy.deepcopy(raw)
+        node = d
+        for key in path[:-1]:
+            node = node[key]
+        node[path[-1]] = value
+        return msgspec.msgpack.encode(d)
+
+    out["nan"] = variant(("agents", 0, "vx"), float("nan"))
+    out["out_of_range"] = variant(("ego", "x"), 1e12)
+    out["old_version"] = variant(("header", "schema_version"), 0)
+    out["wrong_map"] = variant(("header", "map_id"), "elsewhere")
+    return out
+
+
+def expected_rejection(payload: bytes) -> str:
+    """The reason the runtime must give: the decoder's, or a map nobody serves for a well-formed one."""
+    try:
+        decode_scene(payload)
+    except SceneError as exc:
+        return exc.reason
+    return "map_unavailable"

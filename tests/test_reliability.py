@@ -15,8 +15,6 @@ import time
 from pathlib import Path
 
 import can
-import msgspec
-import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -30,6 +28,9 @@ from tiwm.io.synthetic import iter_scenes
 from tiwm.io.transport import MapServer, make_config, open_session
 
 HERE = Path(__file__).parent
+sys.path.insert(0, str(HERE))
+from helpers import bad_payloads, expected_rejection  # noqa: E402
+
 LONG = bool(os.environ.get("TIWM_LONG"))
 KNOWN_REASONS = {"accepted", "msgpack", "type", "version", "nonfinite", "range", "count", "size"}
 
@@ -149,38 +150,15 @@ def rig(fp32_bundle, request):
     r.close()
 
 
-def _bad_payloads(scene) -> dict[str, bytes]:
-    raw = msgspec.to_builtins(scene, builtin_types=(bytes,))
-    out = {"garbage": b"\x00\xffnot msgpack", "truncated": encode(scene)[:100], "giant": b"\x00" * (2 << 20)}
-
-    def variant(path: tuple, value) -> bytes:
-        d = copy.deepcopy(raw)
-        node = d
-        for key in path[:-1]:
-            node = node[key]
-        node[path[-1]] = value
-        return msgspec.msgpack.encode(d)
-
-    out["nan"] = variant(("agents", 0, "vx"), float("nan"))
-    out["out_of_range"] = variant(("ego", "x"), 1e12)
-    out["old_version"] = variant(("header", "schema_version"), 0)
-    out["wrong_map"] = variant(("header", "map_id"), "elsewhere")
-    return out
-
-
 def test_bad_traffic_interleaved_with_a_valid_stream(rig):
     valid = [rig.scene() for _ in range(40)]
     sent: dict[str, int] = {}
     for i, s in enumerate(valid):
         rig.feed_scene(s)
-        for name, payload in _bad_payloads(s).items():  # a second publisher floods the key with bad ones
+        for name, payload in bad_payloads(s).items():  # a second publisher floods the key with bad ones
             if (i + len(name)) % 3 == 0:
                 rig.feed(payload)
-                try:
-                    decode_scene(payload)
-                    reason = "map_unavailable"  # well-formed, but names a map nobody serves
-                except SceneError as exc:
-                    reason = exc.reason
+                reason = expected_rejection(payload)
                 sent[reason] = sent.get(reason, 0) + 1
     c = rig.runtime.counters
     assert c.planned == 40 - 15  # every valid scene after warm-up, none from a bad one
@@ -190,6 +168,37 @@ def test_bad_traffic_interleaved_with_a_valid_stream(rig):
     plans = rig.can_plans()
     assert [p.scene_seq for p in plans] == [s.header.seq for s in valid[15:]] and rig.can_errors == {}
     assert rig.runtime.state == "ACTIVE"
+
+
+def test_scenes_naming_unknown_maps_never_stall_the_loop(rig):
+    """Regression: a map fetch used to run on the loop's thread, so bogus map ids stalled valid scenes."""
+    for _ in range(20):
+        rig.feed_scene(rig.scene())
+    assert rig.runtime.state == "ACTIVE" and rig.runtime.maps.fetches == 1
+    rig.server.close()
+    release = threading.Event()
+
+    def slow_map_server(query):  # answers only when the test lets it
+        release.wait(20)
+        query.reply(query.key_expr, b"not a map")
+
+    queryable = rig.session.declare_queryable("tiwm/ego/map", slow_map_server)
+    try:
+        planned = rig.runtime.counters.planned
+        for i in range(6):
+            valid = rig.scene()
+            bogus = copy.deepcopy(valid)
+            bogus.header.map_id = f"elsewhere-{i}"
+            rig.feed_scene(bogus)
+            assert rig.runtime.maps.fetching  # the fetch is still waiting for its reply ...
+            rig.feed_scene(valid)  # ... and the valid scene is planned meanwhile
+        assert rig.runtime.counters.planned == planned + 6
+        assert rig.runtime.counters.rejected == {"map_unavailable": 6}
+        assert rig.runtime.maps.fetches == 2  # one fetch at a time, whatever the number of bogus ids
+    finally:
+        release.set()
+        queryable.undeclare()
+    assert rig.runtime.state == "ACTIVE" and rig.accounted() == rig.ticks
 
 
 def test_time_faults_never_plan_from_a_wrong_history(rig):
@@ -279,6 +288,69 @@ def test_router_killed_and_restarted(fp32_bundle, tmp_path):
     assert r["final_state"] == "ACTIVE" and r["runtime_rc"] == 0
     c = r["counters"]
     assert c["received"] == c["dropped"] + c["rejected"] + c["unplanned"] + c["planned"] + c["pending"]
+
+
+def test_live_runtime_under_bad_traffic_from_a_second_publisher_process(fp32_bundle, tmp_path):
+    """Bad payloads of every kind and a flood arrive over Zenoh while a valid stream plays."""
+    _namespace_or_skip()
+    out = tmp_path / "bad.json"
+    res = run_in_namespace(f"{sys.executable} {HERE}/bad_traffic_driver.py {fp32_bundle} {out}", timeout=300)
+    assert res.returncode == 0, res.stderr[-4000:]
+    r = json.loads(out.read_text())
+    bad, c, rejected = r["bad_publisher"], r["counters"], r["rejected"]
+    assert bad["rc"] == 0 and r["valid_publisher"]["rc"] == 0 and r["runtime_rc"] == 0, r
+    sent_bad = sum(bad["sent"].values()) + bad["flood"]
+    assert {"msgpack", "size", "nonfinite", "range", "version", "map_unavailable"} <= set(bad["sent"])
+    # nothing lost on the way: every payload either publisher put reached the runtime
+    assert c["received"] == len(r["valid_seqs"]) + sent_bad == 120 + sent_bad
+    # every received scene is in exactly one bucket; the flood overflowed the queue, counted as dropped
+    assert c["received"] == c["dropped"] + c["rejected"] + c["unplanned"] + c["planned"] and c["pending"] == 0
+    assert c["dropped"] > 0
+    # each bad payload was either rejected with its own reason or dropped by the full queue
+    for reason, n in bad["sent"].items():
+        assert rejected.get(reason, 0) <= n + (bad["flood"] if reason == bad["flood_reason"] else 0), reason
+    assert set(rejected) <= set(bad["sent"]), rejected  # no valid scene was rejected
+    # plans only from valid scenes and valid histories; each sent on CAN, intact
+    valid = set(r["valid_seqs"])
+    assert all(rec["scene_seq"] in valid and set(rec["history_seqs"]) <= valid for rec in r["records"])
+    assert r["can_plans"] == [rec["scene_seq"] for rec in r["records"]] and r["can_errors"] == {}
+    # a valid scene was planned unless the queue dropped it, it was warming up, or its 1.5 s history
+    # had lost a dropped scene: nothing else (no rate limit, fault or order rejection)
+    dropped_valid = c["dropped"] - (sent_bad - sum(rejected.values()))
+    unplanned = {k[len("unplanned_"):]: v for k, v in c.items() if k.startswith("unplanned_")}
+    assert dropped_valid >= 0 and set(unplanned) <= {"warming", "history_gap"}, unplanned
+    assert c["planned"] == 120 - dropped_valid - c["unplanned"]
+    assert unplanned.get("history_gap", 0) <= 3 * dropped_valid
+    if dropped_valid == 0:  # the usual case on an idle machine: every valid scene after warm-up planned
+        assert c["planned"] == 120 - 15
+    assert "ACTIVE" in r["states"][r["states"].index("WARMING"):]
+    assert r["states"][-1] == "STALE"  # the stream ended; the runtime is still serving
+
+
+def test_can_bus_refusing_frames_never_stalls_planning(int8_bundle, tmp_path):
+    """The real udp_multicast bus refuses every frame for 8 s (its route removed), then recovers."""
+    _namespace_or_skip()
+    from tiwm.bench import e2e
+
+    bundle, _ = int8_bundle
+    r = e2e.run_isolated(tmp_path / "outage.json", timeout=300, bundle=bundle, rate_hz=10.0, seconds=24.0,
+                         agents=32, map_polygons=100, can_outage_s=(8.0, 16.0))
+    c, ph = r["counters"], r["can_outage_phases"]
+    assert c["received"] == r["scenes"] == 240 and c["dropped"] == 0 and c["rejected"] == 0
+    assert c["planned"] == 240 - 15  # the loop planned every scene, outage or not
+    assert ph["during"]["plans"] == ph["during"]["scenes"] == 80  # ... including every one in the outage
+    # no plan lost silently: each was sent, refused by the bus, superseded or expired
+    assert c["planned"] == c["plans_sent"] + c["plans_failed"] + c["plans_superseded"] + c["plans_expired"]
+    assert c["plans_failed"] >= 70 and c["can_frames_failed"] > 0 and c["can_reopens"] > 0
+    # every plan the bus accepted arrived whole in the other process, except that the receiver's E2E
+    # check sees each message's counter jump once after the outage (frames were lost: correct) and
+    # drops the plan that carried the jump, with the rest of its frames as orphans
+    errors = r["can_errors"]
+    assert set(errors) <= {"counter", "orphan"} and errors.get("counter", 0) <= 8, errors
+    assert c["plans_sent"] - 1 <= r["plans_received"] <= c["plans_sent"] and r["can_lost_frames"] <= 16
+    assert ph["after"]["plans_received"] >= ph["after"]["plans"] - 20  # reopened within the backoff
+    assert ph["before"]["plans_received"] == ph["before"]["plans"] and ph["during"]["plans_received"] <= 1
+    (tmp_path / "outage-summary.json").write_text(json.dumps(ph))
 
 
 def test_soak_at_10hz(int8_bundle, tmp_path):
