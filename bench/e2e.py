@@ -32,6 +32,7 @@ from tiwm.io.transport import Keys, MapServer, make_config, open_session
 
 BIN = Path(sys.executable).parent
 GROUP = "239.74.163.2"
+MULTICAST_ROUTE = "224.0.0.0/4"  # netns.SETUP routes it to loopback
 NS_MARK = "TIWM_BENCH_IN_NAMESPACE"
 
 
@@ -69,8 +70,17 @@ def percentiles(values) -> dict:
 
 
 def run(bundle: Path, rate_hz: float, seconds: float, agents: int = 64, map_polygons: int = 300, seed: int = 11,
-        budget_ms: float = 25.0, runtime_args: tuple[str, ...] = (), progress=None) -> dict:
-    """Stream `seconds` of scenes at `rate_hz` through a runtime process; returns every figure."""
+        budget_ms: float = 25.0, runtime_args: tuple[str, ...] = (), can_outage_s: tuple[float, float] | None = None,
+        progress=None) -> dict:
+    """Stream `seconds` of scenes at `rate_hz` through a runtime process; returns every figure.
+
+    can_outage_s=(start, end): between those stream times the namespace's multicast route is
+    removed, so the runtime's real udp_multicast bus refuses every frame (CanOperationError) and
+    cannot be reopened until the route is back; the loop's timing is reported per phase.
+    """
+    if can_outage_s and not os.environ.get(NS_MARK):
+        raise RuntimeError("a CAN outage changes routes: only inside the harness's own namespace")
+    outage_steps = [(can_outage_s[0], "del"), (can_outage_s[1], "add")] if can_outage_s else []
     ep = f"tcp/127.0.0.1:{_free_port()}"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     tmp = Path(os.environ.get("TMPDIR", "/tmp")) / f"tiwm-e2e-{os.getpid()}-{time.monotonic_ns()}"
@@ -122,6 +132,8 @@ def run(bundle: Path, rate_hz: float, seconds: float, agents: int = 64, map_poly
                     time.sleep(delay)
                 puts[i] = time.monotonic_ns()
                 pub.put(payload)
+                if outage_steps and i / rate_hz >= outage_steps[0][0]:
+                    subprocess.run(["ip", "route", outage_steps.pop(0)[1], MULTICAST_ROUTE, "dev", "lo"], check=True)
                 if i % max(1, int(rate_hz * 10)) == 0:
                     rss.append((time.monotonic() - t0, _proc_status(runtime.pid).get("VmRSS", 0)))
                 if progress:
@@ -154,8 +166,17 @@ def run(bundle: Path, rate_hz: float, seconds: float, agents: int = 64, map_poly
     minutes = {}
     for seq, ms in e2e.items():
         minutes.setdefault(int((puts[seq] - puts[0]) / 60e9), []).append(ms)
+    phases = {}
+    if can_outage_s:
+        a, b = (round(x * rate_hz) for x in can_outage_s)
+        for name, lo, hi in (("before", 0, a), ("during", a, b), ("after", b, count)):
+            recs = [r for r in records if lo <= r["scene_seq"] < hi]
+            phases[name] = {"scenes": hi - lo, "plans": len(recs),
+                            "plans_received": sum(1 for q in e2e if lo <= q < hi),
+                            "runtime_latency_ms": percentiles(r["latency_ms"] for r in recs),
+                            "late": sum(1 for r in recs if r["late"])}
     return {
-        "rate_hz": rate_hz, "seconds": seconds, "agents": agents, "map_polygons": map_polygons, "scenes": count,
+        "rate_hz": rate_hz, "can_outage_s": can_outage_s, "can_outage_phases": phases, "seconds": seconds, "agents": agents, "map_polygons": map_polygons, "scenes": count,
         "agents_in_scenes": {"min": min(agents_seen), "max": max(agents_seen)},
         "map_polygons_in_map": len(world.features),
         "plans_received": len(e2e), "end_to_end_ms": percentiles(e2e.values()),

@@ -60,6 +60,18 @@ def markdown(r: dict) -> str:
                       f"{_f(spin['end_to_end_ms']['p50'])} / {_f(spin['end_to_end_ms']['p99'])} ms with spinning vs "
                       f"{_f(main['end_to_end_ms']['p50'])} / {_f(main['end_to_end_ms']['p99'])} ms without; CPU "
                       f"{spin['cpu_ms_per_tick']:.1f} vs {main['cpu_ms_per_tick']:.1f} ms per tick."]
+        outage = r["end_to_end"].get("can-outage")
+        if outage:
+            c = outage["counters"]
+            lines += ["", f"**CAN bus refusing every frame for the middle third** (multicast route removed; "
+                      f"{c['can_frames_failed']} frames refused, {c['plans_failed']} plans failed, "
+                      f"{c['can_reopens']} reopens): the loop's arrival-to-plan-ready time by phase (ms)", "",
+                      "| phase | scenes | plans | received on CAN | p50 | p99 | max | late |",
+                      "|---|---|---|---|---|---|---|---|"]
+            for name, v in outage["can_outage_phases"].items():
+                t = v["runtime_latency_ms"]
+                lines.append(f"| {name} | {v['scenes']} | {v['plans']} | {v['plans_received']} | {_f(t.get('p50'))} | "
+                             f"{_f(t.get('p99'))} | {_f(t.get('max'))} | {v['late']} |")
         sc = r.get("scaling", {})
         if any(len(v) > 1 for v in sc.values()):
             lines += ["", "**Scaling: end-to-end p50 / p99 (ms)**", "", "| dimension | value | p50 | p99 |",
@@ -68,12 +80,7 @@ def markdown(r: dict) -> str:
                 for x, v in vals.items():
                     lines.append(f"| {dim} | {x} | {_f(v.get('p50'))} | {_f(v.get('p99'))} |")
         if "soak" in r["end_to_end"]:
-            soak = r["end_to_end"]["soak"]
-            rss = [v for _, v in soak["rss_mb_over_time"]]
-            lines += ["", f"**Soak: {soak['seconds'] / 60:.0f} min at 10 Hz**, RSS {rss[0]:.0f} -> {rss[-1]:.0f} MB",
-                      "", "| minute | plans | p50 | p99 | max |", "|---|---|---|---|---|"]
-            for minute, v in soak["per_minute"].items():
-                lines.append(f"| {minute} | {v['n']} | {_f(v['p50'])} | {_f(v['p99'])} | {_f(v['max'])} |")
+            lines += soak_markdown(r["end_to_end"]["soak"])
     if "goals" in r:
         lines += ["", "**Goals**", ""]
         for k, g in r["goals"].items():
@@ -82,6 +89,26 @@ def markdown(r: dict) -> str:
     for k, n in r["notes"].items():
         lines.append(f"- note ({k}): {n}")
     return "\n".join(lines) + "\n"
+
+
+def soak_markdown(soak: dict) -> list[str]:
+    """Summary line (scenes, plans, lost, RSS, p99 of the first and last tenth) and a per-minute table."""
+    rss = [v for _, v in soak["rss_mb_over_time"]]
+    c = soak["counters"]
+    lost = soak["scenes"] - c.get("planned", 0) - c.get("unplanned", 0) - c.get("rejected", 0) - c.get("dropped", 0)
+    tenth = max(1, len(soak["per_minute"]) // 10)
+    minutes = list(soak["per_minute"].values())
+    first = float(np.median([v["p99"] for v in minutes[:tenth]]))
+    last = float(np.median([v["p99"] for v in minutes[-tenth:]]))
+    lines = ["", f"**Soak: {soak['seconds'] / 60:g} min at 10 Hz**: {soak['scenes']} scenes, "
+             f"{c.get('planned', 0)} plans sent, {soak['plans_received']} received in another process, "
+             f"{c.get('unplanned', 0)} warm-up scenes unplanned, {lost} lost; deadline misses "
+             f"{soak['deadline_misses']}; RSS {rss[0]:.1f} -> {rss[-1]:.1f} MB (max {max(rss):.1f}); "
+             f"per-minute p99 {first:.1f} ms in the first tenth, {last:.1f} ms in the last.",
+             "", "| minute | plans | p50 | p99 | max |", "|---|---|---|---|---|"]
+    for minute, v in soak["per_minute"].items():
+        lines.append(f"| {minute} | {v['n']} | {_f(v['p50'])} | {_f(v['p99'])} | {_f(v['max'])} |")
+    return lines
 
 
 def plots(r: dict, out: Path) -> list[Path]:

@@ -27,7 +27,7 @@ from tiwm.io.dataset import synthetic_sequences
 from tiwm.io.spec import Spec
 
 from . import e2e
-from .report import markdown, plots
+from .report import markdown, plots, soak_markdown
 
 CORES = 2
 
@@ -241,6 +241,8 @@ def run_suite(args) -> int:
             print(f"tiwm-bench: error: no bundle at {needed}; run tiwm-export --int8 --out {args.int8} first",
                   file=sys.stderr)
             return 2
+    if args.soak_only:
+        return run_soak(args)
     result: dict = {"quick": quick, "budget_ms": args.budget_ms, "notes": {}}
     with pinned(CORES) as cores:
         result["machine"] = machine_info()
@@ -283,6 +285,8 @@ def run_suite(args) -> int:
                      for m in (50, 1000)]
             runs += [(f"rate-{r:g}", dict(rate_hz=r, seconds=max(seconds / 2, 8 / r * 4), agents=64,
                                           map_polygons=300)) for r in (2.0, 20.0)]
+            runs += [("can-outage", dict(rate_hz=10.0, seconds=seconds, agents=64, map_polygons=300,
+                                         can_outage_s=(seconds / 3, 2 * seconds / 3)))]
         if args.soak:
             runs.append(("soak", dict(rate_hz=10.0, seconds=args.soak * 60, agents=64, map_polygons=300)))
         result["end_to_end"] = {}
@@ -292,7 +296,7 @@ def run_suite(args) -> int:
         main_run = result["end_to_end"]["main"]
         scaling = {"agents": {}, "map_polygons": {}, "rate_hz": {}}
         for name, r in result["end_to_end"].items():
-            if name == "main-spin":
+            if name in ("main-spin", "can-outage"):
                 continue
             if name == "main":
                 scaling["agents"][64] = scaling["map_polygons"][300] = scaling["rate_hz"][10.0] = r["end_to_end_ms"]
@@ -310,6 +314,28 @@ def run_suite(args) -> int:
     pngs = plots(result, args.out)
     print(md)
     print(f"tiwm-bench: wrote {args.out / 'bench.json'}, {args.out / 'bench.md'} and {', '.join(p.name for p in pngs)}")
+    return 0
+
+
+def run_soak(args) -> int:
+    """Only the soak (the hour run by hand): the runtime process at 10 Hz for --soak minutes."""
+    why = e2e.namespace_unavailable()
+    if why:
+        print(f"tiwm-bench: error: the soak needs a private network namespace: {why}", file=sys.stderr)
+        return 2
+    if args.soak <= 0:
+        print("tiwm-bench: error: --soak-only needs --soak MIN", file=sys.stderr)
+        return 2
+    seconds = args.soak * 60
+    print(f"tiwm-bench: soaking the runtime process for {args.soak:g} min at 10 Hz ...", flush=True)
+    soak = e2e.run_isolated(args.out / "e2e-soak.json", timeout=seconds + 600, bundle=args.int8.resolve(),
+                            budget_ms=args.budget_ms, rate_hz=10.0, seconds=seconds, agents=64, map_polygons=300)
+    soak.pop("e2e_samples_ms", None)
+    (args.out / "soak.json").write_text(json.dumps(soak, indent=1, default=str))
+    md = "\n".join(["### tiwm-bench --soak-only", *soak_markdown(soak)]) + "\n"
+    (args.out / "soak.md").write_text(md)
+    print(md)
+    print(f"tiwm-bench: wrote {args.out / 'soak.json'} and {args.out / 'soak.md'}")
     return 0
 
 
@@ -333,6 +359,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=None, help="interleaved rounds per variant")
     p.add_argument("--seconds", type=float, default=None, help="end-to-end run length at 10 Hz (s)")
     p.add_argument("--soak", type=float, default=0.0, metavar="MIN", help="also soak N minutes at 10 Hz")
+    p.add_argument("--soak-only", action="store_true", help="run only the soak (the hour run: --soak 60 --soak-only)")
     p.add_argument("--budget-ms", type=float, default=25.0, help="deadline for the runtime's ticks")
     return run_suite(p.parse_args(argv))
 

@@ -78,6 +78,7 @@ class SenderStats:
     plans_sent: int = 0
     plans_superseded: int = 0  # a newer plan arrived before the older one was sent
     plans_expired: int = 0  # older than the hard limit before it could be sent: never sent
+    plans_failed: int = 0  # the bus refused one of its frames: the rest is not sent (receivers drop it)
     heartbeats_sent: int = 0
     controls_sent: int = 0
     reopens: int = 0
@@ -201,12 +202,14 @@ class CanSender:
             self.stats.plans_expired += 1
             return
         t0 = time.perf_counter()
-        ok = all([self._send(f) for f in p.frames])
+        ok = all(self._send(f) for f in p.frames)  # stops at the first refused frame
         self._plan_send_ms[p.plan.plan_seq] = (time.perf_counter() - t0) * 1e3
         if len(self._plan_send_ms) > 64:
             self._plan_send_ms.pop(next(iter(self._plan_send_ms)))
         if ok:
             self.stats.plans_sent += 1
+        else:
+            self.stats.plans_failed += 1
         self._latest = p
 
     def _send_heartbeat(self) -> None:

@@ -144,7 +144,7 @@ def test_incomplete_plan_is_counted_with_the_loss():
 
 
 def test_forged_plan_crc_is_rejected():
-    proto, rx = Protocol(True), PlanReceiver(True)
+    proto = Protocol(True)
     frames = proto.pack_plan(_plan())
     forged = proto.pack_plan(_plan(seed=5))  # counters advanced: re-frame the forged points consistently
     body = frames[:1] + forged[1:-1]
