@@ -38,6 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"I/O spec preset; default: the checkpoint's, or {DEFAULT_PRESET!r}")
     p.add_argument("--out", type=Path, default=Path("build/tiwm"), help="bundle directory (default build/tiwm)")
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
+    p.add_argument("--sign-key", type=Path, help="Ed25519 private key (PEM): sign every bundle written "
+                   "(manifest.json.sig; see tiwm-sign)")
     q = p.add_argument_group("int8")
     q.add_argument("--int8", action="store_true", help="quantize to INT8: static QDQ encoder, a measured planner "
                    "choice, accuracy against fp32 on held-out scenes (the fp32 reference goes to OUT/fp32)")
@@ -131,6 +133,7 @@ def _export(args) -> int:
                      "numpy": np.__version__, "python": platform.python_version()},
     }
     write_manifest(out, manifest)
+    _sign(args, out, stage)
     if not report["passed"]:
         print(f"tiwm-export: error: ONNX Runtime differs from torch by more than {report['tolerance']:.0e}; "
               f"the bundle in {out} is marked unverified", file=sys.stderr)
@@ -139,6 +142,13 @@ def _export(args) -> int:
         return _int8(args, out, manifest, stage, random_init=ck_sha is None)
     stage("done", f"bundle {out} ({', '.join(GRAPHS[r][0] for r in GRAPHS)}, manifest.json)")
     return 0
+
+
+def _sign(args, out: Path, stage) -> None:
+    if args.sign_key:
+        from tiwm.io.signing import sign_bundle
+
+        stage("sign", f"{sign_bundle(out, args.sign_key)} (Ed25519 over manifest.json)")
 
 
 def _int8(args, fp32_dir: Path, fp32_manifest: dict, stage, random_init: bool) -> int:
@@ -186,6 +196,7 @@ def _int8(args, fp32_dir: Path, fp32_manifest: dict, stage, random_init: bool) -
               f"the report is in {out / 'int8_report.json'}", file=sys.stderr)
         return 1
     write_manifest(out, manifest)
+    _sign(args, out, stage)
     stage("done", f"int8 bundle {out} ({verdict}{'; ALLOWED by --allow-drift' if not passed else ''}), "
           f"fp32 reference in {fp32_dir}")
     return 0

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from tiwm.io.bundle import BundleError, load_bundle
+from tiwm.io.signing import verify_signature
 from tiwm.io.can_bus import CanSender, add_can_args, bus_kwargs, open_bus
 from tiwm.io.can_protocol import Protocol
 from tiwm.io.signals import stop_event
@@ -27,6 +28,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_zenoh_args(p)
     add_can_args(p)
     p.add_argument("--model", type=Path, default=DEFAULT_BUNDLE, help=f"bundle directory (default {DEFAULT_BUNDLE})")
+    p.add_argument("--trusted-key", type=Path, help="Ed25519 public key (PEM): refuse a bundle whose "
+                   "manifest.json.sig it did not sign (tiwm-sign; needs the 'signing' extra)")
     p.add_argument("--budget-ms", type=float, default=DEFAULT_BUDGET_MS,
                    help=f"latency budget from scene arrival to plan ready (default {DEFAULT_BUDGET_MS:g} ms)")
     p.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads (default 2)")
@@ -61,6 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     log("tiwm-runtime: state INIT")
     try:
         bundle = load_bundle(args.model)
+        if args.trusted_key:
+            verify_signature(bundle.root, args.trusted_key)
         engine = Engine(bundle, ThreadConfig(intra_op=args.threads, spinning=args.spin))
     except BundleError as exc:
         print(f"tiwm-runtime: error: refusing bundle: {exc}", file=sys.stderr)
@@ -85,7 +90,8 @@ def main(argv: list[str] | None = None) -> int:
 
         threading.Thread(target=lambda: (stop.wait(max(0.0, timer_stop - time.monotonic())), stop.set()),
                          daemon=True).start()
-    log(f"tiwm-runtime: bundle {bundle.root} ({bundle.precision}, {bundle.short_hash}), "
+    log(f"tiwm-runtime: bundle {bundle.root} ({bundle.precision}, {bundle.short_hash}"
+        f"{', signature valid' if args.trusted_key else ''}), "
         f"CAN {kw.get('interface', 'configured')} {'FD' if args.fd else 'classic'}, budget {args.budget_ms:g} ms")
     try:
         runtime.run(stop)

@@ -10,7 +10,7 @@ import pytest
 pytest.importorskip("cryptography")
 
 from certs import make_ca, make_leaf  # noqa: E402
-from helpers import free_port, spawn, stop, wait_for  # noqa: E402
+from helpers import finish, free_port, spawn, stop, wait_for  # noqa: E402
 from tiwm.io.transport import TransportError, make_config, open_session  # noqa: E402
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
@@ -82,3 +82,38 @@ def test_access_control_lets_only_perception_put_scenes_and_only_the_runtime_put
     finally:
         for s in sessions.values():
             s.close()
+
+
+# --- detached bundle signatures ------------------------------------------------------------------
+def _runtime(*args: str) -> tuple[int, str, str]:
+    return finish(spawn("tiwm-runtime", "--zenoh", f"tcp/127.0.0.1:{free_port()}", "--quiet", *args), 60)
+
+
+def test_runtime_with_a_trusted_key_serves_only_bundles_that_key_signed(fp32_bundle, tmp_path):
+    from tiwm.io.signing import generate_key, sign_bundle
+
+    bundle = tmp_path / "bundle"
+    shutil.copytree(fp32_bundle, bundle)
+    pub = generate_key(tmp_path / "vehicle.key")
+    other_pub = generate_key(tmp_path / "other.key")
+    rc, out, err = finish(spawn("tiwm-sign", "sign", "--key", str(tmp_path / "vehicle.key"), str(bundle)), 60)
+    assert rc == 0 and (bundle / "manifest.json.sig").stat().st_size == 64, err
+
+    rc, out, err = _runtime("--model", str(bundle), "--trusted-key", str(pub), "--duration", "1")
+    assert rc == 0 and "Traceback" not in err, err
+    rc, out, err = _runtime("--model", str(bundle), "--trusted-key", str(other_pub), "--duration", "1")
+    assert rc == 2 and "signature does not match" in err and "Traceback" not in err
+
+    # the manifest edited after signing (hashes re-computed to pass the sha256 check): refused
+    manifest = (bundle / "manifest.json").read_text()
+    (bundle / "manifest.json").write_text(manifest.replace('"fp32"', '"fp32" ', 1))
+    rc, out, err = _runtime("--model", str(bundle), "--trusted-key", str(pub), "--duration", "1")
+    assert rc == 2 and "signature does not match" in err
+    (bundle / "manifest.json").write_text(manifest)
+
+    (bundle / "manifest.json.sig").unlink()
+    rc, out, err = _runtime("--model", str(bundle), "--trusted-key", str(pub), "--duration", "1")
+    assert rc == 2 and "unsigned bundle" in err and "Traceback" not in err
+    sign_bundle(bundle, tmp_path / "vehicle.key")
+    rc, out, err = _runtime("--model", str(bundle), "--trusted-key", str(tmp_path / "vehicle.key"), "--duration", "1")
+    assert rc == 2 and "not a readable PEM public key" in err  # the private key by mistake: a clear error
