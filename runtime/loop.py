@@ -159,7 +159,8 @@ class Runtime:
                                  "$.header.vehicle_id")
             key = (scene.header.map_id, scene.header.map_version)
             if self.rasterizer.map_key != key:
-                map_data = self.maps.get(key, wait=self.rasterizer.map_key is None)
+                # wait for the fetch only while no plans are being served
+                map_data = self.maps.get(key, wait=self.state in ("INIT", "WARMING", "STALE"))
                 if map_data is None:
                     raise SceneError("map_unavailable", f"map {key[0]} v{key[1]} is not available",
                                      "$.header.map_id")

@@ -2,8 +2,8 @@
 
 A scene that names a map the runtime has not got must not stall the loop: the fetch (one
 bounded Zenoh get on the map key) runs on a background thread, one at a time and at most once
-per MAP_RETRY_S per key, and the scene is rejected as map_unavailable meanwhile. Only before
-the first map, when there is nothing else to serve, does the loop wait for the fetch.
+per MAP_RETRY_S per key, and the scene is rejected as map_unavailable meanwhile. Only while no
+plans are being served (INIT, WARMING, STALE) does the loop wait for it.
 """
 from __future__ import annotations
 
