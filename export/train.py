@@ -110,6 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--batch", type=int, default=2, help="sequences per step (each gives 13 windows)")
     p.add_argument("--lr", type=float, default=5e-4)
+    p.add_argument("--warmup", type=int, default=0, help="linear learning-rate warm-up steps (then cosine)")
     p.add_argument("--weight-decay", type=float, default=1e-4)
     p.add_argument("--intent-loss", type=float, default=0.0, help="weight of the ablation intent-alignment loss")
     p.add_argument("--augment", action="store_true", help="mirror augmentation")
@@ -145,10 +146,14 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
     last = args.out / "last.pt"
     model = TIWM(spec, ModelConfig()).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
-    step, history = 0, []
+    step, history, args.init_training = 0, [], None
     if args.init:
-        init_model, _ = load_checkpoint(args.init, spec)
+        init_model, init_meta = load_checkpoint(args.init, spec)
         model.load_state_dict(init_model.state_dict())
+        hist = init_meta.get("history", [])
+        args.init_training = {**(init_meta.get("training") or {}),  # the manifest keeps the whole recipe
+                              "minutes": round(hist[-1]["minutes"], 1) if hist else None,
+                              "validation_ade_m_by_step": {h["step"]: round(h["val_ade_m"], 3) for h in hist}}
     if args.resume and last.is_file():
         state = torch.load(last, map_location="cpu", weights_only=True)
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state["state_dict"].items()})
@@ -162,7 +167,11 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
     shard = np.arange(rank, len(data.frames), world)
     gen = torch.Generator().manual_seed(args.seed * 1000 + rank + step)
     rng = np.random.default_rng(args.seed * 1000 + rank + step)
-    sched = lambda s: 0.5 * (1 + math.cos(math.pi * min(s, args.steps) / args.steps))  # noqa: E731
+    def sched(s: int) -> float:
+        # A warm start re-enters with fresh AdamW moments: ramp up before the cosine decay.
+        warm = min(1.0, (s + 1) / args.warmup) if args.warmup else 1.0
+        return warm * 0.5 * (1 + math.cos(math.pi * min(s, args.steps) / args.steps))
+
     t0 = time.monotonic()
     val_ade = float("nan")
     bar = tqdm(total=args.steps, initial=step, desc="tiwm-train", disable=rank != 0, dynamic_ncols=True)
@@ -215,8 +224,9 @@ def _save(path: Path, model: TIWM, opt, step: int, history: list, args, autocast
     meta = {"step": step, "history": history, "optimizer": opt.state_dict(),
             "training": {"data": f"synthetic scenes, seeds {TRAIN_SEEDS_FROM}..{TRAIN_SEEDS_FROM + args.train_scenes - 1}, "
                                  f"{SEQ_LEN} frames at 2 Hz each", "steps": step, "batch_sequences": args.batch,
-                         "lr": args.lr, "seed": args.seed, "augment": args.augment, "intent_loss": args.intent_loss,
-                         "bf16": autocast, "processes": args.ddp}}
+                         "lr": args.lr, "warmup": args.warmup, "seed": args.seed, "augment": args.augment, "intent_loss": args.intent_loss,
+                         "bf16": autocast, "processes": args.ddp,
+                         "init": args.init_training}}
     tmp = path.with_suffix(".tmp")
     save_checkpoint(tmp, model, meta)
     tmp.replace(path)
