@@ -277,12 +277,17 @@ def _namespace_or_skip():
         pytest.skip(why)
 
 
-def test_router_killed_and_restarted(fp32_bundle, tmp_path):
+def _run_driver(driver: str, bundle, tmp_path) -> dict:
+    """A driver script run inside a private network namespace; the JSON document it wrote."""
     _namespace_or_skip()
-    out = tmp_path / "restart.json"
-    res = run_in_namespace(f"{sys.executable} {HERE}/restart_driver.py {fp32_bundle} {out}", timeout=300)
+    out = tmp_path / f"{driver}.json"
+    res = run_in_namespace(f"{sys.executable} {HERE}/{driver}.py {bundle} {out}", timeout=300)
     assert res.returncode == 0, res.stderr[-4000:]
-    r = json.loads(out.read_text())
+    return json.loads(out.read_text())
+
+
+def test_router_killed_and_restarted(fp32_bundle, tmp_path):
+    r = _run_driver("restart_driver", fp32_bundle, tmp_path)
     assert r["stale_seen_during_outage"], r["heartbeat_states"]
     assert r["resumed_after_s"] is not None and r["resumed_after_s"] <= 2.0, r
     assert r["final_state"] == "ACTIVE" and r["runtime_rc"] == 0
@@ -292,11 +297,7 @@ def test_router_killed_and_restarted(fp32_bundle, tmp_path):
 
 def test_live_runtime_under_bad_traffic_from_a_second_publisher_process(fp32_bundle, tmp_path):
     """Bad payloads of every kind and a flood arrive over Zenoh while a valid stream plays."""
-    _namespace_or_skip()
-    out = tmp_path / "bad.json"
-    res = run_in_namespace(f"{sys.executable} {HERE}/bad_traffic_driver.py {fp32_bundle} {out}", timeout=300)
-    assert res.returncode == 0, res.stderr[-4000:]
-    r = json.loads(out.read_text())
+    r = _run_driver("bad_traffic_driver", fp32_bundle, tmp_path)
     bad, c, rejected = r["bad_publisher"], r["counters"], r["rejected"]
     assert bad["rc"] == 0 and r["valid_publisher"]["rc"] == 0 and r["runtime_rc"] == 0, r
     sent_bad = sum(bad["sent"].values()) + bad["flood"]
