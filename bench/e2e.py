@@ -176,7 +176,8 @@ def run(bundle: Path, rate_hz: float, seconds: float, agents: int = 64, map_poly
                             "runtime_latency_ms": percentiles(r["latency_ms"] for r in recs),
                             "late": sum(1 for r in recs if r["late"])}
     return {
-        "rate_hz": rate_hz, "can_outage_s": can_outage_s, "can_outage_phases": phases, "seconds": seconds, "agents": agents, "map_polygons": map_polygons, "scenes": count,
+        "rate_hz": rate_hz, "seconds": seconds, "agents": agents, "map_polygons": map_polygons, "scenes": count,
+        "can_outage_s": can_outage_s, "can_outage_phases": phases,
         "agents_in_scenes": {"min": min(agents_seen), "max": max(agents_seen)},
         "map_polygons_in_map": len(world.features),
         "plans_received": len(e2e), "end_to_end_ms": percentiles(e2e.values()),
