@@ -24,6 +24,7 @@ from tiwm.io.transport import BoundedSubscriber, Keys
 
 from .maps import MapCache
 from .postprocess import InvalidPlan, postprocess
+from .records import PlanRecords
 from .ring import TokenRing
 
 STAGES = ("decode", "raster", "encode", "plan", "post", "pack", "send")
@@ -90,7 +91,7 @@ class Runtime:
         self.order = SceneOrder()
         self.counters = Counters()
         self.state = "INIT"
-        self.records: collections.deque = collections.deque(maxlen=config.keep_records)
+        self.records = PlanRecords(config.keep_records, h.frames, STAGES)
         self._last_capture_ns: int | None = None
         self._last_seq: int | None = None
         self._periods: collections.deque = collections.deque(maxlen=16)
@@ -244,8 +245,7 @@ class Runtime:
             self.plan_pub.put(plan_msg.encode(msg))
         except Exception:
             pass
-        self.records.append({"plan_seq": self._plan_seq, "scene_seq": h.seq, "latency_ms": latency_ms,
-                             "late": late, "history_seqs": seqs, **sw.ms})
+        self.records.append(self._plan_seq, h.seq, latency_ms, late, seqs, sw.ms)
         self._plan_seq += 1
 
     # --- the loop -----------------------------------------------------------------------------

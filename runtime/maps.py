@@ -15,6 +15,7 @@ from tiwm.io.transport import fetch_map
 
 MAP_RETRY_S = 1.0
 MAP_FETCH_TIMEOUT_S = 0.5
+MAX_TRACKED_KEYS = 64
 
 
 class MapCache:
@@ -37,6 +38,8 @@ class MapCache:
                 return self.maps[key]
             idle = self._thread is None or not self._thread.is_alive()
             if idle and time.monotonic() - self._last_try.get(key, -1e9) >= MAP_RETRY_S:
+                if len(self._last_try) >= MAX_TRACKED_KEYS:  # bogus ids must not grow memory
+                    self._last_try.pop(next(iter(self._last_try)))
                 self._last_try[key] = time.monotonic()
                 self.fetches += 1
                 self._thread = threading.Thread(target=self._fetch, args=(key,), name="tiwm-map-fetch",

@@ -119,3 +119,18 @@ def test_postprocess_filters_outliers_and_takes_median_headings():
         postprocess(np.full((80, 2), np.nan), 0.1)
     with pytest.raises(InvalidPlan, match="m/s"):
         postprocess(straight + np.where(t[:, None] > 1.0, [10.0, 0.0], 0.0), 0.1)  # a 10 m jump in 0.1 s
+
+
+def test_plan_records_keep_the_newest_in_constant_memory():
+    from tiwm.runtime.loop import STAGES
+    from tiwm.runtime.records import PlanRecords
+
+    rec = PlanRecords(5, 4, STAGES)
+    size = rec._rows.nbytes
+    for i in range(12):
+        rec.append(i, 100 + i, 10.0 + i, i % 3 == 0, [i, i - 5, i - 10, i - 15], {"decode": 0.5, "encode": 7.0})
+    rows = list(rec)
+    assert len(rec) == 5 and [r["plan_seq"] for r in rows] == [7, 8, 9, 10, 11]
+    assert rows[-1] == {"plan_seq": 11, "scene_seq": 111, "latency_ms": 21.0, "late": False,
+                        "history_seqs": [11, 6, 1, -4], "decode": 0.5, "encode": 7.0}
+    assert rec._rows.nbytes == size
