@@ -102,7 +102,7 @@ def soak_markdown(soak: dict) -> list[str]:
     last = float(np.median([v["p99"] for v in minutes[-tenth:]]))
     lines = ["", f"**Soak: {soak['seconds'] / 60:g} min at 10 Hz**: {soak['scenes']} scenes, "
              f"{c.get('planned', 0)} plans sent, {soak['plans_received']} received in another process, "
-             f"{c.get('unplanned', 0)} warm-up scenes unplanned, {lost} lost; deadline misses "
+             f"{c.get('unplanned', 0)} unplanned (warm-up, history gaps, invalid plans), {lost} lost; deadline misses "
              f"{soak['deadline_misses']}; RSS {rss[0]:.1f} -> {rss[-1]:.1f} MB (max {max(rss):.1f}); "
              f"per-minute p99 {first:.1f} ms in the first tenth, {last:.1f} ms in the last.",
              "", "| minute | plans | p50 | p99 | max |", "|---|---|---|---|---|"]
