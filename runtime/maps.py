@@ -36,8 +36,7 @@ class MapCache:
         with self._lock:
             if key in self.maps:
                 return self.maps[key]
-            idle = self._thread is None or not self._thread.is_alive()
-            if idle and time.monotonic() - self._last_try.get(key, -1e9) >= MAP_RETRY_S:
+            if not self.fetching and time.monotonic() - self._last_try.get(key, -1e9) >= MAP_RETRY_S:
                 if len(self._last_try) >= MAX_TRACKED_KEYS:  # bogus ids must not grow memory
                     self._last_try.pop(next(iter(self._last_try)))
                 self._last_try[key] = time.monotonic()
