@@ -7,12 +7,16 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from tiwm.io.dataset import synthetic_sequences
 from tiwm.io.spec import Spec
 
 EVAL_SEEDS_FROM = 2_000_000  # disjoint from training (0..), validation (1e6..) and int8 (3e6.., 4e6..)
 EVAL_FRAMES = 16
+BOOTSTRAP_RESAMPLES = 2000
+MOVING_MPS = 0.5  # ground-truth speed above which the ego counts as moving
+HALTED_MPS = 0.3  # ... and below which it has come to a halt
 
 
 def _metrics(pred: np.ndarray, gt: np.ndarray) -> dict:
@@ -20,6 +24,24 @@ def _metrics(pred: np.ndarray, gt: np.ndarray) -> dict:
     return {"ade_m": float(d.mean()), "fde_m": float(d[:, -1].mean()),
             "ade_p95_m": float(np.percentile(d.mean(axis=1), 95)), "fde_p95_m": float(np.percentile(d[:, -1], 95)),
             "windows": int(len(d))}
+
+
+def ade_ci95(pred: np.ndarray, gt: np.ndarray, scene: np.ndarray) -> tuple[float, float]:
+    """95 % bootstrap interval of ADE, resampling whole scenes: a scene's windows are not independent."""
+    ade = np.linalg.norm(pred - gt, axis=-1).mean(axis=1)  # [W]
+    ids, scene = np.unique(scene, return_inverse=True)
+    sums, counts = np.bincount(scene, ade, len(ids)), np.bincount(scene, minlength=len(ids))
+    pick = np.random.default_rng(0).integers(len(ids), size=(BOOTSTRAP_RESAMPLES, len(ids)))
+    lo, hi = np.percentile(sums[pick].sum(axis=1) / counts[pick].sum(axis=1), [2.5, 97.5])
+    return float(lo), float(hi)
+
+
+def situations(gt: np.ndarray, dt_s: float) -> dict[str, np.ndarray]:
+    """Split windows by what the ego actually does over the horizon (from the ground-truth future)."""
+    speed = np.linalg.norm(np.diff(gt, axis=1, prepend=np.zeros_like(gt[:, :1])), axis=-1) / dt_s  # [W, P]
+    moving = speed[:, :5].mean(axis=1) >= MOVING_MPS
+    halts = speed.min(axis=1) < HALTED_MPS
+    return {"standing": ~moving, "stopping": moving & halts, "driving": moving & ~halts}
 
 
 def _bundle_predictions(bundle_dir: Path, bev: np.ndarray) -> np.ndarray:
@@ -31,7 +53,7 @@ def _bundle_predictions(bundle_dir: Path, bev: np.ndarray) -> np.ndarray:
     enc = ort.InferenceSession(str(b.path("encoder")), providers=["CPUExecutionProvider"])
     plan = ort.InferenceSession(str(b.path("planner")), providers=["CPUExecutionProvider"])
     out = []
-    for seq in bev:  # [T, C, H, W]: encode each frame once, plan every window
+    for seq in tqdm(bev, desc="predicting", leave=False):  # [T, C, H, W]: encode each frame once, plan every window
         tokens = np.stack([enc.run(None, {"bev": seq[i: i + 1]})[0][0] for i in range(len(seq))])
         f = b.spec.history.frames
         out.append(np.stack([plan.run(None, {"tokens": tokens[k - f + 1: k + 1][None]})[0][0]
@@ -48,17 +70,22 @@ def _checkpoint_predictions(path: Path, bev: np.ndarray) -> np.ndarray:
     model, _ = load_checkpoint(path)
     with torch.no_grad():
         return np.stack([windows_forward(model, torch.from_numpy(s[None]), model.spec.history.frames)[0].numpy()
-                         for s in bev])
+                         for s in tqdm(bev, desc="predicting", leave=False)])
 
 
 def evaluate(spec: Spec, predict, scenes: int, seeds_from: int = EVAL_SEEDS_FROM) -> dict:
-    seqs = synthetic_sequences(spec, list(range(seeds_from, seeds_from + scenes)), EVAL_FRAMES)
+    with tqdm(total=scenes, desc="rasterizing held-out scenes", leave=False) as bar:
+        seqs = synthetic_sequences(spec, list(range(seeds_from, seeds_from + scenes)), EVAL_FRAMES, progress=bar.update)
     f = spec.history.frames
     pred = predict(seqs.frames)  # [S, W, P, 2]
     gt, valid = seqs.futures[:, f - 1:], seqs.valid[:, f - 1:]
-    result = _metrics(pred[valid], gt[valid])
+    pred, gt, scene = pred[valid], gt[valid], np.nonzero(valid)[0]
+    result = _metrics(pred, gt)
+    result["ade_ci95_m"] = ade_ci95(pred, gt, scene)
+    result["by_situation"] = {name: _metrics(pred[m], gt[m]) if m.any() else {"windows": 0}
+                              for name, m in situations(gt, spec.trajectory.dt_s).items()}
     # the trivial baseline a planner must beat: stand still
-    result["stand_still_ade_m"] = _metrics(np.zeros_like(gt[valid]), gt[valid])["ade_m"]
+    result["stand_still_ade_m"] = _metrics(np.zeros_like(gt), gt)["ade_m"]
     result["scenes"] = f"synthetic seeds {seeds_from}..{seeds_from + scenes - 1}, {EVAL_FRAMES} frames at 2 Hz"
     return result
 
@@ -68,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", type=Path, help="a tiwm checkpoint (needs the export extra)")
     src.add_argument("--bundle", type=Path, help="a bundle directory (fp32 or int8)")
-    p.add_argument("--scenes", type=int, default=24, help="held-out scene sequences (default 24)")
+    p.add_argument("--scenes", type=int, default=200,
+                   help="held-out scene sequences (default 200: with 24 the 95 %% interval spans 0.7 m)")
     p.add_argument("--json", type=Path, help="also write the figures to this JSON file")
     args = p.parse_args(argv)
     try:
@@ -88,9 +116,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"tiwm-eval: error: {exc}", file=sys.stderr)
         return 2
     print(f"{'model':<10}{result['model']}\n{'scenes':<10}{result['scenes']} ({result['windows']} windows)")
-    print(f"{'ADE':<10}{result['ade_m']:.3f} m (p95 {result['ade_p95_m']:.3f})\n"
+    lo, hi = result["ade_ci95_m"]
+    print(f"{'ADE':<10}{result['ade_m']:.3f} m (p95 {result['ade_p95_m']:.3f}; 95 % interval over scenes "
+          f"{lo:.3f}..{hi:.3f})\n"
           f"{'FDE':<10}{result['fde_m']:.3f} m (p95 {result['fde_p95_m']:.3f})\n"
           f"{'baseline':<10}standing still: ADE {result['stand_still_ade_m']:.3f} m")
+    for name, m in result["by_situation"].items():  # where the error comes from
+        line = f"ADE {m['ade_m']:.3f} m, FDE {m['fde_m']:.3f} m" if m["windows"] else "none"
+        print(f"{name:<10}{line} ({m['windows']} windows)")
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))
     return 0

@@ -47,6 +47,9 @@ def test_eval_and_viz(tmp_path, int8_bundle):
     assert res.returncode == 0, res.stderr
     r = json.loads(out.read_text())
     assert r["windows"] == 13 and r["ade_m"] > 0 and r["fde_m"] > 0 and r["stand_still_ade_m"] > 0
+    lo, hi = r["ade_ci95_m"]
+    assert lo == pytest.approx(r["ade_m"]) == hi  # one scene: resampling scenes cannot move the mean
+    assert sum(m["windows"] for m in r["by_situation"].values()) == 13
     from tiwm.export.checkpoint import save_checkpoint
     from tiwm.export.model import TIWM
     from tiwm.io.spec import preset
@@ -58,3 +61,22 @@ def test_eval_and_viz(tmp_path, int8_bundle):
                               str(frames), "--out", str(tmp_path / name)], capture_output=True, text=True, timeout=300)
         assert res.returncode == 0, res.stderr
         assert (tmp_path / name).stat().st_size > 20_000
+
+
+def test_eval_situations_and_scene_bootstrap():
+    import numpy as np
+
+    from tiwm.export.evaluate import ade_ci95, situations
+
+    t = np.arange(1, 81)[:, None] * 0.1
+    standing = np.zeros((80, 2))
+    driving = np.hstack([8.0 * t, np.zeros_like(t)])
+    stopping = np.hstack([np.minimum(8.0 * t - 2.0 * t ** 2, 8.0), np.zeros_like(t)])  # 8 m/s, halts at 2 s
+    kinds = situations(np.stack([standing, stopping, driving]), dt_s=0.1)
+    assert {k: m.tolist() for k, m in kinds.items()} == {"standing": [True, False, False],
+                                                         "stopping": [False, True, False],
+                                                         "driving": [False, False, True]}
+    gt = np.zeros((4, 80, 2))
+    pred = gt + np.array([1.0, 1.0, 3.0, 3.0])[:, None, None] * [1.0, 0.0]  # scene 0: 1 m off, scene 1: 3 m
+    lo, hi = ade_ci95(pred, gt, scene=np.array([0, 0, 1, 1]))
+    assert lo == pytest.approx(1.0) and hi == pytest.approx(3.0)  # only all-0 or all-1 resamples reach the ends
