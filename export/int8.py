@@ -6,6 +6,7 @@ import statistics
 import tempfile
 from pathlib import Path
 
+import numpy as np
 from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quant_pre_process, quantize_dynamic
 from onnxruntime.quantization import quantize_static
 
@@ -19,6 +20,7 @@ METHODS = {"minmax": CalibrationMethod.MinMax, "entropy": CalibrationMethod.Entr
 DEFAULT_CALIBRATION = "synthetic:24"
 DEFAULT_MAX_DRIFT_M = 0.1
 SPEED_REPS = 30
+WORST_TENSOR_FRAMES = 8  # qdq_loss_debug keeps every intermediate tensor of every frame in memory
 PLANNER_MIN_GAIN = 1.10  # a quantized planner must be at least this much faster to be chosen
 PLANNER_DRIFT_SHARE = 0.25  # ... and use at most this share of the drift budget on its own
 
@@ -99,7 +101,10 @@ def _quantize(fp32_dir, out, tmp, spec, cal: FrameSet, ev: FrameSet, split, meth
     # --- accuracy against the fp32 bundle on held-out scenes ------------------------------------
     int8_paths = {"encoder": out / "encoder.onnx", "planner": out / "planner.onnx"}
     report = accuracy.evaluate({r: fp32_dir / f"{r}.onnx" for r in ("encoder", "planner")}, int8_paths, ev, cores)
-    worst = accuracy.worst_tensors(pre["encoder"], out / "encoder.onnx", RasterReader(ev.rasters[:8]))
+    # frames spread over the held-out scenes: a scene's first frames can carry a tenth of the usual
+    # token norm, and SQNR over those alone reads ~20 dB lower than over the whole set
+    spread = np.linspace(0, len(ev.rasters) - 1, min(WORST_TENSOR_FRAMES, len(ev.rasters))).round().astype(int)
+    worst = accuracy.worst_tensors(pre["encoder"], out / "encoder.onnx", RasterReader(ev.rasters[spread]))
     # --- speed, side by side on the user's cores -------------------------------------------------
     enc = {"fp32": accuracy.session(fp32_dir / "encoder.onnx", cores),
            "int8": accuracy.session(out / "encoder.onnx", cores)}

@@ -26,6 +26,8 @@ from .model import TIWM, ModelConfig, intent_alignment_loss, trajectory_loss
 
 TRAIN_SEEDS_FROM = 0  # scene seeds [0, N) train; validation and evaluation use disjoint ranges
 VAL_SEEDS_FROM = 1_000_000  # tiwm-eval uses 2_000_000.. (export/evaluate.py)
+STOP_LINE_SEEDS_FROM = 5_000_000  # --stop-line-scenes (int8 calibration uses 3e6.. and 4e6..)
+STOP_LINE_START_M = (15.0, 45.0)  # ego spawn distance before its stop line, 5 s before frame 0
 SEQ_LEN = 16  # frames at the history stride per sequence (8 s at 2 Hz) -> 13 windows
 
 
@@ -36,23 +38,28 @@ def cpu_has_amx() -> bool:
         return False
 
 
-def load_or_make(spec, seeds: list[int], length: int, cache: Path | None, desc: str) -> RasterSequences:
-    """Rasterized sequences, cached as uint8 (rasters are in [0, 1]) so reruns skip the simulator."""
+def load_or_make(spec, seeds: list[int], length: int, cache: Path | None, desc: str, **world) -> RasterSequences:
+    """Rasterized sequences, cached as uint8 (rasters are in [0, 1]) so reruns skip the simulator.
+
+    Frames stay uint8 in memory (a quarter of float32; `as_float` converts a batch)."""
     from tqdm import tqdm
 
     if cache is not None:
         path = cache / f"{desc}-{spec.preset}-{seeds[0]}-{len(seeds)}x{length}.npz"
         if path.is_file():
             z = np.load(path)
-            return RasterSequences(z["frames"].astype(np.float32) / 255.0, z["futures"], z["valid"], list(z["seeds"]))
+            return RasterSequences(z["frames"], z["futures"], z["valid"], list(z["seeds"]))
     with tqdm(total=len(seeds), desc=f"rasterizing {desc} scenes", leave=False) as bar:
-        seqs = synthetic_sequences(spec, seeds, length, progress=bar.update)
+        seqs = synthetic_sequences(spec, seeds, length, progress=bar.update, **world)
+    seqs.frames = np.round(seqs.frames * 255).astype(np.uint8)
     if cache is not None:
         cache.mkdir(parents=True, exist_ok=True)
-        np.savez(path, frames=np.round(seqs.frames * 255).astype(np.uint8), futures=seqs.futures, valid=seqs.valid,
-                 seeds=np.array(seqs.seeds))
-        seqs.frames = np.round(seqs.frames * 255).astype(np.uint8).astype(np.float32) / 255.0  # same as reloaded
+        np.savez(path, frames=seqs.frames, futures=seqs.futures, valid=seqs.valid, seeds=np.array(seqs.seeds))
     return seqs
+
+
+def as_float(frames: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(frames).float() / 255.0
 
 
 def windows_forward(model: TIWM, bev: torch.Tensor, frames: int, return_all: bool = False):
@@ -78,7 +85,7 @@ def evaluate_model(model: TIWM, seqs: RasterSequences, device, autocast: bool, b
     f = model.spec.history.frames
     preds, gts = [], []
     for i in range(0, len(seqs.frames), batch):
-        bev = torch.from_numpy(seqs.frames[i: i + batch]).to(device)
+        bev = as_float(seqs.frames[i: i + batch]).to(device)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
             traj = windows_forward(model, bev, f).float().cpu().numpy()
         fut, val = seqs.futures[i: i + batch, f - 1:], seqs.valid[i: i + batch, f - 1:]
@@ -107,6 +114,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed for weights, batches and augmentation")
     p.add_argument("--train-scenes", type=int, default=400, help="training scene sequences (seeds 0..N-1)")
     p.add_argument("--val-scenes", type=int, default=24, help="validation sequences (disjoint seeds)")
+    p.add_argument("--stop-line-scenes", type=int, default=0,
+                   help="extra training sequences whose ego starts near its stop line (stop, wait, pull away)")
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--batch", type=int, default=2, help="sequences per step (each gives 13 windows)")
     p.add_argument("--lr", type=float, default=5e-4)
@@ -162,6 +171,12 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
     net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
     seeds = list(range(TRAIN_SEEDS_FROM, TRAIN_SEEDS_FROM + args.train_scenes))
     data = load_or_make(spec, seeds, SEQ_LEN, args.cache, "train")
+    if args.stop_line_scenes:
+        extra = load_or_make(spec, list(range(STOP_LINE_SEEDS_FROM, STOP_LINE_SEEDS_FROM + args.stop_line_scenes)),
+                             SEQ_LEN, args.cache, "stopline", ego_before_stop_m=STOP_LINE_START_M)
+        data = RasterSequences(*(np.concatenate([a, b]) for a, b in
+                                 ((data.frames, extra.frames), (data.futures, extra.futures), (data.valid, extra.valid))),
+                               data.seeds + extra.seeds)
     val = load_or_make(spec, list(range(VAL_SEEDS_FROM, VAL_SEEDS_FROM + args.val_scenes)), SEQ_LEN, args.cache, "val")
     f = spec.history.frames
     shard = np.arange(rank, len(data.frames), world)
@@ -177,7 +192,7 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
     bar = tqdm(total=args.steps, initial=step, desc="tiwm-train", disable=rank != 0, dynamic_ncols=True)
     while step < args.steps:
         idx = rng.choice(shard, size=args.batch, replace=False)
-        bev = torch.from_numpy(data.frames[idx])
+        bev = as_float(data.frames[idx])
         fut = torch.from_numpy(data.futures[idx, f - 1:])
         valid = torch.from_numpy(data.valid[idx, f - 1:])
         if args.augment:
@@ -220,10 +235,19 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
     return result
 
 
+def _data_description(args) -> str:
+    text = (f"synthetic scenes, seeds {TRAIN_SEEDS_FROM}..{TRAIN_SEEDS_FROM + args.train_scenes - 1}, "
+            f"{SEQ_LEN} frames at 2 Hz each")
+    if args.stop_line_scenes:
+        lo, hi = STOP_LINE_START_M
+        text += (f"; and seeds {STOP_LINE_SEEDS_FROM}..{STOP_LINE_SEEDS_FROM + args.stop_line_scenes - 1} "
+                 f"with the ego spawned {lo:g}..{hi:g} m before its stop line")
+    return text
+
+
 def _save(path: Path, model: TIWM, opt, step: int, history: list, args, autocast: bool) -> None:
     meta = {"step": step, "history": history, "optimizer": opt.state_dict(),
-            "training": {"data": f"synthetic scenes, seeds {TRAIN_SEEDS_FROM}..{TRAIN_SEEDS_FROM + args.train_scenes - 1}, "
-                                 f"{SEQ_LEN} frames at 2 Hz each", "steps": step, "batch_sequences": args.batch,
+            "training": {"data": _data_description(args), "steps": step, "batch_sequences": args.batch,
                          "lr": args.lr, "warmup": args.warmup, "seed": args.seed, "augment": args.augment, "intent_loss": args.intent_loss,
                          "bf16": autocast, "processes": args.ddp,
                          "init": args.init_training}}

@@ -214,7 +214,8 @@ class SceneSample:
 class Simulator:
     """Steps the synthetic world at SIM_HZ."""
 
-    def __init__(self, seed: int = 0, vehicles: int = 16, pedestrians: int = 6, map_polygons: int = 300):
+    def __init__(self, seed: int = 0, vehicles: int = 16, pedestrians: int = 6, map_polygons: int = 300,
+                 ego_before_stop_m: tuple[float, float] | None = None):
         self.rng = np.random.default_rng(seed)
         self.map = build_map(self.rng, map_polygons)
         self.t = 0.0
@@ -223,7 +224,10 @@ class Simulator:
         self._next_id = 1
         self.ego_epoch = 0  # bumps when the ego's route ends and it starts a new one
         ego_path = self.map.paths[int(self.rng.integers(len(self.map.paths)))]
-        ego_s = float(self.rng.uniform(40.0, ego_path.stop_s - 40.0))
+        if ego_before_stop_m is None:  # anywhere on the approach, 40 m from either end
+            ego_s = float(self.rng.uniform(40.0, ego_path.stop_s - 40.0))
+        else:  # near the stop line: the stop, the wait and the start all fall inside a sequence
+            ego_s = ego_path.stop_s - float(self.rng.uniform(*ego_before_stop_m))
         self.ego = _Vehicle(0, ego_path, ego_s, float(self.rng.uniform(4, 10)), float(self.rng.uniform(9, 12)),
                             5.176, 2.297)
         self.vehicles.append(self.ego)
@@ -385,10 +389,11 @@ def _stride(rate_hz: float) -> int:
 
 def generate(seed: int = 0, count: int = 40, rate_hz: float = 2.0, vehicle_id: str = DEFAULT_VEHICLE,
              vehicles: int = 16, pedestrians: int = 6, map_polygons: int = 300,
-             warmup_s: float = 5.0) -> tuple[WorldMap, list[SceneSample]]:
+             warmup_s: float = 5.0, ego_before_stop_m: tuple[float, float] | None = None
+             ) -> tuple[WorldMap, list[SceneSample]]:
     """A scene sequence at `rate_hz` with the ego's ground-truth futures."""
     stride = _stride(rate_hz)
-    sim = Simulator(seed, vehicles, pedestrians, map_polygons)
+    sim = Simulator(seed, vehicles, pedestrians, map_polygons, ego_before_stop_m)
     for _ in range(int(warmup_s * SIM_HZ)):
         sim.step()
     future_stride = int(round(FUTURE_DT * SIM_HZ))

@@ -75,3 +75,19 @@ def test_live_iterator_has_wall_clock_times():
     assert first.header.capture_time_ns == 2 * 10**18
     assert second.header.capture_time_ns - first.header.capture_time_ns == 10**8
     assert first.header.map_id == world.map_id
+
+
+def test_ego_can_start_near_its_stop_line():
+    default = Simulator(seed=7)
+    near = [Simulator(seed=seed, ego_before_stop_m=(15.0, 45.0)) for seed in (7, 8, 9)]
+    assert near[0].ego.path is not default.ego.path or near[0].ego.s != default.ego.s
+    seen = []
+    for sim in near:
+        assert 15.0 <= sim.ego.path.stop_s - sim.ego.s <= 45.0
+        states = set()
+        for _ in range(20 * 20):  # 20 s
+            sim.step()
+            states.add(sim.ego.state)
+        seen.append(states)
+    assert all("wait" in states for states in seen), seen  # each reaches its line and stops
+    assert any("cross" in states for states in seen), seen  # and one, its turn come, pulls away

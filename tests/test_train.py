@@ -39,6 +39,15 @@ def test_data_parallel_with_two_processes(tmp_path):
     assert ck["meta"]["training"]["processes"] == 2 and ck["meta"]["step"] == 2
 
 
+def test_stop_line_sequences_join_the_training_data(tmp_path):
+    res = _train(tmp_path / "s", tmp_path / "cache", "--steps", "1", "--threads", "1", "--stop-line-scenes", "1")
+    assert res.returncode == 0, res.stderr[-2000:]
+    data = torch.load(tmp_path / "s" / "last.pt", weights_only=True)["meta"]["training"]["data"]
+    assert "seeds 5000000..5000000 with the ego spawned 15..45 m before its stop line" in data
+    assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == [
+        "stopline-tiwm-5000000-1x16.npz", "train-tiwm-0-3x16.npz", "val-tiwm-1000000-1x16.npz"]
+
+
 def test_eval_and_viz(tmp_path, int8_bundle):
     bundle, _ = int8_bundle
     out = tmp_path / "eval.json"
