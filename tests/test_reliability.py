@@ -32,6 +32,7 @@ sys.path.insert(0, str(HERE))
 from helpers import bad_payloads, expected_rejection  # noqa: E402
 
 LONG = bool(os.environ.get("TIWM_LONG"))
+DRAIN_S = 5.0  # reading every queued plan frame takes well under a second
 KNOWN_REASONS = {"accepted", "msgpack", "type", "version", "nonfinite", "range", "count", "size"}
 
 
@@ -130,7 +131,9 @@ class Rig:
     def can_plans(self) -> list:
         time.sleep(0.3)
         rx, plans = PlanReceiver(False), []
-        while (m := self.listener.recv(0.05)) is not None:
+        # the sender keeps sending heartbeats every 50 ms, so a quiet bus alone would never end this
+        deadline = time.monotonic() + DRAIN_S
+        while time.monotonic() < deadline and (m := self.listener.recv(0.05)) is not None:
             plans += [v for k, v in rx.feed(m.arbitration_id, bytes(m.data)) if k == "plan"]
         self.can_errors = rx.errors
         return plans
