@@ -174,9 +174,8 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
     if args.stop_line_scenes:
         extra = load_or_make(spec, list(range(STOP_LINE_SEEDS_FROM, STOP_LINE_SEEDS_FROM + args.stop_line_scenes)),
                              SEQ_LEN, args.cache, "stopline", ego_before_stop_m=STOP_LINE_START_M)
-        data = RasterSequences(*(np.concatenate([a, b]) for a, b in
-                                 ((data.frames, extra.frames), (data.futures, extra.futures), (data.valid, extra.valid))),
-                               data.seeds + extra.seeds)
+        data = RasterSequences(np.concatenate([data.frames, extra.frames]), np.concatenate([data.futures, extra.futures]),
+                               np.concatenate([data.valid, extra.valid]), data.seeds + extra.seeds)
     val = load_or_make(spec, list(range(VAL_SEEDS_FROM, VAL_SEEDS_FROM + args.val_scenes)), SEQ_LEN, args.cache, "val")
     f = spec.history.frames
     shard = np.arange(rank, len(data.frames), world)

@@ -15,7 +15,8 @@ from .synthetic import generate
 
 @dataclass
 class RasterSequences:
-    frames: np.ndarray  # [S, T, C, H, W] float32, consecutive frames at the history stride
+    frames: np.ndarray  # [S, T, C, H, W] float32 in [0, 1], consecutive frames at the history stride
+    #                     (tiwm-train's copies hold them as uint8, x255, and convert a batch at a time)
     futures: np.ndarray  # [S, T, P, 2] ego futures of each frame
     valid: np.ndarray  # [S, T] bool: the future is a real continuation
     seeds: list[int]  # one scene seed per sequence
