@@ -73,11 +73,12 @@ def _checkpoint_predictions(path: Path, bev: np.ndarray) -> np.ndarray:
                          for s in tqdm(bev, desc="predicting", leave=False)])
 
 
-def evaluate(spec: Spec, predict, scenes: int, seeds_from: int = EVAL_SEEDS_FROM) -> dict:
+def evaluate(spec: Spec, predict, scenes: int, seeds_from: int = EVAL_SEEDS_FROM, limits=None) -> dict:
     with tqdm(total=scenes, desc="rasterizing held-out scenes", leave=False) as bar:
         seqs = synthetic_sequences(spec, list(range(seeds_from, seeds_from + scenes)), EVAL_FRAMES, progress=bar.update)
     f = spec.history.frames
     pred = predict(seqs.frames)  # [S, W, P, 2]
+    gate = _gate_report(pred, seqs.poses[:, f - 1:], spec.trajectory.dt_s, limits)
     gt, valid = seqs.futures[:, f - 1:], seqs.valid[:, f - 1:]
     pred, gt, scene = pred[valid], gt[valid], np.nonzero(valid)[0]
     result = _metrics(pred, gt)
@@ -87,7 +88,19 @@ def evaluate(spec: Spec, predict, scenes: int, seeds_from: int = EVAL_SEEDS_FROM
     # the trivial baseline a planner must beat: stand still
     result["stand_still_ade_m"] = _metrics(np.zeros_like(gt), gt)["ade_m"]
     result["scenes"] = f"synthetic seeds {seeds_from}..{seeds_from + scenes - 1}, {EVAL_FRAMES} frames at 2 Hz"
+    result["gate"] = gate
     return result
+
+
+def _gate_report(plans: np.ndarray, poses: np.ndarray, dt: float, limits) -> dict:
+    """The plan check and the command gate on every window's plan (classic CAN's resolution)."""
+    from tiwm.io.can_protocol import Protocol
+    from tiwm.safety.gate import Resolution
+    from tiwm.safety.limits import load_limits
+    from tiwm.safety.report import gate_report
+
+    return gate_report(plans.astype(np.float64), poses, dt, limits or load_limits(),
+                       Resolution(**Protocol(False).control_resolution()))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -98,21 +111,27 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenes", type=int, default=200,
                    help="held-out scene sequences (default 200: with 24 the 95 %% interval spans 0.7 m)")
     p.add_argument("--json", type=Path, help="also write the figures to this JSON file")
+    p.add_argument("--vehicle-limits", type=Path, metavar="FILE", help="limits for the plan check and the "
+                   "command gate report (default: the packaged defaults)")
     args = p.parse_args(argv)
     try:
+        from tiwm.safety.limits import load_limits
+
+        limits = load_limits(args.vehicle_limits)
         if args.bundle:
             from tiwm.io.bundle import load_bundle
 
             spec = load_bundle(args.bundle).spec
-            result = evaluate(spec, lambda bev: _bundle_predictions(args.bundle, bev), args.scenes)
+            result = evaluate(spec, lambda bev: _bundle_predictions(args.bundle, bev), args.scenes, limits=limits)
             result["model"] = f"bundle {args.bundle}"
         else:
             from .checkpoint import load_checkpoint
 
             spec = load_checkpoint(args.checkpoint)[0].spec
-            result = evaluate(spec, lambda bev: _checkpoint_predictions(args.checkpoint, bev), args.scenes)
+            result = evaluate(spec, lambda bev: _checkpoint_predictions(args.checkpoint, bev), args.scenes,
+                              limits=limits)
             result["model"] = f"checkpoint {args.checkpoint}"
-    except ValueError as exc:  # BundleError, CheckpointError, SpecError
+    except ValueError as exc:  # BundleError, CheckpointError, SpecError, LimitsError
         print(f"tiwm-eval: error: {exc}", file=sys.stderr)
         return 2
     print(f"{'model':<10}{result['model']}\n{'scenes':<10}{result['scenes']} ({result['windows']} windows)")
@@ -124,6 +143,11 @@ def main(argv: list[str] | None = None) -> int:
     for name, m in result["by_situation"].items():  # where the error comes from
         line = f"ADE {m['ade_m']:.3f} m, FDE {m['fde_m']:.3f} m" if m["windows"] else "none"
         print(f"{name:<10}{line} ({m['windows']} windows)")
+    g = result["gate"]
+    print(f"{'check':<10}{g['plans_invalid']} of {g['plans']} plans fail the plan check "
+          f"({100 * g['invalid_share']:.1f} %){': ' + json.dumps(g['failed_checks']) if g['failed_checks'] else ''}")
+    print(f"{'gate':<10}{g['control_targets_clamped']} of {g['control_targets']} control targets clamped "
+          f"({100 * g['clamped_share']:.1f} %){': ' + json.dumps(g['clamps']) if g['clamps'] else ''}")
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))
     return 0

@@ -8,7 +8,8 @@ With neither, the bus is `virtual` channel `tiwm` (in-process only).
 The sender never stalls the planning loop: the loop hands over packed frames without
 waiting; a thread sends them with a bounded timeout per frame, produces heartbeats and
 control targets on a fixed cycle with fresh counters and CRCs, counts every bus error,
-and reopens the bus with backoff.
+and reopens the bus with backoff. Every control target passes the command gate it is given
+(tiwm.safety.gate) between sampling the plan and packing the frame.
 """
 from __future__ import annotations
 
@@ -95,14 +96,20 @@ class _PendingPlan:
 
 
 class CanSender:
-    """Sends plans as they come, and heartbeat + control target every `cycle_s`."""
+    """Sends plans as they come, and heartbeat + control target every `cycle_s`.
 
-    def __init__(self, protocol: Protocol, bus_factory, status, cycle_s: float = 0.1, send_timeout_s: float = 0.005,
+    `gate` has command(speed, accel, curvature, now) -> a command with speed, accel, curvature
+    and clamped: it bounds every control target before it is packed.
+    """
+
+    def __init__(self, protocol: Protocol, bus_factory, status, gate, cycle_s: float = 0.1,
+                 send_timeout_s: float = 0.005,
                  max_plan_age_s: float = 1.0, actuator_delay_s: float = 0.2, reopen_after: int = 3,
                  backoff_s: tuple[float, float] = (0.1, 2.0)):
         self.proto = protocol
         self._bus_factory = bus_factory
         self._status = status  # callable -> dict for heartbeats
+        self.gate = gate
         self.cycle_s, self.send_timeout_s = cycle_s, send_timeout_s
         self.max_plan_age_s, self.actuator_delay_s = max_plan_age_s, actuator_delay_s
         self.reopen_after, self.backoff_s = reopen_after, backoff_s
@@ -229,9 +236,10 @@ class CanSender:
             self._latest = None
             return
         since_capture = age + p.plan.latency_ms / 1e3
-        speed, accel, curvature = control_target(p.plan.points, p.plan.point_dt, since_capture + self.actuator_delay_s)
-        self._send(self.proto.pack_control(p.plan.plan_seq, p.plan.status, speed, accel, curvature,
-                                           self.actuator_delay_s * 1e3))
+        target = control_target(p.plan.points, p.plan.point_dt, since_capture + self.actuator_delay_s)
+        cmd = self.gate.command(*target, time.monotonic())
+        self._send(self.proto.pack_control(p.plan.plan_seq, p.plan.status, cmd.speed, cmd.accel, cmd.curvature,
+                                           self.actuator_delay_s * 1e3, clamped=bool(cmd.clamped)))
         self.stats.controls_sent += 1
 
     def _run(self) -> None:

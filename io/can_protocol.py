@@ -1,9 +1,10 @@
 """The CAN trajectory protocol: io/tiwm.dbc is the source of truth, read by cantools.
 
-Every frame is E2E-protected in the style of AUTOSAR E2E Profile 1: byte 0 is a CRC-8
-SAE J1850 (poly 0x1D, init 0xFF, xorout 0xFF) over the message's 16-bit data ID (low byte,
-then high byte) followed by bytes 1..DLC-1; bits 8..11 hold a 4-bit alive counter
-(0..14, one per message). The data IDs are the DBC attribute E2EDataID.
+Every frame is protected by AUTOSAR E2E Profile 11 (the profile AUTOSAR defines for CAN),
+DataIDMode BOTH, header at offset 0: byte 0 is the CRC-8 SAE J1850 over the 16-bit data ID
+(low byte, then high byte) and bytes 1..DLC-1; bits 8..11 hold the 4-bit counter (0..14, one
+per message). The data IDs are the DBC attribute E2EDataID. The CRC is computed and checked by
+`autosar-e2e` (an independent implementation of the AUTOSAR E2E library, with a C core).
 
 A plan is a header, (classic only) a source frame, the point frames and a commit frame.
 The commit carries a CRC-32 (IEEE 802.3, zlib.crc32) over bytes 1..DLC-1 of every earlier
@@ -18,32 +19,26 @@ from dataclasses import dataclass, field
 from importlib import resources
 
 import cantools
-import crc
 import numpy as np
+from e2e.p11 import E2E_P11_DATAID_BOTH, e2e_p11_check, e2e_p11_protect
 
-COUNTER_MODULO = 15  # Profile 1: counter values 0..14
+COUNTER_MODULO = 15  # Profile 11: counter values 0..14
 MAX_BAD_COUNTERS = 5  # opendbc: a message is invalid after 5 bad counters in a row
-MAX_DELTA_COUNTER = 3  # Profile 1: a step of 2..3 is accepted with the loss counted; more is a wrong sequence
-STATUS = ("OK", "WARMING", "DEGRADED", "LATE", "STALE", "FAULT")
+MAX_DELTA_COUNTER = 3  # a step of 2..3 is accepted with the loss counted; more is a wrong sequence
+STATUS = ("OK", "WARMING", "DEGRADED", "LATE", "STALE", "FAULT", "INVALID")
 STATE = ("INIT", "WARMING", "ACTIVE", "DEGRADED", "STALE", "FAULT", "STOPPED")
 PRECISION = ("FP32", "INT8", "MIXED")
 
 # Message roles per set. The layouts come from the DBC; only the names are code.
 MESSAGE_SETS = {
-    False: {"control": "TIWM_CONTROL_TARGET", "heartbeat": ("TIWM_HEARTBEAT", "TIWM_HEARTBEAT_INFO"),
+    False: {"control": "TIWM_CONTROL_TARGET",
+            "heartbeat": ("TIWM_HEARTBEAT", "TIWM_HEARTBEAT_INFO", "TIWM_HEARTBEAT_CONFIG"),
             "header": "TIWM_PLAN_HEADER", "source": "TIWM_PLAN_SOURCE", "points": "TIWM_PLAN_POINT",
             "commit": "TIWM_PLAN_COMMIT"},
     True: {"control": "TIWM_FD_CONTROL_TARGET", "heartbeat": ("TIWM_FD_HEARTBEAT",),
            "header": "TIWM_FD_PLAN_HEADER", "source": None, "points": "TIWM_FD_PLAN_POINTS",
            "commit": "TIWM_FD_PLAN_COMMIT"},
 }
-
-_crc8 = crc.Calculator(crc.Crc8.SAEJ1850, optimized=True)  # poly 0x1D, init 0xFF, xorout 0xFF
-# The same CRC as a byte table for the hot path (83 frames a plan): the register update for
-# each byte value, taken from the library's zero-init variant of the same polynomial.
-_zero = crc.Calculator(crc.Crc8.SAEJ1850_ZERO, optimized=True)
-_TABLE = tuple(_zero.checksum(bytes([i])) for i in range(256))
-
 
 class ProtocolError(ValueError):
     pass
@@ -58,18 +53,14 @@ def load_database():
         return cantools.database.load_file(str(path), strict=True)
 
 
-def crc8_j1850(data: bytes) -> int:
-    return _crc8.checksum(data)
+def e2e_protect(data: bytearray, data_id: int) -> None:
+    """Write the Profile 11 CRC into byte 0 (the counter is already in place)."""
+    e2e_p11_protect(data, data_id, data_id_mode=E2E_P11_DATAID_BOTH, increment_counter=False)
 
 
-def e2e_crc(data_id: int, payload: bytes) -> int:
-    """CRC-8 SAE J1850 over data ID (low, high) and bytes 1..n-1 of the frame (table-driven)."""
-    table = _TABLE
-    reg = table[0xFF ^ (data_id & 0xFF)]
-    reg = table[reg ^ (data_id >> 8)]
-    for b in memoryview(payload)[1:]:
-        reg = table[reg ^ b]
-    return reg ^ 0xFF
+def e2e_check(data: bytes, data_id: int) -> bool:
+    """The Profile 11 check of a received frame."""
+    return e2e_p11_check(bytearray(data), data_id, data_id_mode=E2E_P11_DATAID_BOTH)
 
 
 @dataclass
@@ -129,7 +120,7 @@ class Protocol:
         self.counters[name] = (counter + 1) % COUNTER_MODULO
         # values are clipped to the DBC's ranges by the callers, so the cheaper non-strict encode is exact
         data = bytearray(msg.encode({**values, "CRC": 0, "COUNTER": counter}, strict=False))
-        data[0] = e2e_crc(self.data_id[name], data)
+        e2e_protect(data, self.data_id[name])
         return Frame(msg.frame_id, bytes(data), name)
 
     def _clipped(self, name: str, values: dict) -> dict:
@@ -174,31 +165,40 @@ class Protocol:
         frames.append(self.frame(r["commit"], commit))
         return frames
 
+    def control_resolution(self) -> dict[str, float]:
+        """The wire's step of each control signal (the DBC's scale), for the command gate."""
+        msg = self.msgs[self.roles["control"]]
+        return {k: msg.get_signal_by_name(f"TARGET_{k.upper()}").scale for k in ("speed", "accel", "curvature")}
+
     def pack_control(self, plan_seq: int, status: str, speed: float, accel: float, curvature: float,
-                     actuator_delay_ms: float) -> Frame:
+                     actuator_delay_ms: float, clamped: bool = False) -> Frame:
         name = self.roles["control"]
         values = {"STATUS": STATUS.index(status), "PLAN_SEQ": plan_seq & (0xFFFFFFFF if self.fd else 0xFF),
-                  "TARGET_SPEED": float(speed), "TARGET_ACCEL": float(accel), "TARGET_CURVATURE": float(curvature)}
+                  "TARGET_SPEED": float(speed), "TARGET_ACCEL": float(accel), "TARGET_CURVATURE": float(curvature),
+                  "CLAMPED": int(clamped)}
         if self.fd:
             values["ACTUATOR_DELAY"] = float(actuator_delay_ms)
         return self.frame(name, self._clipped(name, values))
 
     def pack_heartbeat(self, state: str, received: int, rejected: int, plans_sent: int, deadline_misses: int,
-                       bundle_hash: str, precision: str, uptime_s: float) -> list[Frame]:
+                       bundle_hash: str, precision: str, uptime_s: float, gate_clamps: int = 0,
+                       limits_hash: str = "") -> list[Frame]:
         common = {"STATE": STATE.index(state), "BUNDLE_HASH": int(bundle_hash[:8] or "0", 16),
-                  "PRECISION": PRECISION.index(precision)}
+                  "PRECISION": PRECISION.index(precision), "LIMITS_HASH": int(limits_hash[:8] or "0", 16)}
         if self.fd:
             m = 0xFFFFFFFF
             name = self.roles["heartbeat"][0]
             return [self.frame(name, self._clipped(name, {
                 **common, "SCENES_RECEIVED": received & m, "SCENES_REJECTED": rejected & m,
-                "PLANS_SENT": plans_sent & m, "DEADLINE_MISSES": deadline_misses & m, "UPTIME": float(uptime_s)}))]
+                "PLANS_SENT": plans_sent & m, "DEADLINE_MISSES": deadline_misses & m, "UPTIME": float(uptime_s),
+                "GATE_CLAMPS": gate_clamps & m}))]
         m = 0xFFFF
-        hb, info = self.roles["heartbeat"]
+        hb, info, config = self.roles["heartbeat"]
         return [self.frame(hb, {"STATE": common["STATE"], "SCENES_RECEIVED": received & m,
                                 "SCENES_REJECTED": rejected & m, "PLANS_SENT": plans_sent & m}),
                 self.frame(info, {"PRECISION": common["PRECISION"], "FD": 0, "DEADLINE_MISSES": deadline_misses & m,
-                                  "BUNDLE_HASH": common["BUNDLE_HASH"]})]
+                                  "BUNDLE_HASH": common["BUNDLE_HASH"]}),
+                self.frame(config, {"GATE_CLAMPS": gate_clamps & m, "LIMITS_HASH": common["LIMITS_HASH"]})]
 
 
 def plan_crc(frames: list[Frame]) -> int:
@@ -285,7 +285,7 @@ class PlanReceiver:
         if len(data) != msg.length:
             self._error("length")
             return []
-        if data[0] != e2e_crc(self.proto.data_id[name], data):
+        if not e2e_check(data, self.proto.data_id[name]):
             self._error("crc")
             return []
         if not self._check_counter(name, data[1] & 0x0F):

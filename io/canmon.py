@@ -1,7 +1,9 @@
 """tiwm-canmon: decode plans and heartbeats live (or from a log) with the project's DBC.
 
-Checks every frame's CRC and alive counter, accepts a plan only when whole and intact,
-and reports losses and corruption as counts. It can record with python-can's log writers
+Checks every frame's CRC and alive counter (AUTOSAR E2E Profile 11), accepts a plan only
+when whole and intact, and reports losses and corruption as counts. With --vehicle-limits it
+also checks every control target against the limits and their rates, independently of the
+runtime's command gate, and counts each violation. It can record with python-can's log writers
 (.blf, .asc, ...) and decode such a log offline with --replay.
 """
 from __future__ import annotations
@@ -19,9 +21,22 @@ from .can_protocol import STATE, PlanReceiver
 from .signals import stop_event
 
 
-def _summary(rx: PlanReceiver, heartbeats: int, controls: int) -> dict:
-    return {"frames_ok": rx.frames_ok, "plans": rx.plans, "heartbeats": heartbeats, "controls": controls,
-            "lost_frames": rx.lost_frames, "errors": dict(sorted(rx.errors.items()))}
+def _checker(path: Path | None):
+    if path is None:
+        return None
+    from tiwm.safety.gate import ControlChecker
+    from tiwm.safety.limits import load_limits
+
+    return ControlChecker(load_limits(path))
+
+
+def _summary(rx: PlanReceiver, heartbeats: int, controls: int, checker) -> dict:
+    out = {"frames_ok": rx.frames_ok, "plans": rx.plans, "heartbeats": heartbeats, "controls": controls,
+           "lost_frames": rx.lost_frames, "errors": dict(sorted(rx.errors.items()))}
+    if checker is not None:
+        out["limit_checks"] = checker.checked
+        out["limit_violations"] = dict(sorted(checker.violations.items()))
+    return out
 
 
 def _describe(kind: str, value, fmt_json: bool) -> str:
@@ -31,6 +46,10 @@ def _describe(kind: str, value, fmt_json: bool) -> str:
                                "status": value.status, "latency_ms": value.latency_ms,
                                "points": value.points.round(2).tolist()})
         return json.dumps({"event": kind, **{k: (float(v) if isinstance(v, float) else v) for k, v in value.items()}})
+    if kind == "control":
+        return (f"control  plan {value['PLAN_SEQ']:5d} speed {value['TARGET_SPEED']:6.2f} m/s accel "
+                f"{value['TARGET_ACCEL']:6.2f} m/s^2 curvature {value['TARGET_CURVATURE']:7.4f} 1/m"
+                f"{'  CLAMPED' if value.get('CLAMPED') else ''}")
     if kind == "plan":
         p = value.points
         return (f"plan {value.plan_seq:5d} scene {value.scene_seq} {value.status:<8} latency {value.latency_ms:6.1f} ms"
@@ -51,12 +70,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", action="store_true", help="print one JSON object per event")
     p.add_argument("--quiet", action="store_true", help="print only the final summary")
     p.add_argument("--heartbeats", action="store_true", help="print heartbeats too")
+    p.add_argument("--controls", action="store_true", help="print control targets too")
+    p.add_argument("--vehicle-limits", type=Path, metavar="FILE",
+                   help="check every control target against these limits (tiwm.safety), count violations")
     p.add_argument("--duration", type=float, help="stop after S seconds")
     p.add_argument("--count", type=int, help="stop after N plans")
     args = p.parse_args(argv)
     stop = stop_event()
     rx = PlanReceiver(fd=args.fd)
     heartbeats = controls = 0
+    try:
+        checker = _checker(args.vehicle_limits)
+    except ValueError as exc:
+        print(f"tiwm-canmon: error: vehicle limits: {exc}", file=sys.stderr)
+        return 2
 
     def handle(msg: can.Message) -> None:
         nonlocal heartbeats, controls
@@ -65,7 +92,12 @@ def main(argv: list[str] | None = None) -> int:
         for kind, value in rx.feed(msg.arbitration_id, bytes(msg.data), msg.timestamp):
             heartbeats += kind == "heartbeat"
             controls += kind == "control"
-            if args.quiet or (kind == "heartbeat" and not args.heartbeats) or kind == "control":
+            if kind == "control":
+                value["timestamp"] = msg.timestamp
+                if checker is not None:
+                    value["violations"] = checker.feed(value["TARGET_SPEED"], value["TARGET_ACCEL"],
+                                                       value["TARGET_CURVATURE"], msg.timestamp)
+            if args.quiet or (kind == "heartbeat" and not args.heartbeats) or (kind == "control" and not args.controls):
                 continue
             line = _describe(kind, value, args.json)
             if line:
@@ -98,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         print(f"tiwm-canmon: error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
-    summary = _summary(rx, heartbeats, controls)
+    summary = _summary(rx, heartbeats, controls, checker)
     print(json.dumps({"event": "summary", **summary}) if args.json else f"tiwm-canmon: summary {json.dumps(summary)}",
           flush=True)
     return 0

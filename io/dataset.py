@@ -20,6 +20,7 @@ class RasterSequences:
     futures: np.ndarray  # [S, T, P, 2] ego futures of each frame
     valid: np.ndarray  # [S, T] bool: the future is a real continuation
     seeds: list[int]  # one scene seed per sequence
+    poses: np.ndarray | None = None  # [S, T, 4] capture time (s) and the ego's world pose (x, y, yaw) per frame
 
     def windows(self, frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Every history window of `frames` frames: (bev [W, F, C, H, W], future [W, P, 2], valid [W])."""
@@ -38,6 +39,7 @@ def synthetic_sequences(spec: Spec, seeds: list[int], length: int, progress=None
     frames = np.zeros((len(seeds), length, *spec.raster_shape), np.float32)
     futures = np.zeros((len(seeds), length, spec.trajectory.points, 2), np.float32)
     valid = np.zeros((len(seeds), length), bool)
+    poses = np.zeros((len(seeds), length, 4), np.float64)
     rz = Rasterizer(spec)
     for i, seed in enumerate(seeds):
         world_map, samples = generate(seed=seed, count=length, rate_hz=rate, **world)
@@ -46,6 +48,8 @@ def synthetic_sequences(spec: Spec, seeds: list[int], length: int, progress=None
             rz.rasterize(sample.scene, out=frames[i, j])
             futures[i, j] = sample.future[: spec.trajectory.points]
             valid[i, j] = sample.future_valid
+            e = sample.scene.ego
+            poses[i, j] = (sample.scene.header.capture_time_ns / 1e9, e.x, e.y, e.yaw)
         if progress is not None:
             progress(1)
-    return RasterSequences(frames, futures, valid, list(seeds))
+    return RasterSequences(frames, futures, valid, list(seeds), poses)

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import msgspec
 
-PLAN_VERSION = 1
+PLAN_VERSION = 2
 
 
 class PlanMessage(msgspec.Struct, forbid_unknown_fields=True):
@@ -11,7 +11,7 @@ class PlanMessage(msgspec.Struct, forbid_unknown_fields=True):
     plan_seq: int
     scene_seq: int  # frame id: the newest scene in the history
     capture_time_ns: int
-    status: str  # OK / DEGRADED / LATE (CAN status names)
+    status: str  # OK / DEGRADED / LATE / INVALID (CAN status names)
     points: bytes  # float32 LE (x, y) pairs, m, ego frame of the scene, at dt, 2dt, ...
     headings: bytes  # float32 LE, rad, per point (median method)
     point_dt: float
@@ -20,6 +20,7 @@ class PlanMessage(msgspec.Struct, forbid_unknown_fields=True):
     stages_ms: dict[str, float]  # decode, raster, encode, plan, post
     outliers_replaced: int
     bundle_hash: str
+    failed_checks: list[str]  # the plan check's findings (status INVALID when any)
 
 
 class StatusMessage(msgspec.Struct, forbid_unknown_fields=True):
@@ -33,6 +34,10 @@ class StatusMessage(msgspec.Struct, forbid_unknown_fields=True):
     precision: str
     last_plan_seq: int
     uptime_s: float
+    plan_check: dict[str, int]  # plans that failed each check of the plan check
+    gate_clamps: dict[str, int]  # control targets the command gate changed, by what it changed
+    limits: dict  # the vehicle limits in force (the limits file's values)
+    limits_hash: str
 
 
 _enc = msgspec.msgpack.Encoder()

@@ -15,6 +15,8 @@ from tiwm.io.can_bus import CanSender, add_can_args, bus_kwargs, open_bus
 from tiwm.io.can_protocol import Protocol
 from tiwm.io.signals import stop_event
 from tiwm.io.transport import TransportError, add_zenoh_args, config_from_args, open_session
+from tiwm.safety.gate import CommandGate, Resolution
+from tiwm.safety.limits import LimitsError, load_limits
 
 from .engine import Engine, ThreadConfig
 from .loop import DEFAULT_BUDGET_MS, STAGES, Runtime, RuntimeConfig
@@ -34,8 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"latency budget from scene arrival to plan ready (default {DEFAULT_BUDGET_MS:g} ms)")
     p.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads (default 2)")
     p.add_argument("--spin", action="store_true", help="let ONNX Runtime threads spin between ops (see README)")
-    p.add_argument("--actuator-delay-ms", type=float, default=200.0,
-                   help="control targets are sampled at now + this delay (default 200 ms)")
+    p.add_argument("--vehicle-limits", type=Path, metavar="FILE",
+                   help="vehicle limits (.toml or .json) for the plan check and the command gate; "
+                   "default: the packaged conservative passenger-car limits (docs/safety.md)")
     p.add_argument("--max-plan-age-ms", type=float, default=1000.0,
                    help="never send a control target from a plan older than this (default 1000 ms)")
     p.add_argument("--max-rate", type=float, default=20.0, help="highest scene rate the ring is sized for (Hz)")
@@ -71,6 +74,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"tiwm-runtime: error: refusing bundle: {exc}", file=sys.stderr)
         return 2
     try:
+        limits = load_limits(args.vehicle_limits)
+    except LimitsError as exc:
+        print(f"tiwm-runtime: error: vehicle limits: {exc}", file=sys.stderr)
+        return 2
+    try:
         session = open_session(config_from_args(args))
     except TransportError as exc:
         print(f"tiwm-runtime: error: {exc}", file=sys.stderr)
@@ -78,10 +86,12 @@ def main(argv: list[str] | None = None) -> int:
     proto = Protocol(fd=args.fd)
     kw = bus_kwargs(args)
     runtime_ref: list[Runtime] = []
-    sender = CanSender(proto, lambda: open_bus(kw), lambda: runtime_ref[0].heartbeat(),
-                       actuator_delay_s=args.actuator_delay_ms / 1e3, max_plan_age_s=args.max_plan_age_ms / 1e3)
+    gate = CommandGate(limits, Resolution(**proto.control_resolution()))
+    sender = CanSender(proto, lambda: open_bus(kw), lambda: runtime_ref[0].heartbeat(), gate,
+                       actuator_delay_s=limits.actuator.delay_s, max_plan_age_s=args.max_plan_age_ms / 1e3)
     runtime = Runtime(engine, session, sender, proto,
-                      RuntimeConfig(vehicle=args.vehicle, budget_ms=args.budget_ms, max_rate_hz=args.max_rate), log)
+                      RuntimeConfig(vehicle=args.vehicle, budget_ms=args.budget_ms, max_rate_hz=args.max_rate,
+                                    limits=limits), log)
     runtime_ref.append(runtime)
     sender.start()
     if args.duration:
@@ -92,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
                          daemon=True).start()
     log(f"tiwm-runtime: bundle {bundle.root} ({bundle.precision}, {bundle.short_hash}"
         f"{', signature valid' if args.trusted_key else ''}), "
-        f"CAN {kw.get('interface', 'configured')} {'FD' if args.fd else 'classic'}, budget {args.budget_ms:g} ms")
+        f"CAN {kw.get('interface', 'configured')} {'FD' if args.fd else 'classic'}, budget {args.budget_ms:g} ms, "
+        f"vehicle limits {limits.name!r} ({limits.short_hash})")
     try:
         runtime.run(stop)
     finally:

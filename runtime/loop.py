@@ -21,13 +21,15 @@ from tiwm.io.can_protocol import Plan
 from tiwm.io.raster import Rasterizer
 from tiwm.io.scene import SceneError, SceneOrder, decode_scene, points_to_bytes
 from tiwm.io.transport import BoundedSubscriber, Keys
+from tiwm.safety.limits import VehicleLimits, load_limits
+from tiwm.safety.plan_check import DEVIATION_BASE_S, PlanPose, check_plan
 
 from .maps import MapCache
 from .postprocess import InvalidPlan, postprocess
 from .records import PlanRecords
 from .ring import TokenRing
 
-STAGES = ("decode", "raster", "encode", "plan", "post", "pack", "send")
+STAGES = ("decode", "raster", "encode", "plan", "post", "check", "pack", "send")
 DEFAULT_BUDGET_MS = 25.0
 STALE_PERIODS = 3  # watchdog: no scene for this many expected periods -> STALE
 RESET_PERIODS = 3  # a capture-time gap longer than this many periods resets the ring
@@ -46,6 +48,7 @@ class RuntimeConfig:
     warmup_runs: int = 5
     freeze_gc: bool = True
     keep_records: int = 100_000
+    limits: VehicleLimits = field(default_factory=load_limits)
 
 
 @dataclass
@@ -57,6 +60,8 @@ class Counters:
     resets: int = 0
     faults: int = 0
     outliers_replaced: int = 0
+    invalid: int = 0  # plans sent flagged INVALID (failed the plan check)
+    plan_check: dict = field(default_factory=dict)  # failed checks, by check
 
     def reject(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
@@ -98,6 +103,7 @@ class Runtime:
         self.drop_ratio = 0.0
         self._last_arrival: float | None = None  # the watchdog starts with the first scene
         self._plan_seq = 0
+        self._last_valid: tuple[np.ndarray, PlanPose] | None = None  # the plan check's reference
         self._started = time.monotonic()
         self._next_status = 0.0
         self.maps = MapCache(session, self.keys.map, log)  # fetched off this thread: never stalls a tick
@@ -114,7 +120,8 @@ class Runtime:
         """What the CAN heartbeat carries (called from the sender thread)."""
         return {"state": self.state, "received": self.sub.received,
                 "rejected": sum(self.counters.rejected.values()), "deadline_misses": self.counters.late,
-                "bundle_hash": self.bundle_hash, "precision": self.precision}
+                "bundle_hash": self.bundle_hash, "precision": self.precision,
+                "gate_clamps": self.sender.gate.commands_clamped, "limits_hash": self.cfg.limits.short_hash}
 
     def counter_snapshot(self) -> dict[str, int]:
         c = self.counters
@@ -122,7 +129,9 @@ class Runtime:
                 "rejected": sum(c.rejected.values()), "unplanned": sum(c.unplanned.values()), "planned": c.planned,
                 "late": c.late, "plans_sent": self.sender.stats.plans_sent,
                 "plans_failed": self.sender.stats.plans_failed, "plans_superseded": self.sender.stats.plans_superseded,
-                "plans_expired": self.sender.stats.plans_expired, "resets": c.resets, "faults": c.faults,
+                "plans_expired": self.sender.stats.plans_expired, "plans_invalid": c.invalid,
+                "controls_sent": self.sender.stats.controls_sent,
+                "controls_clamped": self.sender.gate.commands_clamped, "resets": c.resets, "faults": c.faults,
                 "restarts": self.order.restarts, "resyncs": self.order.resyncs,
                 "can_frames_failed": self.sender.stats.frames_failed, "can_reopens": self.sender.stats.reopens,
                 **{f"unplanned_{k}": v for k, v in c.unplanned.items()}}
@@ -131,7 +140,9 @@ class Runtime:
         msg = plan_msg.StatusMessage(
             version=plan_msg.PLAN_VERSION, state=self.state, time_ns=time.time_ns(), counters=self.counter_snapshot(),
             rejected=dict(self.counters.rejected), drop_ratio=self.drop_ratio, bundle_hash=self.bundle_hash,
-            precision=self.precision, last_plan_seq=self._plan_seq - 1, uptime_s=time.monotonic() - self._started)
+            precision=self.precision, last_plan_seq=self._plan_seq - 1, uptime_s=time.monotonic() - self._started,
+            plan_check=dict(self.counters.plan_check), gate_clamps=dict(self.sender.gate.clamps),
+            limits=self.cfg.limits.to_dict(), limits_hash=self.cfg.limits.short_hash)
         try:
             self.status_pub.put(plan_msg.encode(msg))
         except Exception:  # a closing session must not take the loop down
@@ -143,6 +154,7 @@ class Runtime:
             self.state = state
             if state in ("STALE", "FAULT", "WARMING"):
                 self.sender.withdraw()
+                self._last_valid = None
 
     def _fault(self, reason: str, message: str) -> None:
         self.counters.faults += 1
@@ -185,6 +197,7 @@ class Runtime:
                 self.ring.clear()
                 c.resets += 1
                 self._periods.clear()
+                self._last_valid = None
             else:
                 missed = max(0, round(gap_s / period) - 1)
                 for _ in range(missed):
@@ -214,17 +227,29 @@ class Runtime:
         try:
             raw = self.engine.plan(history)
             sw.lap("plan")
-            points, headings, replaced = postprocess(raw, self.spec.trajectory.dt_s)
+            points, headings, replaced = postprocess(raw)
         except InvalidPlan as exc:
             return self._fault("invalid_plan", f"plan rejected: {exc}")
         except Exception as exc:  # ORT failure: count, fault, keep serving
             return self._fault("inference_error", f"planner failed: {exc}")
         sw.lap("post")
+        # --- the plan's own physics: a plan that fails is sent flagged INVALID, never as OK -------
+        dt = self.spec.trajectory.dt_s
+        pose = PlanPose(h.capture_time_ns, scene.ego.x, scene.ego.y, scene.ego.yaw)
+        reference = self._last_valid
+        if reference is not None and h.capture_time_ns - reference[1].capture_time_ns > DEVIATION_BASE_S * 1e9:
+            reference = None
+        failed = check_plan(points, dt, self.cfg.limits.plan_check, pose, reference)
+        for v in failed:
+            c.plan_check[v.check] = c.plan_check.get(v.check, 0) + 1
+        if not failed:
+            self._last_valid = (points, pose)
+        sw.lap("check")
         ready_ns = time.monotonic_ns()
         latency_ms = (ready_ns - arrival_ns) / 1e6
         late = latency_ms > self.cfg.budget_ms
-        degraded = self.drop_ratio > DEGRADE_DROP_RATIO
-        status = "LATE" if late else ("DEGRADED" if degraded else "OK")
+        degraded = self.drop_ratio > DEGRADE_DROP_RATIO or bool(failed)
+        status = "INVALID" if failed else "LATE" if late else ("DEGRADED" if degraded else "OK")
         plan = Plan(self._plan_seq, h.seq, h.capture_time_ns, status, points, self.spec.trajectory.dt_s, latency_ms)
         frames = self.proto.pack_plan(plan)
         sw.lap("pack")
@@ -232,6 +257,7 @@ class Runtime:
         sw.lap("send")
         c.planned += 1
         c.late += late
+        c.invalid += bool(failed)
         c.outliers_replaced += replaced
         self._set_state("DEGRADED" if degraded else "ACTIVE")
         frame_age_ms = (time.time_ns() - h.capture_time_ns) / 1e6
@@ -240,7 +266,7 @@ class Runtime:
             status=status, points=points_to_bytes(points), headings=np.asarray(headings, "<f4").tobytes(),
             point_dt=self.spec.trajectory.dt_s, latency_ms=latency_ms, frame_age_ms=frame_age_ms,
             stages_ms={k: round(v, 4) for k, v in sw.ms.items()}, outliers_replaced=replaced,
-            bundle_hash=self.bundle_hash)
+            bundle_hash=self.bundle_hash, failed_checks=[str(v) for v in failed])
         try:
             self.plan_pub.put(plan_msg.encode(msg))
         except Exception:

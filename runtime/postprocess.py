@@ -1,18 +1,17 @@
 """Post-processing of a planned trajectory: outlier filtering and heading by a median method
-(the paper keeps post-processing to these two for a downstream LQR), plus validation."""
+(the paper keeps post-processing to these two for a downstream LQR). A non-finite output is
+refused here; the plan's physics are judged afterwards by tiwm.safety.plan_check."""
 from __future__ import annotations
 
 import numpy as np
 
 WINDOW = 5  # points (0.5 s at 0.1 s) for the median filters
 OUTLIER_M = 1.0  # a point this far from its median-filtered position is replaced
-MAX_ABS_M = 300.0  # beyond the CAN range and any 8 s drive
-MAX_SPEED_MPS = 60.0
 MIN_STEP_M = 0.02  # shorter steps have no usable direction: hold the previous heading
 
 
 class InvalidPlan(ValueError):
-    """A model output that must not be sent (NaN/Inf, out of range, impossible speed)."""
+    """A model output that cannot be sent at all (NaN or Inf)."""
 
 
 def _median_filter(values: np.ndarray, window: int) -> np.ndarray:
@@ -22,14 +21,9 @@ def _median_filter(values: np.ndarray, window: int) -> np.ndarray:
     return np.median(stacked, axis=-1)
 
 
-def validate(points: np.ndarray, dt: float) -> None:
+def validate(points: np.ndarray) -> None:
     if not np.isfinite(points).all():
         raise InvalidPlan("trajectory has NaN or Inf")
-    if np.abs(points).max() > MAX_ABS_M:
-        raise InvalidPlan(f"trajectory leaves +-{MAX_ABS_M:.0f} m")
-    steps = np.linalg.norm(np.diff(np.vstack([[0.0, 0.0], points]), axis=0), axis=1)
-    if steps.max() / dt > MAX_SPEED_MPS:
-        raise InvalidPlan(f"trajectory implies {steps.max() / dt:.0f} m/s")
 
 
 def filter_outliers(points: np.ndarray) -> tuple[np.ndarray, int]:
@@ -56,8 +50,8 @@ def headings(points: np.ndarray) -> np.ndarray:
     return _median_filter(np.unwrap(held), WINDOW)
 
 
-def postprocess(points: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, int]:
+def postprocess(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     pts = np.asarray(points, np.float64)
-    validate(pts, dt)
+    validate(pts)
     pts, replaced = filter_outliers(pts)
     return pts, headings(pts), replaced

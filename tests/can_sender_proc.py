@@ -9,6 +9,8 @@ import numpy as np
 
 from tiwm.io.can_bus import CanSender, open_bus
 from tiwm.io.can_protocol import Plan, Protocol
+from tiwm.safety.gate import CommandGate, Resolution
+from tiwm.safety.limits import load_limits
 
 
 def main() -> None:
@@ -17,7 +19,8 @@ def main() -> None:
     kw = {"interface": iface, "channel": channel, "fd": fd}
     status = {"state": "ACTIVE", "received": 0, "rejected": 0, "deadline_misses": 0, "bundle_hash": "00c0ffee",
               "precision": "FP32"}
-    sender = CanSender(proto, lambda: open_bus(kw), lambda: dict(status))
+    sender = CanSender(proto, lambda: open_bus(kw), lambda: dict(status),
+                       CommandGate(load_limits(), Resolution(**proto.control_resolution())))
     sender.start()
     time.sleep(1.0)  # let the monitor join the group
     rng = np.random.default_rng(0)

@@ -15,8 +15,9 @@ import pytest
 
 from tiwm.io.netns import namespace_unavailable, run_in_namespace
 from tiwm.io.can_bus import CanSender, bus_kwargs, open_bus
-from tiwm.io.can_protocol import (COUNTER_MODULO, MESSAGE_SETS, Plan, PlanReceiver, Protocol, bus_load, crc8_j1850,
-                                  dbc_path, e2e_crc, plan_crc)
+from tiwm.io.can_protocol import COUNTER_MODULO, MESSAGE_SETS, Plan, PlanReceiver, Protocol, bus_load, dbc_path, plan_crc
+from tiwm.safety.gate import CommandGate, Resolution
+from tiwm.safety.limits import load_limits
 
 HERE = Path(__file__).parent
 
@@ -59,29 +60,50 @@ def test_dbc_loads_strictly_and_round_trips_every_message():
                 assert decoded[k] == pytest.approx(v, abs=msg.get_signal_by_name(k).scale / 2)
 
 
-def _crc8_bitwise(data: bytes) -> int:
-    """An independent, bit-by-bit CRC-8 SAE J1850: poly 0x1D, init 0xFF, xorout 0xFF."""
-    reg = 0xFF
-    for byte in data:
-        reg ^= byte
-        for _ in range(8):
-            reg = ((reg << 1) ^ 0x1D) & 0xFF if reg & 0x80 else (reg << 1) & 0xFF
-    return reg ^ 0xFF
+def test_heartbeat_test_vector_is_autosar_profile_11():
+    """The README's vector, checked by autosar-e2e (an independent AUTOSAR E2E implementation)."""
+    from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_check
+    from e2e.p11 import E2E_P11_DATAID_BOTH, e2e_p11_check, e2e_p11_protect
 
-
-def test_crc8_sae_j1850_vectors():
-    # The standard check value and an E2E frame anyone can recompute by hand (README).
-    assert crc8_j1850(b"123456789") == 0x4B == _crc8_bitwise(b"123456789")
-    rnd = random.Random(0)
-    for _ in range(200):
-        data = bytes(rnd.randrange(256) for _ in range(rnd.randrange(1, 66)))
-        assert crc8_j1850(data) == _crc8_bitwise(data)
-    assert e2e_crc(0x5402, bytes(8)) == _crc8_bitwise(bytes([0x02, 0x54]) + bytes(7))
     proto = Protocol(False)
     hb = proto.pack_heartbeat("ACTIVE", 1, 0, 1, 0, "deadbeef", "FP32", 0.0)[0]
     # TIWM_HEARTBEAT, data ID 0x5402, counter 0, STATE=ACTIVE(2), 1 received, 0 rejected, 1 plan sent
     assert hb.data[1:].hex() == "20010000000100"
-    assert hb.data[0] == _crc8_bitwise(bytes([0x02, 0x54]) + hb.data[1:]) == 0x75
+    assert hb.data.hex() == "0920010000000100"
+    assert e2e_p11_check(bytearray(hb.data), 0x5402, data_id_mode=E2E_P11_DATAID_BOTH)
+    assert e2e_p01_check(bytearray(hb.data), 0x5402, data_id_mode=E2E_P01_DATAID_BOTH)  # P01 agrees here
+    ref = bytearray(8)
+    ref[1:] = hb.data[1:]
+    e2e_p11_protect(ref, 0x5402, data_id_mode=E2E_P11_DATAID_BOTH, increment_counter=False)
+    assert bytes(ref) == hb.data
+
+
+@pytest.mark.parametrize("fd", [False, True])
+def test_every_message_agrees_with_the_e2e_library_bit_for_bit(fd):
+    """CRC, data-ID mode and counter of every message of the set, against autosar-e2e's Profile 11:
+    each frame passes its check, and the library's own counter increment on the message's previous
+    frame, with the new frame's data, reproduces the new frame exactly."""
+    from e2e.p11 import E2E_P11_DATAID_BOTH, e2e_p11_check, e2e_p11_protect
+
+    proto = Protocol(fd)
+    frames = []
+    for i in range(40):  # more than two counter wraps for every periodic message
+        frames += proto.pack_heartbeat("ACTIVE", i, 0, i, 0, "deadbeef", "INT8", i * 0.1, i, "bda8edde")
+        frames.append(proto.pack_control(i, "OK", 5.0, 0.1, 0.01, 200.0, clamped=bool(i % 2)))
+        if i < 4:
+            frames += proto.pack_plan(_plan(i))
+    seen, last = set(), {}
+    for f in frames:
+        data_id = proto.data_id[f.name]
+        assert e2e_p11_check(bytearray(f.data), data_id, data_id_mode=E2E_P11_DATAID_BOTH), f.name
+        if f.name in last:
+            again = bytearray(f.data)
+            again[1] = (again[1] & 0xF0) | (last[f.name][1] & 0x0F)  # the previous counter
+            e2e_p11_protect(again, data_id, data_id_mode=E2E_P11_DATAID_BOTH, increment_counter=True)
+            assert bytes(again) == f.data, f.name
+        last[f.name] = f.data
+        seen.add(f.name)
+    assert seen == set(proto.msgs)
 
 
 @pytest.mark.parametrize("fd", [False, True])
@@ -180,6 +202,10 @@ class _FlakyBus(can.BusABC):
         return None, False
 
 
+def _gate(proto: Protocol) -> CommandGate:
+    return CommandGate(load_limits(), Resolution(**proto.control_resolution()))
+
+
 def _status():
     return {"state": "ACTIVE", "received": 1, "rejected": 0, "deadline_misses": 0, "bundle_hash": "01234567",
             "precision": "FP32"}
@@ -193,7 +219,7 @@ def test_sender_facing_a_bus_that_raises_keeps_going_and_counts():
         return buses[-1]
 
     proto = Protocol(False)
-    sender = CanSender(proto, factory, _status, cycle_s=0.02, backoff_s=(0.01, 0.05))
+    sender = CanSender(proto, factory, _status, _gate(proto), cycle_s=0.02, backoff_s=(0.01, 0.05))
     sender.start()
     t0 = time.perf_counter()
     for i in range(5):
@@ -217,7 +243,7 @@ def test_sender_survives_a_closed_real_bus_and_reopens():
     kw = {"interface": "virtual", "channel": "tiwm-test-closed"}
     listener = can.Bus(**kw)
     proto = Protocol(False)
-    sender = CanSender(proto, lambda: open_bus(kw), _status, cycle_s=0.02, backoff_s=(0.01, 0.05))
+    sender = CanSender(proto, lambda: open_bus(kw), _status, _gate(proto), cycle_s=0.02, backoff_s=(0.01, 0.05))
     sender.start()
     time.sleep(0.1)
     sender._bus.shutdown()  # the bus closes under the sender (interface gone)
@@ -238,7 +264,7 @@ def test_sender_survives_a_closed_real_bus_and_reopens():
 def test_expired_plan_is_never_sent():
     bus = _FlakyBus(0)
     proto = Protocol(False)
-    sender = CanSender(proto, lambda: bus, _status, cycle_s=0.02, max_plan_age_s=0.05)
+    sender = CanSender(proto, lambda: bus, _status, _gate(proto), cycle_s=0.02, max_plan_age_s=0.05)
     sender.start()
     plan = _plan(1)
     sender.submit(plan, proto.pack_plan(plan), time.monotonic() - 1.0)  # ready a second ago

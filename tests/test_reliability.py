@@ -90,6 +90,10 @@ def test_random_bytes_never_crash_the_decoder(data):
         assert exc.reason in KNOWN_REASONS
 
 
+from tiwm.safety.gate import CommandGate, Resolution  # noqa: E402
+from tiwm.safety.limits import load_limits  # noqa: E402
+
+
 # --- the loop under faults, with real ONNX Runtime, a real Zenoh session and a real CAN bus -----------
 class Rig:
     """A Runtime wired to real parts; scenes are fed straight into its tick()."""
@@ -104,7 +108,8 @@ class Rig:
         self.listener = can.Bus(interface="virtual", channel=channel)
         self.proto = Protocol(False)
         kw = {"interface": "virtual", "channel": channel}
-        self.sender = CanSender(self.proto, lambda: open_bus(kw), lambda: self.runtime.heartbeat(), cycle_s=0.05)
+        gate = CommandGate(load_limits(), Resolution(**self.proto.control_resolution()))
+        self.sender = CanSender(self.proto, lambda: open_bus(kw), lambda: self.runtime.heartbeat(), gate, cycle_s=0.05)
         self.runtime = Runtime(Engine(load_bundle(bundle_dir)), self.session, self.sender, self.proto,
                                RuntimeConfig(vehicle="ego", budget_ms=budget_ms, freeze_gc=False), log=lambda m: None)
         self.runtime.warm_up()

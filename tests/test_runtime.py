@@ -77,7 +77,7 @@ def test_router_that_starts_after_the_runtime_is_reached(fp32_bundle):
                 stop(pub, 20)
                 sub.undeclare()
             assert plans[0].scene_seq == 15 and plans[0].latency_ms > 0
-            assert set(plans[0].stages_ms) == {"decode", "raster", "encode", "plan", "post", "pack", "send"}
+            assert set(plans[0].stages_ms) == {"decode", "raster", "encode", "plan", "post", "check", "pack", "send"}
         finally:
             stop(router)
     finally:
@@ -107,7 +107,7 @@ def test_postprocess_filters_outliers_and_takes_median_headings():
     straight = np.stack([10 * t, np.zeros_like(t)], axis=1)
     spiked = straight.copy()
     spiked[40, 1] = 3.0
-    pts, hdg, replaced = postprocess(spiked, 0.1)
+    pts, hdg, replaced = postprocess(spiked)
     assert replaced == 1 and abs(pts[40, 1]) < 1e-9
     assert np.allclose(hdg, 0.0, atol=1e-9)
     arc = np.stack([20 * np.sin(t / 4), 20 * (1 - np.cos(t / 4))], axis=1)  # 5 m/s on a 20 m radius
@@ -116,9 +116,7 @@ def test_postprocess_filters_outliers_and_takes_median_headings():
     still = np.zeros((80, 2))
     assert np.allclose(headings(still), 0.0)
     with pytest.raises(InvalidPlan, match="NaN"):
-        postprocess(np.full((80, 2), np.nan), 0.1)
-    with pytest.raises(InvalidPlan, match="m/s"):
-        postprocess(straight + np.where(t[:, None] > 1.0, [10.0, 0.0], 0.0), 0.1)  # a 10 m jump in 0.1 s
+        postprocess(np.full((80, 2), np.nan))
 
 
 def test_plan_records_keep_the_newest_in_constant_memory():

@@ -50,7 +50,7 @@ def _offline_plans(bundle_dir, scenes, seed):
     for k in range(15, len(scenes)):
         hist = np.stack([tokens[k - o] for o in HISTORY_OFFSETS])[None]
         traj = plan.run(None, {"tokens": hist})[0][0]
-        out[scenes[k].header.seq] = Protocol().quantize(postprocess(traj, 0.1)[0])
+        out[scenes[k].header.seq] = Protocol().quantize(postprocess(traj)[0])
     return out
 
 

@@ -1,0 +1,143 @@
+"""Vehicle limits: a versioned TOML (or JSON) file, validated with the path of every bad field.
+
+The defaults (`vehicle_limits.toml` beside this module) are conservative passenger-car values;
+their sources are named in the file and in docs/safety.md.
+"""
+from __future__ import annotations
+
+import hashlib
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Literal
+
+import msgspec
+import numpy as np
+
+LIMITS_FORMAT = "tiwm-vehicle-limits"
+LIMITS_VERSION = 1
+DEFAULT_LIMITS = "vehicle_limits.toml"
+
+Positive = Annotated[float, msgspec.Meta(gt=0)]
+NonNegative = Annotated[float, msgspec.Meta(ge=0)]
+
+
+class LimitsError(ValueError):
+    """A limits file that is missing, malformed or inconsistent; the message names the field."""
+
+
+class Speed(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    max_mps: Positive
+
+
+class Longitudinal(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    speed_mps: tuple[NonNegative, ...]
+    accel_max_mps2: tuple[Positive, ...]
+    decel_max_mps2: tuple[Positive, ...]
+    jerk_max_mps3: tuple[Positive, ...]
+
+    def __post_init__(self):
+        n = len(self.speed_mps)
+        if n == 0 or any(b <= a for a, b in zip(self.speed_mps, self.speed_mps[1:])):
+            raise ValueError("speed_mps must be one or more strictly increasing anchors")
+        for name in ("accel_max_mps2", "decel_max_mps2", "jerk_max_mps3"):
+            if len(getattr(self, name)) != n:
+                raise ValueError(f"{name} has {len(getattr(self, name))} values for {n} speed anchors")
+
+    def at(self, speed: float) -> tuple[float, float, float]:
+        """(acceleration, deceleration, jerk) limits at `speed`, interpolated between anchors."""
+        s = self.speed_mps
+        return (float(np.interp(speed, s, self.accel_max_mps2)), float(np.interp(speed, s, self.decel_max_mps2)),
+                float(np.interp(speed, s, self.jerk_max_mps3)))
+
+
+class Lateral(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    accel_max_mps2: Positive
+    jerk_max_mps3: Positive
+
+
+class Curvature(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    max_per_m: Positive
+    rate_max_per_m_s: Positive
+    min_speed_mps: Positive = 1.0
+
+
+class Actuator(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    delay_s: Annotated[float, msgspec.Meta(ge=0, le=2.0)]
+
+
+class PlanCheck(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    window_s: Positive
+    speed_max_mps: Positive
+    accel_max_mps2: Positive
+    decel_max_mps2: Positive
+    jerk_max_mps3: Positive
+    lateral_accel_max_mps2: Positive
+    heading_jump_max_rad: Positive
+    heading_min_speed_mps: NonNegative
+    deviation_max_m: Positive
+    deviation_horizon_s: Positive
+
+
+class VehicleLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    format: Literal["tiwm-vehicle-limits"]
+    version: int
+    name: str
+    speed: Speed
+    longitudinal: Longitudinal
+    lateral: Lateral
+    curvature: Curvature
+    actuator: Actuator
+    plan_check: PlanCheck
+
+    def __post_init__(self):
+        if self.version != LIMITS_VERSION:
+            raise ValueError(f"version {self.version}; this build reads version {LIMITS_VERSION}")
+
+    def curvature_max(self, speed: float) -> float:
+        """|curvature| limit at `speed`: the turning radius, or the lateral acceleration v^2 k."""
+        v = max(speed, self.curvature.min_speed_mps)
+        return min(self.curvature.max_per_m, self.lateral.accel_max_mps2 / v**2)
+
+    def curvature_rate_max(self, speed: float) -> float:
+        """|d curvature / dt| limit at `speed`: the steering rate, or the lateral jerk v^2 dk/dt."""
+        v = max(speed, self.curvature.min_speed_mps)
+        return min(self.curvature.rate_max_per_m_s, self.lateral.jerk_max_mps3 / v**2)
+
+    def to_dict(self) -> dict:
+        return msgspec.to_builtins(self)
+
+    @property
+    def sha256(self) -> str:
+        """The hash of the limits' values (not of the file's text): comments and layout do not count."""
+        return hashlib.sha256(msgspec.json.encode(self)).hexdigest()
+
+    @property
+    def short_hash(self) -> str:
+        """First 8 hex digits of sha256 (the heartbeat's LIMITS_HASH)."""
+        return self.sha256[:8]
+
+
+def _decode(data: bytes, suffix: str, where: str) -> VehicleLimits:
+    try:
+        if suffix == ".json":
+            return msgspec.json.decode(data, type=VehicleLimits)
+        return msgspec.toml.decode(data, type=VehicleLimits)
+    except msgspec.ValidationError as exc:
+        raise LimitsError(f"{where}: {exc}") from None
+    except msgspec.DecodeError as exc:
+        raise LimitsError(f"{where}: not valid {'JSON' if suffix == '.json' else 'TOML'}: {exc}") from None
+
+
+def load_limits(path: str | Path | None = None) -> VehicleLimits:
+    """Read and validate a limits file (.toml or .json); None reads the packaged defaults."""
+    if path is None:
+        data = (resources.files("tiwm.safety") / DEFAULT_LIMITS).read_bytes()
+        return _decode(data, ".toml", f"tiwm.safety/{DEFAULT_LIMITS}")
+    path = Path(path)
+    if path.suffix not in (".toml", ".json"):
+        raise LimitsError(f"{path}: a limits file is .toml or .json")
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise LimitsError(f"{path}: {exc.strerror or exc}") from None
+    return _decode(data, path.suffix, str(path))

@@ -1,0 +1,223 @@
+"""The command gate: vehicle limits, the plan check, and the gate proven on every decoded frame."""
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from tiwm.io.can_protocol import PlanReceiver, Protocol
+from tiwm.io.netns import namespace_unavailable, run_in_namespace
+from tiwm.io.synthetic import generate
+from tiwm.io.trajectory import control_target
+from tiwm.safety.gate import CHECK_GAP_CYCLES, CommandGate, ControlChecker, ControlCommand, Resolution, violations
+from tiwm.safety.limits import LimitsError, load_limits
+from tiwm.safety.plan_check import PlanPose, check_plan
+
+HERE = Path(__file__).parent
+LIMITS = load_limits()
+DEFAULTS_TOML = (Path(__file__).parents[1] / "safety" / "vehicle_limits.toml").read_text()
+
+
+# --- the limits file ---------------------------------------------------------------------------------
+def test_default_limits_are_the_documented_iso_anchors():
+    lo = LIMITS.longitudinal
+    assert lo.at(25.0) == (2.0, 3.5, 2.5)  # ISO 15622 above 20 m/s: openpilot's ACCEL_MAX / ACCEL_MIN
+    assert lo.at(3.0) == (4.0, 5.0, 5.0)  # ISO 22179 below 5 m/s
+    assert lo.at(12.5) == pytest.approx((3.0, 4.25, 3.75))  # linear between anchors
+    assert (LIMITS.lateral.accel_max_mps2, LIMITS.lateral.jerk_max_mps3) == (3.0, 5.0)  # ISO 11270
+    assert LIMITS.curvature_max(0.5) == 0.2 and LIMITS.curvature_max(20.0) == pytest.approx(3.0 / 400)
+    assert LIMITS.curvature_rate_max(20.0) == pytest.approx(5.0 / 400)
+    assert len(LIMITS.short_hash) == 8 and LIMITS.short_hash == load_limits().short_hash
+
+
+def test_docs_table_states_the_defaults_and_their_sources():
+    doc = (Path(__file__).parents[1] / "docs" / "safety.md").read_text()
+    for value in ("36.1", "4.0", "5.0", "2.0", "3.5", "2.5", "3.0", "0.2", "0.1"):
+        assert value in doc
+    for source in ("ISO 15622", "ISO 22179", "ISO 11270"):
+        assert source in doc and source in DEFAULTS_TOML
+
+
+@pytest.mark.parametrize("edit, message", [
+    (("decel_max_mps2 = [5.0, 5.0, 3.5]", "decel_max_mps2 = [5.0, -1.0, 3.5]"), "$.longitudinal.decel_max_mps2[1]"),
+    (("jerk_max_mps3 = [5.0, 5.0, 2.5]", "jerk_max_mps3 = [5.0, 2.5]"), "jerk_max_mps3 has 2 values for 3"),
+    (("speed_mps = [0.0, 5.0, 20.0]", "speed_mps = [0.0, 20.0, 5.0]"), "strictly increasing"),
+    (("version = 1", "version = 2"), "this build reads version 1"),
+    (("[speed]\n", "[speed]\nmin_mps = 1.0\n"), "unknown field `min_mps`"),
+    (("max_mps = 36.1", "max_mps = \"fast\""), "$.speed.max_mps"),
+    (("[lateral]", "[lateral"), "not valid TOML"),
+])
+def test_a_bad_limits_file_names_the_field(tmp_path, edit, message):
+    path = tmp_path / "limits.toml"
+    assert edit[0] in DEFAULTS_TOML
+    path.write_text(DEFAULTS_TOML.replace(edit[0], edit[1], 1))
+    with pytest.raises(LimitsError) as exc:
+        load_limits(path)
+    assert message in str(exc.value) and str(path) in str(exc.value)
+
+
+def test_limits_also_read_json_and_refuse_other_files(tmp_path):
+    path = tmp_path / "limits.json"
+    path.write_text(json.dumps(LIMITS.to_dict()))
+    assert load_limits(path) == LIMITS
+    with pytest.raises(LimitsError, match="No such file"):
+        load_limits(tmp_path / "missing.toml")
+    with pytest.raises(LimitsError, match=".toml or .json"):
+        load_limits(tmp_path / "limits.yaml")
+
+
+# --- the plan check ------------------------------------------------------------------------------------
+def test_the_simulators_own_futures_pass_the_plan_check():
+    checked = 0
+    for seed in range(2_000_000, 2_000_020):
+        _, samples = generate(seed=seed, count=16, rate_hz=2.0)
+        for s in samples:
+            assert check_plan(np.asarray(s.future[:80], float), 0.1, LIMITS.plan_check) == [], (seed, s.scene.header)
+            checked += 1
+    assert checked == 320
+
+
+def _drive(speeds: np.ndarray, dt: float = 0.1) -> np.ndarray:
+    return np.stack([np.cumsum(speeds) * dt, np.zeros_like(speeds)], axis=1)
+
+
+def test_the_plan_check_finds_each_kind_of_impossible_plan():
+    pc = LIMITS.plan_check
+    v = np.full(80, 15.0)
+    stop_in_a_step = v.copy()
+    stop_in_a_step[5:] = 0.0  # the issue's plan: 15 m/s, then stopped within one 0.1 s step
+    assert [x.check for x in check_plan(_drive(stop_in_a_step), 0.1, pc)] == ["decel", "jerk"]
+    assert "speed" in [x.check for x in check_plan(_drive(np.full(80, 60.0)), 0.1, pc)]
+    assert "range" in [x.check for x in check_plan(_drive(np.full(80, 500.0)), 0.1, pc)]
+    back = _drive(np.full(80, 5.0))
+    back[40:] = back[39] - (back[40:] - back[39])  # turns round at 4 s
+    assert "heading_jump" in [x.check for x in check_plan(back, 0.1, pc)]
+    t = np.arange(1, 81) * 0.1
+    r = 15.0  # 10 m/s on a 15 m radius: 6.7 m/s^2 lateral is within 0.8 g; on 8 m it is not
+    assert check_plan(np.stack([r * np.sin(10 * t / r), r * (1 - np.cos(10 * t / r))], 1), 0.1, pc) == []
+    r = 8.0
+    tight = check_plan(np.stack([r * np.sin(10 * t / r), r * (1 - np.cos(10 * t / r))], 1), 0.1, pc)
+    assert [x.check for x in tight] == ["lateral_accel"]
+
+
+def test_the_plan_check_compares_with_the_previous_plan_at_the_same_times():
+    pc = LIMITS.plan_check
+    straight = _drive(np.full(80, 10.0))
+    p0 = PlanPose(0, 100.0, 50.0, math.pi / 2)  # heading north at (100, 50)
+    p1 = PlanPose(10**8, 100.0, 51.0, math.pi / 2)  # 0.1 s later, 1 m on
+    assert check_plan(straight, 0.1, pc, p1, (straight, p0)) == []
+    halved = _drive(np.full(80, 5.0))  # plausible on its own, but 5 m short of the last plan after 1 s
+    assert [str(x) for x in check_plan(halved, 0.1, pc, p1, (straight, p0))] == ["deviation 5 > 3"]
+
+
+# --- the gate, frame by frame ------------------------------------------------------------------------
+def _gates():
+    return {fd: (Protocol(fd), CommandGate(LIMITS, Resolution(**Protocol(fd).control_resolution())))
+            for fd in (False, True)}
+
+
+_value = st.one_of(st.floats(-1e4, 1e4), st.sampled_from([0.0, -75.0, 75.0, 1e9, -1e9, math.nan, math.inf]))
+_target = st.tuples(_value, _value, st.one_of(st.floats(-5, 5), st.sampled_from([0.0, 1e3, -1e3, math.nan])),
+                    st.floats(0.0, 0.35))
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(_target, min_size=1, max_size=60))
+def test_every_decoded_control_target_respects_the_limits_and_rates(targets):
+    """Arbitrary and adversarial targets through the gate, the packer and a receiver, both sets:
+    each decoded frame lies within the limits and each step within the rate limits."""
+    for fd, (proto, gate) in _gates().items():
+        rx, checker, now, clamped = PlanReceiver(fd), ControlChecker(LIMITS, gate.cycle_s), 100.0, 0
+        for speed, accel, curvature, dt in targets:
+            now += dt
+            cmd = gate.command(speed, accel, curvature, now)
+            frame = proto.pack_control(1, "OK", cmd.speed, cmd.accel, cmd.curvature, 200.0, clamped=bool(cmd.clamped))
+            (kind, got), = rx.feed(frame.arbitration_id, frame.data)
+            assert kind == "control"
+            assert got["TARGET_SPEED"] == pytest.approx(cmd.speed, abs=1e-9)
+            assert got["TARGET_CURVATURE"] == pytest.approx(cmd.curvature, abs=1e-9)
+            assert checker.feed(got["TARGET_SPEED"], got["TARGET_ACCEL"], got["TARGET_CURVATURE"], now) == []
+            assert not any(k.endswith("rate_infeasible") for k in cmd.clamped)
+            clamped += got["CLAMPED"]
+        assert clamped == gate.commands_clamped and checker.checked == len(targets)
+
+
+def test_a_step_in_the_plan_becomes_a_ramp():
+    """The issue's plan: 15 m/s, stopped within one step. The sampler asks for about -29 m/s^2 (the
+    old central differences asked for -75); through the gate the speed falls at the deceleration
+    limit and the acceleration ramps at the jerk limit."""
+    v = np.full(80, 15.0)
+    v[5:] = 0.0
+    pts = _drive(v)
+    asked = [control_target(pts, 0.1, 0.2 + 0.1 * k) for k in range(8)]
+    assert min(a for _, a, _ in asked) < -25
+    proto, gate = _gates()[False]
+    cmds = [gate.command(*control_target(pts, 0.1, 0.2), 0.0)]
+    for k in range(1, 8):
+        cmds.append(gate.command(*asked[k], 0.1 * k))
+    for a, b in zip(cmds, cmds[1:]):
+        assert a.speed - b.speed <= LIMITS.longitudinal.at(a.speed)[1] * 0.1 + 1e-9
+        assert abs(b.accel - a.accel) <= LIMITS.longitudinal.at(b.speed)[2] * 0.1 + 1e-9
+    assert all(c.accel >= -LIMITS.longitudinal.at(c.speed)[1] - 1e-9 for c in cmds)
+    assert cmds[-1].speed > 10.0 and all(c.clamped for c in cmds[2:])
+    assert gate.clamps["speed"] >= 5 and gate.clamps["accel"] >= 2
+
+
+def test_the_gate_starts_afresh_only_after_a_gap_and_the_checker_agrees():
+    _, gate = _gates()[False]
+    first = gate.command(20.0, 0.0, 0.0, 0.0)
+    assert first.speed == 20.0 and first.clamped == ()
+    assert gate.command(0.0, 0.0, 0.0, 0.1).speed == pytest.approx(20.0 - 3.5 * 0.1)  # rate-limited
+    later = gate.command(0.0, 0.0, 0.0, 0.1 + 0.3)  # 3 cycles without a target: no predecessor
+    assert later.speed == 0.0
+    checker = ControlChecker(LIMITS)
+    assert checker.feed(20.0, 0.0, 0.0, 0.0) == [] and checker.feed(0.0, 0.0, 0.0, 0.1) == ["speed_rate"]
+    assert checker.feed(20.0, 0.0, 0.0, 0.1 + CHECK_GAP_CYCLES * 0.1 + 0.01) == []  # across a gap: limits only
+    assert violations(None, ControlCommand(40.0, -9.0, 0.5), LIMITS, 0.1, None) == ["speed", "accel", "curvature"]
+
+
+def test_curvature_keeps_up_with_speed():
+    """Full lock at walking pace, then a request to speed up: the gate raises the speed only as fast
+    as the curvature may come down to what the new speed allows."""
+    _, gate = _gates()[False]
+    now, cmd = 0.0, gate.command(2.0, 0.0, 0.2, 0.0)
+    for _ in range(40):
+        now += 0.1
+        prev, cmd = cmd, gate.command(30.0, 4.0, 0.2, now)
+        assert abs(cmd.curvature) <= LIMITS.curvature_max(cmd.speed) + 1e-9
+        assert abs(cmd.curvature - prev.curvature) <= LIMITS.curvature_rate_max(cmd.speed) * 0.1 + 1e-9
+    assert cmd.speed > 8.0 and "curvature" in cmd.clamped
+
+
+# --- the real runtime on a random-init bundle -------------------------------------------------------------
+def test_random_init_runtime_never_puts_a_target_beyond_the_limits_on_can(random_fp32_bundle, tmp_path):
+    """tiwm-runtime on random weights over the synthetic stream; tiwm-canmon, a separate process,
+    decodes every control frame off udp_multicast and checks it against the same limits."""
+    why = namespace_unavailable()
+    if why:
+        pytest.skip(why)
+    res = run_in_namespace(f"{sys.executable} {HERE}/drivers/gate_driver.py {random_fp32_bundle} {tmp_path} 60",
+                           timeout=300)
+    assert res.returncode == 0, res.stderr[-4000:]
+    out = json.loads((tmp_path / "gate.json").read_text())
+    events = out["canmon"]["events"]
+    summary = events[-1]
+    controls = [e for e in events if e["event"] == "control"]
+    plans = [e for e in events if e["event"] == "plan"]
+    assert summary["errors"] == {} and summary["limit_checks"] == len(controls) >= 20
+    assert summary["limit_violations"] == {}
+    checker = ControlChecker(LIMITS)
+    for c in controls:  # and once more here, from the decoded values
+        assert checker.feed(c["TARGET_SPEED"], c["TARGET_ACCEL"], c["TARGET_CURVATURE"], c["timestamp"]) == []
+    # random weights plan the impossible: every plan goes out flagged INVALID, the gate clamps its targets
+    assert plans and all(p["status"] == "INVALID" for p in plans)
+    assert all(c["STATUS"] == 6 for c in controls) and sum(c["CLAMPED"] for c in controls) >= len(controls) // 2
+    stats = out["runtime_stats"]
+    assert stats["counters"]["plans_invalid"] == stats["counters"]["planned"] > 0
+    assert stats["counters"]["controls_clamped"] > 0 and out["runtime"]["rc"] == 0
