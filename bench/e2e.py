@@ -117,7 +117,6 @@ def run(bundle: Path, rate_hz: float, seconds: float, agents: int = 64, map_poly
         count = int(seconds * rate_hz)
         scenes = [next(gen) for _ in range(count)]
         agents_seen = [len(sc.agents) for sc in scenes]
-        payloads = [encode(sc) for sc in scenes]
         puts: dict[int, int] = {}
         rss: list[tuple[float, int]] = []
         with open_session(make_config([ep], "client")) as session:
@@ -125,7 +124,11 @@ def run(bundle: Path, rate_hz: float, seconds: float, agents: int = 64, map_poly
             server = MapServer(session, keys.map, encode(world.to_message()))
             pub = session.declare_publisher(keys.scene)
             _wait_warm(runtime, pub)
-            cpu0, t0 = _cpu_seconds(runtime.pid), time.monotonic()
+            base_ns = time.time_ns() + int(0.5e9)  # captured as they are put, as a live perception stack does
+            for i, sc in enumerate(scenes):
+                sc.header.capture_time_ns = base_ns + round(i * 1e9 / rate_hz)
+            payloads = [encode(sc) for sc in scenes]
+            cpu0, t0 = _cpu_seconds(runtime.pid), time.monotonic() + (base_ns - time.time_ns()) / 1e9
             for i, payload in enumerate(payloads):
                 delay = t0 + i / rate_hz - time.monotonic()
                 if delay > 0:
@@ -182,8 +185,9 @@ def run(bundle: Path, rate_hz: float, seconds: float, agents: int = 64, map_poly
         "map_polygons_in_map": len(world.features),
         "plans_received": len(e2e), "end_to_end_ms": percentiles(e2e.values()),
         "runtime_latency_ms": percentiles(r["latency_ms"] for r in records),
-        "stages_ms": {s: percentiles(r[s] for r in records if s in r)
-                      for s in ("decode", "raster", "encode", "plan", "post", "pack", "send")},
+        "stages_ms": {**{s: percentiles(r[s] for r in records if s in r)
+                         for s in ("decode", "raster", "encode", "plan", "post", "check", "pack", "send")},
+                      "control": percentiles(stats.get("sender", {}).get("control_ms", []))},
         "deadline_misses": sum(1 for r in records if r["late"]), "budget_ms": budget_ms,
         "peak_rss_mb": status.get("VmHWM", 0) / 2**20,
         "cpu_ms_per_tick": (cpu1 - cpu0) * 1e3 / max(1, count),

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-STAGES = ("decode", "raster", "encode", "plan", "post", "pack", "send")
+STAGES = ("decode", "raster", "encode", "plan", "post", "check", "pack", "send", "control")
 
 
 def _f(v, nd=2):
@@ -44,7 +44,8 @@ def markdown(r: dict) -> str:
         for s in STAGES:
             v = main["stages_ms"].get(s, {})
             if v.get("n"):
-                lines.append(f"| {s} | {_f(v['p50'])} | {_f(v['p90'])} | {_f(v['p99'])} | {_f(v['p99.9'])} | "
+                label = "control (sender thread, each 100 ms: sample + gate + pack)" if s == "control" else s
+                lines.append(f"| {label} | {_f(v['p50'])} | {_f(v['p90'])} | {_f(v['p99'])} | {_f(v['p99.9'])} | "
                              f"{_f(v['max'])} |")
         for label, key in (("arrival to plan ready", "runtime_latency_ms"),
                            ("Zenoh put to last CAN frame (other process)", "end_to_end_ms")):

@@ -14,6 +14,7 @@ and reopens the bus with backoff. Every control target passes the command gate i
 from __future__ import annotations
 
 import argparse
+import collections
 import threading
 import time
 from dataclasses import dataclass, field
@@ -86,6 +87,10 @@ class SenderStats:
     errors: dict = field(default_factory=dict)
     last_error: str = ""
     last_send_ms: float = 0.0
+    control_ms: collections.deque = field(default_factory=lambda: collections.deque(maxlen=4096))  # sample+gate+pack
+
+    def to_dict(self) -> dict:
+        return {**self.__dict__, "control_ms": list(self.control_ms)}
 
 
 @dataclass
@@ -127,8 +132,12 @@ class CanSender:
         self._start = time.monotonic()
 
     # --- the planning loop's side: never blocks ---------------------------------------------
-    def start(self) -> None:
-        self._open()
+    def start(self, bus: can.BusABC | None = None) -> None:
+        """Start sending, on `bus` if given (opened by the caller, who checked its configuration)."""
+        if bus is not None:
+            self._bus = bus
+        else:
+            self._open()
         self._thread.start()
 
     def submit(self, plan: Plan, frames: list[Frame], ready_monotonic: float) -> None:
@@ -151,7 +160,7 @@ class CanSender:
         self._stop.set()
         with self._cond:
             self._cond.notify()
-        self._thread.join(timeout=2.0)
+        self._thread.join(timeout=0.25)
         if final_status:
             self._send_heartbeat()
         self._close()
@@ -236,10 +245,13 @@ class CanSender:
             self._latest = None
             return
         since_capture = age + p.plan.latency_ms / 1e3
+        t0 = time.perf_counter()
         target = control_target(p.plan.points, p.plan.point_dt, since_capture + self.actuator_delay_s)
         cmd = self.gate.command(*target, time.monotonic())
-        self._send(self.proto.pack_control(p.plan.plan_seq, p.plan.status, cmd.speed, cmd.accel, cmd.curvature,
-                                           self.actuator_delay_s * 1e3, clamped=bool(cmd.clamped)))
+        frame = self.proto.pack_control(p.plan.plan_seq, p.plan.status, cmd.speed, cmd.accel, cmd.curvature,
+                                        self.actuator_delay_s * 1e3, clamped=bool(cmd.clamped))
+        self.stats.control_ms.append((time.perf_counter() - t0) * 1e3)
+        self._send(frame)
         self.stats.controls_sent += 1
 
     def _run(self) -> None:

@@ -182,23 +182,25 @@ class Protocol:
 
     def pack_heartbeat(self, state: str, received: int, rejected: int, plans_sent: int, deadline_misses: int,
                        bundle_hash: str, precision: str, uptime_s: float, gate_clamps: int = 0,
-                       limits_hash: str = "") -> list[Frame]:
+                       limits_hash: str = "", source_conflict: bool = False) -> list[Frame]:
         common = {"STATE": STATE.index(state), "BUNDLE_HASH": int(bundle_hash[:8] or "0", 16),
-                  "PRECISION": PRECISION.index(precision), "LIMITS_HASH": int(limits_hash[:8] or "0", 16)}
+                  "PRECISION": PRECISION.index(precision), "LIMITS_HASH": int(limits_hash[:8] or "0", 16),
+                  "SOURCE_CONFLICT": int(source_conflict)}
         if self.fd:
             m = 0xFFFFFFFF
             name = self.roles["heartbeat"][0]
             return [self.frame(name, self._clipped(name, {
                 **common, "SCENES_RECEIVED": received & m, "SCENES_REJECTED": rejected & m,
                 "PLANS_SENT": plans_sent & m, "DEADLINE_MISSES": deadline_misses & m, "UPTIME": float(uptime_s),
-                "GATE_CLAMPS": gate_clamps & m}))]
+                "GATE_CLAMPS": gate_clamps & m, "SOURCE_CONFLICT": common["SOURCE_CONFLICT"]}))]
         m = 0xFFFF
         hb, info, config = self.roles["heartbeat"]
         return [self.frame(hb, {"STATE": common["STATE"], "SCENES_RECEIVED": received & m,
                                 "SCENES_REJECTED": rejected & m, "PLANS_SENT": plans_sent & m}),
                 self.frame(info, {"PRECISION": common["PRECISION"], "FD": 0, "DEADLINE_MISSES": deadline_misses & m,
                                   "BUNDLE_HASH": common["BUNDLE_HASH"]}),
-                self.frame(config, {"GATE_CLAMPS": gate_clamps & m, "LIMITS_HASH": common["LIMITS_HASH"]})]
+                self.frame(config, {"GATE_CLAMPS": gate_clamps & m, "LIMITS_HASH": common["LIMITS_HASH"],
+                                    "SOURCE_CONFLICT": common["SOURCE_CONFLICT"]})]
 
 
 def plan_crc(frames: list[Frame]) -> int:

@@ -38,6 +38,8 @@ class StatusMessage(msgspec.Struct, forbid_unknown_fields=True):
     gate_clamps: dict[str, int]  # control targets the command gate changed, by what it changed
     limits: dict  # the vehicle limits in force (the limits file's values)
     limits_hash: str
+    source: str  # the bound scene source ("zid:eid" of its publisher, or "anonymous"); "" before the first
+    source_conflicts: list[str]  # other sources publishing on the scene key within the last second
 
 
 _enc = msgspec.msgpack.Encoder()

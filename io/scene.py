@@ -201,7 +201,7 @@ def validate_scene(scene: Scene) -> Scene:
 
 
 def decode_scene(payload: bytes) -> Scene:
-    """Decode and validate one scene payload (stateless; order is SceneOrder's job)."""
+    """Decode and validate one scene payload (stateless; order and source are the runtime's stream rules)."""
     return validate_scene(_typed_decode(_scene_decoder, payload, MAX_SCENE_BYTES))
 
 
@@ -216,46 +216,3 @@ def decode_map(payload: bytes) -> MapData:
         _check_points(f.points, MAX_FEATURE_POINTS, 3 if f.kind == "polygon" else 2, f"{p}.points")
         _finite_in(f.width_m, 0.0, MAX_STROKE_M, f"{p}.width_m")
     return m
-
-
-class SceneOrder:
-    """Sequence and capture time must move forward.
-
-    A scene whose time does not advance (duplicate, reordered) is rejected. A stream that
-    restarts (seq back to a lower value with time moving on) is accepted and counted as a
-    restart. A clock that jumps back is rejected until `resync_after` consecutive scenes
-    agree on the new timeline, then accepted as a new epoch (counted), so that a publisher
-    whose clock was corrected is not locked out forever.
-    """
-
-    def __init__(self, resync_after: int = 5):
-        self.last_seq: int | None = None
-        self.last_time_ns: int | None = None
-        self.resync_after = resync_after
-        self._backwards_run = 0
-        self._backwards_last_ns: int | None = None
-        self.restarts = 0
-        self.resyncs = 0
-
-    def check(self, header: Header) -> None:
-        """Raise SceneError if `header` is out of order; otherwise record it as the newest."""
-        t, seq = header.capture_time_ns, header.seq
-        if self.last_time_ns is not None and t <= self.last_time_ns:
-            if t == self.last_time_ns:
-                raise SceneError("order", f"capture time {t} repeats (duplicate scene)", "$.header.capture_time_ns")
-            consistent = self._backwards_last_ns is not None and t > self._backwards_last_ns
-            self._backwards_run = self._backwards_run + 1 if consistent else 1
-            self._backwards_last_ns = t
-            if self._backwards_run < self.resync_after:
-                raise SceneError("order", f"capture time {t} went back from {self.last_time_ns}",
-                                 "$.header.capture_time_ns")
-            self.resyncs += 1  # a clock that was set back: accept the new timeline
-        elif self.last_seq is not None and seq <= self.last_seq:
-            if seq == self.last_seq:
-                raise SceneError("order", f"duplicate seq {seq}", "$.header.seq")
-            self.restarts += 1  # time moved on, seq went back: the publisher restarted
-        self._backwards_run, self._backwards_last_ns = 0, None
-        self.last_seq, self.last_time_ns = seq, t
-
-    def reset(self) -> None:
-        self.last_seq = self.last_time_ns = None

@@ -7,10 +7,36 @@ import sys
 import time
 from pathlib import Path
 
+import zenoh
+
 from .recording import RecordingError, RecordingWriter, read_recording
 from .scene import SceneError, decode_map, decode_scene, encode
 from .signals import stop_event
-from .transport import Keys, MapServer, TransportError, add_zenoh_args, config_from_args, fetch_map, open_session
+from .transport import Keys, MapServer, TransportError, add_zenoh_args, config_from_args, fetch_maps, open_session
+
+
+def _served_map(session, key_expr: str, key: tuple[str, int]) -> bytes | None:
+    """The payload of the served map with this (map_id, version), if any server answers with it."""
+    for data in fetch_maps(session, key_expr):
+        try:
+            m = decode_map(data)
+        except SceneError as exc:
+            print(f"tiwm-record: bad map: {exc}", file=sys.stderr)
+            continue
+        if (m.map_id, m.map_version) == key:
+            return data
+    return None
+
+
+def _retimed(payloads: list[bytes]):
+    """The recorded scenes with their capture times shifted so that the first is now."""
+    offset = None
+    for payload in payloads:
+        scene = decode_scene(payload)
+        if offset is None:
+            offset = time.time_ns() - scene.header.capture_time_ns
+        scene.header.capture_time_ns += offset
+        yield encode(scene)
 
 
 def _wait_for_subscribers(pub, stop, timeout_s: float) -> bool:
@@ -37,7 +63,7 @@ def _publish(session, keys: Keys, map_payload: bytes, items, args, stop) -> int:
             delay = t0 + offset_s - time.monotonic()
             if delay > 0 and stop.wait(delay):
                 break
-            pub.put(payload)
+            pub.put(payload, source_info=zenoh.SourceInfo(pub.id, sent))  # who published it, for subscribers
             sent += 1
             if not args.quiet and (sent == 1 or sent % 50 == 0):
                 print(f"tiwm-scenes: published {sent} scenes on {keys.scene}", flush=True)
@@ -60,6 +86,8 @@ def scenes_main(argv: list[str] | None = None) -> int:
     p.add_argument("--map-polygons", type=int, default=300, help="approximate map polygon count (default 300)")
     p.add_argument("--replay", type=Path, metavar="FILE", help="play a tiwm-record file instead of synthesizing")
     p.add_argument("--speed", type=float, default=1.0, help="replay speed factor (default 1.0: recorded rate)")
+    p.add_argument("--retime", action="store_true", help="replay with capture times moved to now (each scene "
+                   "re-encoded), so that a runtime's --max-scene-age-ms accepts them; default: the payloads as recorded")
     p.add_argument("--wait", type=float, default=5.0, help="seconds to wait for a subscriber before the first "
                    "scene (default 5; 0 disables)")
     p.add_argument("--linger", type=float, default=0.5, help="seconds to keep serving the map after the last scene")
@@ -77,7 +105,8 @@ def scenes_main(argv: list[str] | None = None) -> int:
                 raise RecordingError(f"{args.replay} holds no map")
             scenes = [r for r in records if r.kind == "scene"]
             t_first = scenes[0].t_ns if scenes else 0
-            items = (((r.t_ns - t_first) / 1e9 / args.speed, r.payload) for r in scenes)
+            payloads = _retimed([r.payload for r in scenes]) if args.retime else (r.payload for r in scenes)
+            items = (((r.t_ns - t_first) / 1e9 / args.speed, payload) for r, payload in zip(scenes, payloads))
             map_payload = maps[-1]
         else:
             from .synthetic import iter_scenes
@@ -131,7 +160,7 @@ def record_main(argv: list[str] | None = None) -> int:
                 item = sub.get(timeout=0.2)
                 if item is None:
                     continue
-                payload, arrival_ns, _ = item
+                payload, arrival_ns, *_ = item
                 try:
                     header = decode_scene(payload).header
                 except SceneError as exc:
@@ -140,14 +169,9 @@ def record_main(argv: list[str] | None = None) -> int:
                     continue
                 key = (header.map_id, header.map_version)
                 if key not in maps_seen:
-                    data = fetch_map(session, keys.map)
+                    data = _served_map(session, keys.map, key)
                     if data is None:
                         print(f"tiwm-record: map {key[0]} v{key[1]} is not served yet; scene skipped", file=sys.stderr)
-                        continue
-                    try:
-                        decode_map(data)
-                    except SceneError as exc:
-                        print(f"tiwm-record: bad map: {exc}", file=sys.stderr)
                         continue
                     maps_seen.add(key)
                     rec.add("map", arrival_ns - t0, data)

@@ -114,39 +114,63 @@ def open_session(conf):
         raise TransportError(f"cannot open a zenoh session: {exc}") from None
 
 
-class BoundedSubscriber:
-    """Callback subscriber that only appends to a bounded deque: Zenoh's thread never blocks.
+def source_of(sample) -> str | None:
+    """The publisher's entity id ("zid:eid") where it set source_info, else None."""
+    info = sample.source_info
+    if info is None:
+        return None
+    sid = info.source_id
+    return f"{sid.zid}:{sid.eid}"
 
-    When the consumer falls behind, the oldest sample is dropped and counted, so
+
+class BoundedSubscriber:
+    """Callback subscriber that only appends to bounded queues: Zenoh's thread never blocks.
+
+    Samples from the preferred source (the stream the runtime is bound to) and from all others
+    wait in separate queues of `capacity`, and get() serves the preferred one first, so a flood
+    on the key from another publisher can neither evict nor delay the live stream. When the
+    consumer falls behind, a queue's oldest sample is dropped and counted, so
     received == consumed + dropped + still queued, exactly.
     """
 
     def __init__(self, session, key: str, capacity: int = 8):
-        self._queue: collections.deque = collections.deque()
+        self._preferred_q: collections.deque = collections.deque()
+        self._other_q: collections.deque = collections.deque()
         self._capacity = capacity
         self._lock = threading.Lock()
         self._ready = threading.Event()
+        self.preferred: str | None = None  # a source key as source_of() gives it ("anonymous" for None)
         self.received = 0
         self.dropped = 0
         self._sub = session.declare_subscriber(key, self._on_sample)
 
     def _on_sample(self, sample) -> None:
-        item = (sample.payload.to_bytes(), time.monotonic_ns(), time.time_ns())
+        source = source_of(sample)
+        item = (sample.payload.to_bytes(), time.monotonic_ns(), time.time_ns(), source)
         with self._lock:
             self.received += 1
-            if len(self._queue) >= self._capacity:
-                self._queue.popleft()
+            preferred = self.preferred is not None and (source or "anonymous") == self.preferred
+            queue = self._preferred_q if preferred else self._other_q
+            if len(queue) >= self._capacity:
+                queue.popleft()
                 self.dropped += 1
-            self._queue.append(item)
+            queue.append(item)
         self._ready.set()
 
+    def prefer(self, source: str | None) -> None:
+        with self._lock:
+            self.preferred = source
+
     def get(self, timeout: float | None = None):
-        """The oldest queued (payload, arrival_monotonic_ns, arrival_wall_ns), or None on timeout."""
+        """The oldest queued (payload, arrival_monotonic_ns, arrival_wall_ns, source) of the preferred
+        source, else of the others; None on timeout."""
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             with self._lock:
-                if self._queue:
-                    return self._queue.popleft()
+                if self._preferred_q:
+                    return self._preferred_q.popleft()
+                if self._other_q:
+                    return self._other_q.popleft()
                 self._ready.clear()
             remaining = None if deadline is None else deadline - time.monotonic()
             if remaining is not None and remaining <= 0:
@@ -155,7 +179,7 @@ class BoundedSubscriber:
 
     def pending(self) -> int:
         with self._lock:
-            return len(self._queue)
+            return len(self._preferred_q) + len(self._other_q)
 
     def close(self) -> None:
         try:
@@ -184,12 +208,9 @@ class MapServer:
             pass
 
 
-def fetch_map(session, key: str, timeout: float = 2.0) -> bytes | None:
-    """One get on the map key; the first good reply's payload, or None."""
+def fetch_maps(session, key: str, timeout: float = 2.0) -> list[bytes]:
+    """One get on the map key: every good reply's payload (two servers may answer with two maps)."""
     try:
-        for reply in session.get(key, timeout=timeout):
-            if reply.ok is not None:
-                return reply.ok.payload.to_bytes()
+        return [reply.ok.payload.to_bytes() for reply in session.get(key, timeout=timeout) if reply.ok is not None]
     except Exception:
-        return None
-    return None
+        return []

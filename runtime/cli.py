@@ -2,8 +2,12 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import json
+import logging
+import os
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -22,6 +26,9 @@ from .engine import Engine, ThreadConfig
 from .loop import DEFAULT_BUDGET_MS, STAGES, Runtime, RuntimeConfig
 
 DEFAULT_BUNDLE = Path("build/tiwm")
+STOP_DEADLINE_S = 2.0  # SIGINT/SIGTERM end the process within this, in every state
+SERVE_JOIN_S = 0.8  # the serving thread's time to stop by itself; the rest is for a bounded close
+CLOSE_STEP_S = 0.35  # each part's close (status, final heartbeat, Zenoh session)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -42,6 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-plan-age-ms", type=float, default=1000.0,
                    help="never send a control target from a plan older than this (default 1000 ms)")
     p.add_argument("--max-rate", type=float, default=20.0, help="highest scene rate the ring is sized for (Hz)")
+    p.add_argument("--max-scene-age-ms", type=float, default=1000.0,
+                   help="reject a scene captured longer ago than this by the wall clock as stale (default 1000 ms; "
+                   "0 disables it, e.g. to replay a recording with its original capture times)")
     p.add_argument("--duration", type=float, help="stop after S seconds (default: until SIGINT/SIGTERM)")
     p.add_argument("--stats-json", type=Path, help="write every plan's stage timings and the counters at exit")
     p.add_argument("--quiet", action="store_true", help="no state-change lines")
@@ -60,10 +70,54 @@ def latency_summary(records) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    stop = stop_event()
-    log = (lambda *a: None) if args.quiet else (lambda msg: print(msg, flush=True))
+class Parts:
+    """What the serving thread has opened, closed once and within bounds by whichever thread gets there."""
+
+    def __init__(self):
+        self.runtime: Runtime | None = None
+        self.sender: CanSender | None = None
+        self.session = None
+        self.rc = 1
+        self.closing = threading.Event()
+        self._lock = threading.Lock()
+
+    def close(self) -> None:
+        with self._lock:
+            if self.closing.is_set():
+                return
+            self.closing.set()
+        if self.runtime is not None:
+            _bounded(self.runtime.close, CLOSE_STEP_S)  # STOPPED on the status topic
+        if self.sender is not None:
+            _bounded(lambda: self.sender.stop(final_status=True), CLOSE_STEP_S)  # STOPPED on CAN
+        if self.session is not None:
+            _bounded(self.session.close, CLOSE_STEP_S)  # a router that is gone must not hold us
+
+
+def _bounded(fn, timeout_s: float) -> bool:
+    """Run fn on a daemon thread; True if it finished within timeout_s."""
+    t = threading.Thread(target=fn, name=f"tiwm-close-{getattr(fn, '__name__', 'part')}", daemon=True)
+    t.start()
+    t.join(timeout_s)
+    return not t.is_alive()
+
+
+def _open_first_bus(kw: dict):
+    """The bus, opened once at start: an interface python-can does not know or a channel it cannot
+    use is a configuration error (None and the reason), not a fault to retry forever."""
+    can_log = logging.getLogger("can")
+    level = can_log.level
+    can_log.setLevel(logging.CRITICAL)  # a half-built bus complains at collection that it was not shut down
+    try:
+        return open_bus(kw), None
+    except Exception as exc:  # python-can raises CanInterfaceNotImplementedError, OSError, ValueError, ...
+        return None, f"{type(exc).__name__}: {exc}"
+    finally:
+        gc.collect()
+        can_log.setLevel(level)
+
+
+def _serve(args, stop: threading.Event, log, parts: Parts) -> None:
     log("tiwm-runtime: state INIT")
     try:
         bundle = load_bundle(args.model)
@@ -72,34 +126,38 @@ def main(argv: list[str] | None = None) -> int:
         engine = Engine(bundle, ThreadConfig(intra_op=args.threads, spinning=args.spin))
     except BundleError as exc:
         print(f"tiwm-runtime: error: refusing bundle: {exc}", file=sys.stderr)
-        return 2
+        parts.rc = 2
+        return
     try:
         limits = load_limits(args.vehicle_limits)
     except LimitsError as exc:
         print(f"tiwm-runtime: error: vehicle limits: {exc}", file=sys.stderr)
-        return 2
-    try:
-        session = open_session(config_from_args(args))
-    except TransportError as exc:
-        print(f"tiwm-runtime: error: {exc}", file=sys.stderr)
-        return 2
-    proto = Protocol(fd=args.fd)
+        parts.rc = 2
+        return
     kw = bus_kwargs(args)
-    runtime_ref: list[Runtime] = []
+    bus, why = _open_first_bus(kw)
+    if bus is None:
+        print(f"tiwm-runtime: error: CAN: cannot open interface {kw.get('interface', '(configured)')!r} channel "
+              f"{kw.get('channel', '(configured)')!r}: {why}", file=sys.stderr)
+        parts.rc = 2
+        return
+    try:
+        parts.session = open_session(config_from_args(args))
+    except TransportError as exc:
+        bus.shutdown()
+        print(f"tiwm-runtime: error: {exc}", file=sys.stderr)
+        parts.rc = 2
+        return
+    proto = Protocol(fd=args.fd)
     gate = CommandGate(limits, Resolution(**proto.control_resolution()))
-    sender = CanSender(proto, lambda: open_bus(kw), lambda: runtime_ref[0].heartbeat(), gate,
-                       actuator_delay_s=limits.actuator.delay_s, max_plan_age_s=args.max_plan_age_ms / 1e3)
-    runtime = Runtime(engine, session, sender, proto,
-                      RuntimeConfig(vehicle=args.vehicle, budget_ms=args.budget_ms, max_rate_hz=args.max_rate,
-                                    limits=limits), log)
-    runtime_ref.append(runtime)
-    sender.start()
-    if args.duration:
-        timer_stop = time.monotonic() + args.duration
-        import threading
-
-        threading.Thread(target=lambda: (stop.wait(max(0.0, timer_stop - time.monotonic())), stop.set()),
-                         daemon=True).start()
+    parts.sender = sender = CanSender(proto, lambda: open_bus(kw), lambda: runtime.heartbeat(), gate,
+                                      actuator_delay_s=limits.actuator.delay_s,
+                                      max_plan_age_s=args.max_plan_age_ms / 1e3)
+    max_age = args.max_scene_age_ms / 1e3 if args.max_scene_age_ms > 0 else None
+    parts.runtime = runtime = Runtime(engine, parts.session, sender, proto, RuntimeConfig(
+        vehicle=args.vehicle, budget_ms=args.budget_ms, max_rate_hz=args.max_rate, limits=limits,
+        max_scene_age_s=max_age), log)
+    sender.start(bus)
     log(f"tiwm-runtime: bundle {bundle.root} ({bundle.precision}, {bundle.short_hash}"
         f"{', signature valid' if args.trusted_key else ''}), "
         f"CAN {kw.get('interface', 'configured')} {'FD' if args.fd else 'classic'}, budget {args.budget_ms:g} ms, "
@@ -107,9 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         runtime.run(stop)
     finally:
-        runtime.close()
-        sender.stop(final_status=True)
-        session.close()
+        parts.close()
     counters = runtime.counter_snapshot()
     print(f"tiwm-runtime: counters {json.dumps(counters)}", flush=True)
     print("tiwm-runtime: latency summary (scene arrival to plan ready, by stage)\n"
@@ -117,8 +173,41 @@ def main(argv: list[str] | None = None) -> int:
     if args.stats_json:
         args.stats_json.write_text(json.dumps({"counters": counters, "rejected": runtime.counters.rejected,
                                                "unplanned": runtime.counters.unplanned,
-                                               "sender": sender.stats.__dict__, "records": list(runtime.records)}))
-    return 0
+                                               "sender": sender.stats.to_dict(),
+                                               "records": list(runtime.records)}))
+    parts.rc = 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The serving thread does the work; this one waits for SIGINT/SIGTERM (or --duration) and makes
+    sure the process ends within STOP_DEADLINE_S of it, whatever the serving thread is stuck in."""
+    args = build_parser().parse_args(argv)
+    stop = stop_event()
+    log = (lambda *a: None) if args.quiet else (lambda msg: print(msg, flush=True))
+    parts = Parts()
+    worker = threading.Thread(target=_serve, args=(args, stop, log, parts), name="tiwm-serve", daemon=True)
+    worker.start()
+    ends = time.monotonic() + args.duration if args.duration else None
+    while worker.is_alive() and not stop.wait(0.05):
+        if ends is not None and time.monotonic() >= ends:
+            stop.set()
+    worker.join(SERVE_JOIN_S)
+    if worker.is_alive() and parts.closing.is_set():  # closing by itself: each step is bounded
+        worker.join(STOP_DEADLINE_S - SERVE_JOIN_S - 0.1)
+    if worker.is_alive():  # stuck in a long call (inference, a close): end from here, within the deadline
+        print(f"tiwm-runtime: the serving thread did not stop within {SERVE_JOIN_S:g} s; closing from the main "
+              "thread", file=sys.stderr, flush=True)
+        parts.close()
+        _exit_now(0)
+    if any(t.is_alive() and not t.daemon for t in threading.enumerate() if t is not threading.main_thread()):
+        _exit_now(parts.rc)  # a library's non-daemon thread must not hold the interpreter at exit
+    return parts.rc
+
+
+def _exit_now(rc: int) -> None:
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
 
 
 if __name__ == "__main__":

@@ -88,10 +88,12 @@ class Engine:
         self._plan_in[0] = tokens
         return self.sessions["planner"].run(None, {"tokens": self._plan_in})[0][0]
 
-    def warm_up(self, runs: int = 5) -> None:
+    def warm_up(self, runs: int = 5, stop=None) -> None:
         zeros_bev = np.zeros(self.spec.raster_shape, np.float32)
         zeros_tok = np.zeros((self.spec.history.frames, self.spec.tokens.count, self.spec.tokens.dim), np.float32)
         for _ in range(runs):
+            if stop is not None and stop.is_set():
+                return
             self.encode(zeros_bev)
             self.plan(zeros_tok)
 

@@ -19,7 +19,7 @@ import numpy as np
 from tiwm.io import plan_msg
 from tiwm.io.can_protocol import Plan
 from tiwm.io.raster import Rasterizer
-from tiwm.io.scene import SceneError, SceneOrder, decode_scene, points_to_bytes
+from tiwm.io.scene import SceneError, decode_scene, points_to_bytes
 from tiwm.io.transport import BoundedSubscriber, Keys
 from tiwm.safety.limits import VehicleLimits, load_limits
 from tiwm.safety.plan_check import DEVIATION_BASE_S, PlanPose, check_plan
@@ -28,10 +28,11 @@ from .maps import MapCache
 from .postprocess import InvalidPlan, postprocess
 from .records import PlanRecords
 from .ring import TokenRing
+from .stream import NEW_TIMELINE, LiveStream
 
 STAGES = ("decode", "raster", "encode", "plan", "post", "check", "pack", "send")
 DEFAULT_BUDGET_MS = 25.0
-STALE_PERIODS = 3  # watchdog: no scene for this many expected periods -> STALE
+STALE_PERIODS = 3  # watchdog: no accepted scene for this many expected periods -> STALE
 RESET_PERIODS = 3  # a capture-time gap longer than this many periods resets the ring
 DEGRADE_DROP_RATIO = 0.2  # openpilot degrades above 20 % dropped frames
 DROP_EMA_ALPHA = 0.1
@@ -47,6 +48,7 @@ class RuntimeConfig:
     max_rate_hz: float = 20.0
     warmup_runs: int = 5
     freeze_gc: bool = True
+    max_scene_age_s: float | None = 1.0  # a scene captured longer ago (wall clock) is stale
     keep_records: int = 100_000
     limits: VehicleLimits = field(default_factory=load_limits)
 
@@ -93,15 +95,13 @@ class Runtime:
         self.ring = TokenRing(h.frames, h.stride_s, h.tolerance_s, t.count, t.dim, config.max_rate_hz)
         self.rasterizer = Rasterizer(self.spec)
         self.bev = np.zeros(self.spec.raster_shape, np.float32)
-        self.order = SceneOrder()
+        self.stream = LiveStream(config.max_scene_age_s)
         self.counters = Counters()
         self.state = "INIT"
         self.records = PlanRecords(config.keep_records, h.frames, STAGES)
         self._last_capture_ns: int | None = None
-        self._last_seq: int | None = None
         self._periods: collections.deque = collections.deque(maxlen=16)
         self.drop_ratio = 0.0
-        self._last_arrival: float | None = None  # the watchdog starts with the first scene
         self._plan_seq = 0
         self._last_valid: tuple[np.ndarray, PlanPose] | None = None  # the plan check's reference
         self._started = time.monotonic()
@@ -121,7 +121,8 @@ class Runtime:
         return {"state": self.state, "received": self.sub.received,
                 "rejected": sum(self.counters.rejected.values()), "deadline_misses": self.counters.late,
                 "bundle_hash": self.bundle_hash, "precision": self.precision,
-                "gate_clamps": self.sender.gate.commands_clamped, "limits_hash": self.cfg.limits.short_hash}
+                "gate_clamps": self.sender.gate.commands_clamped, "limits_hash": self.cfg.limits.short_hash,
+                "source_conflict": bool(self.stream.conflicts(time.monotonic()))}
 
     def counter_snapshot(self) -> dict[str, int]:
         c = self.counters
@@ -132,7 +133,7 @@ class Runtime:
                 "plans_expired": self.sender.stats.plans_expired, "plans_invalid": c.invalid,
                 "controls_sent": self.sender.stats.controls_sent,
                 "controls_clamped": self.sender.gate.commands_clamped, "resets": c.resets, "faults": c.faults,
-                "restarts": self.order.restarts, "resyncs": self.order.resyncs,
+                **{f"{k}s": v for k, v in self.stream.counts.items()},
                 "can_frames_failed": self.sender.stats.frames_failed, "can_reopens": self.sender.stats.reopens,
                 **{f"unplanned_{k}": v for k, v in c.unplanned.items()}}
 
@@ -142,7 +143,8 @@ class Runtime:
             rejected=dict(self.counters.rejected), drop_ratio=self.drop_ratio, bundle_hash=self.bundle_hash,
             precision=self.precision, last_plan_seq=self._plan_seq - 1, uptime_s=time.monotonic() - self._started,
             plan_check=dict(self.counters.plan_check), gate_clamps=dict(self.sender.gate.clamps),
-            limits=self.cfg.limits.to_dict(), limits_hash=self.cfg.limits.short_hash)
+            limits=self.cfg.limits.to_dict(), limits_hash=self.cfg.limits.short_hash,
+            source=self.stream.source or "", source_conflicts=self.stream.conflicts(time.monotonic()))
         try:
             self.status_pub.put(plan_msg.encode(msg))
         except Exception:  # a closing session must not take the loop down
@@ -163,8 +165,12 @@ class Runtime:
         self._set_state("FAULT")
 
     # --- one tick -------------------------------------------------------------------------------
-    def tick(self, payload: bytes, arrival_ns: int, arrival_wall_ns: int) -> None:
+    def tick(self, payload: bytes, arrival_ns: int, arrival_wall_ns: int, source: str | None = None) -> None:
         c, sw = self.counters, Stopwatch()
+        arrival_s, period = arrival_ns / 1e9, self.expected_period_s
+        if self.stream.foreign(source, arrival_s, period):  # another publisher while ours is alive: not decoded
+            c.reject("foreign_source")
+            return
         try:
             scene = decode_scene(payload)
             if scene.header.vehicle_id != self.cfg.vehicle:
@@ -178,12 +184,19 @@ class Runtime:
                     raise SceneError("map_unavailable", f"map {key[0]} v{key[1]} is not available",
                                      "$.header.map_id")
                 self.rasterizer.set_map(map_data)
-            restarts, resyncs = self.order.restarts, self.order.resyncs
-            self.order.check(scene.header)
+            timeline = self.stream.admit(scene.header, source, arrival_s, arrival_wall_ns, period)
         except SceneError as exc:
             c.reject(exc.reason)
             return
         h = scene.header
+        if timeline in NEW_TIMELINE:  # bound anew, or a timeline the old one gave way to: history is void
+            self.sub.prefer(self.stream.source)
+            if self._last_capture_ns is not None:
+                self.ring.clear()
+                c.resets += 1
+            self._periods.clear()
+            self._last_capture_ns = None
+            self._last_valid = None
         if self._last_capture_ns is not None and \
                 0 < h.capture_time_ns - self._last_capture_ns < RATE_LIMIT_SHARE * 1e9 / self.cfg.max_rate_hz:
             c.skip("rate_limited")  # faster than the ring is sized for: decimate, keep CPU bounded
@@ -191,9 +204,7 @@ class Runtime:
         # --- the stream's timing: period, drops, gaps -------------------------------------------
         if self._last_capture_ns is not None:
             gap_s = (h.capture_time_ns - self._last_capture_ns) / 1e9
-            period = self.expected_period_s
-            restarted = self.order.restarts != restarts or self.order.resyncs != resyncs
-            if restarted or gap_s > RESET_PERIODS * period:
+            if gap_s > RESET_PERIODS * period:
                 self.ring.clear()
                 c.resets += 1
                 self._periods.clear()
@@ -205,7 +216,7 @@ class Runtime:
                 self.drop_ratio += DROP_EMA_ALPHA * (0.0 - self.drop_ratio)
                 if missed == 0:
                     self._periods.append(gap_s)
-        self._last_capture_ns, self._last_seq = h.capture_time_ns, h.seq
+        self._last_capture_ns = h.capture_time_ns
         sw.lap("decode")
         # --- rasterize the newest frame in its own ego frame, encode it once, ring it -------------
         self.rasterizer.rasterize(scene, out=self.bev)
@@ -248,7 +259,8 @@ class Runtime:
         ready_ns = time.monotonic_ns()
         latency_ms = (ready_ns - arrival_ns) / 1e6
         late = latency_ms > self.cfg.budget_ms
-        degraded = self.drop_ratio > DEGRADE_DROP_RATIO or bool(failed)
+        conflict = bool(self.stream.conflicts(arrival_s))  # a second publisher on the key: say so
+        degraded = self.drop_ratio > DEGRADE_DROP_RATIO or bool(failed) or conflict
         status = "INVALID" if failed else "LATE" if late else ("DEGRADED" if degraded else "OK")
         plan = Plan(self._plan_seq, h.seq, h.capture_time_ns, status, points, self.spec.trajectory.dt_s, latency_ms)
         frames = self.proto.pack_plan(plan)
@@ -275,8 +287,8 @@ class Runtime:
         self._plan_seq += 1
 
     # --- the loop -----------------------------------------------------------------------------
-    def warm_up(self) -> None:
-        self.engine.warm_up(self.cfg.warmup_runs)
+    def warm_up(self, stop: threading.Event | None = None) -> None:
+        self.engine.warm_up(self.cfg.warmup_runs, stop)
         self.rasterizer.rasterize(_empty_scene(self.cfg.vehicle), out=self.bev)
         if self.cfg.freeze_gc:
             gc.collect()
@@ -285,21 +297,20 @@ class Runtime:
         self._set_state("WARMING")
 
     def run(self, stop: threading.Event) -> None:
-        self.warm_up()
+        self.warm_up(stop)
         while not stop.is_set():
             now = time.monotonic()
+            last = self.stream.last_accept_s  # the watchdog starts with the first accepted scene
             watchdog_s = STALE_PERIODS * self.expected_period_s
-            deadline = self._next_status if self._last_arrival is None else min(
-                self._next_status, self._last_arrival + watchdog_s)
+            deadline = self._next_status if last is None else min(self._next_status, last + watchdog_s)
             item = self.sub.get(timeout=max(0.0, deadline - now))
-            now = time.monotonic()
             if item is not None:
-                self._last_arrival = now
-                if self.state == "STALE":
-                    self._set_state("WARMING")
                 self.tick(*item)
-            elif self._last_arrival is not None and now - self._last_arrival >= watchdog_s \
-                    and self.state != "STALE":
+                if self.state == "STALE" and self.stream.last_accept_s != last:  # accepted: the stream is back
+                    self._set_state("WARMING")
+            now = time.monotonic()
+            last = self.stream.last_accept_s
+            if last is not None and now - last >= watchdog_s and self.state != "STALE":
                 self._set_state("STALE")
             if now >= self._next_status:
                 self.publish_status()

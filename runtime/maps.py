@@ -11,7 +11,7 @@ import threading
 import time
 
 from tiwm.io.scene import SceneError, decode_map
-from tiwm.io.transport import fetch_map
+from tiwm.io.transport import fetch_maps
 
 MAP_RETRY_S = 1.0
 MAP_FETCH_TIMEOUT_S = 0.5
@@ -51,14 +51,15 @@ class MapCache:
             return self.maps.get(key)
 
     def _fetch(self, key: tuple[str, int]) -> None:
-        data = fetch_map(self.session, self.key_expr, timeout=MAP_FETCH_TIMEOUT_S)
-        if data is None:
+        replies = fetch_maps(self.session, self.key_expr, timeout=MAP_FETCH_TIMEOUT_S)
+        if not replies:
             self.log(f"tiwm-runtime: map {key[0]} v{key[1]} is not served on {self.key_expr}")
             return
-        try:
-            m = decode_map(data)
-        except SceneError as exc:
-            self.log(f"tiwm-runtime: rejected map: {exc}")
-            return
-        with self._lock:
-            self.maps[(m.map_id, m.map_version)] = m  # whatever is served now, even if another was asked for
+        for data in replies:  # keep whatever is served, even if another map was asked for
+            try:
+                m = decode_map(data)
+            except SceneError as exc:
+                self.log(f"tiwm-runtime: rejected map: {exc}")
+                continue
+            with self._lock:
+                self.maps[(m.map_id, m.map_version)] = m

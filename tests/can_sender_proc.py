@@ -34,7 +34,7 @@ def main() -> None:
         time.sleep(0.1)
     time.sleep(0.3)
     sender.stop()
-    print(json.dumps({"plans": sent, "stats": sender.stats.__dict__}))
+    print(json.dumps({"plans": sent, "stats": sender.stats.to_dict()}))
 
 
 if __name__ == "__main__":

@@ -30,7 +30,8 @@ def test_quick_run_writes_valid_json_with_every_variant(int8_bundle, tmp_path):
     if "end_to_end" in r:
         main = r["end_to_end"]["main"]
         assert main["plans_received"] > 0 and main["end_to_end_ms"]["p50"] > 0
-        assert set(main["stages_ms"]) == {"decode", "raster", "encode", "plan", "post", "pack", "send"}
+        assert set(main["stages_ms"]) == {"decode", "raster", "encode", "plan", "post", "check", "pack", "send",
+                                          "control"}
         assert main["can_errors"] == {} and (tmp_path / "stages.png").is_file()
         assert set(r["goals"]) == {"end_to_end_p99_le_15ms", "speedup_ge_10x_vs_torch_full_p50",
                                    "encoder_int8_efficiency_ge_50pct"}

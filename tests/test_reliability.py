@@ -90,6 +90,7 @@ def test_random_bytes_never_crash_the_decoder(data):
         assert exc.reason in KNOWN_REASONS
 
 
+from tiwm.runtime.stream import CONFIRM_SCENES  # noqa: E402
 from tiwm.safety.gate import CommandGate, Resolution  # noqa: E402
 from tiwm.safety.limits import load_limits  # noqa: E402
 
@@ -111,7 +112,9 @@ class Rig:
         gate = CommandGate(load_limits(), Resolution(**self.proto.control_resolution()))
         self.sender = CanSender(self.proto, lambda: open_bus(kw), lambda: self.runtime.heartbeat(), gate, cycle_s=0.05)
         self.runtime = Runtime(Engine(load_bundle(bundle_dir)), self.session, self.sender, self.proto,
-                               RuntimeConfig(vehicle="ego", budget_ms=budget_ms, freeze_gc=False), log=lambda m: None)
+                               # scenes from 2001: the timeline rules here, the wall-clock bound has tests of its own
+                               RuntimeConfig(vehicle="ego", budget_ms=budget_ms, freeze_gc=False, max_scene_age_s=None),
+                               log=lambda m: None)
         self.runtime.warm_up()
         self.sender.start()
         self.ticks = 0
@@ -217,7 +220,7 @@ def test_time_faults_never_plan_from_a_wrong_history(rig):
     assert rig.runtime.state == "ACTIVE" and rig.runtime.counters.planned == 5
     feed(scenes[18])  # duplicate
     feed(scenes[10])  # reordered
-    assert rig.runtime.counters.rejected == {"order": 2}
+    assert rig.runtime.counters.rejected == {"replay": 2}
     # clock jumps forward by 5 s: the ring is reset and the runtime warms up again
     jump = 5 * 10**9
     for s in scenes[20:40]:
@@ -225,11 +228,13 @@ def test_time_faults_never_plan_from_a_wrong_history(rig):
         feed(s)
     assert rig.runtime.counters.resets == 1 and rig.runtime.counters.unplanned["warming"] == 15 + 15
     assert rig.runtime.state == "ACTIVE"
-    # the clock is set back by 10 s: rejected until 5 scenes agree, then a new epoch
+    # the clock is set back by 10 s: rejected until the old timeline is silent and 5 scenes agree,
+    # arriving at their period (paced here as a real stream), then a new timeline
     for s in scenes[40:60]:
         s.header.capture_time_ns += jump - 10 * 10**9
         feed(s)
-    assert rig.runtime.order.resyncs == 1 and rig.runtime.counters.rejected["order"] == 2 + 4
+        time.sleep(0.1)
+    assert rig.runtime.stream.counts["resync"] == 1 and rig.runtime.counters.rejected["replay"] == 2 + 4
     assert rig.runtime.counters.resets == 2 and rig.runtime.state == "ACTIVE"
     # one scene lost from the stream: no plan while the hole is inside the 1.5 s window
     base = scenes[60].header.capture_time_ns
@@ -304,7 +309,8 @@ def test_router_killed_and_restarted(fp32_bundle, tmp_path):
 
 
 def test_live_runtime_under_bad_traffic_from_a_second_publisher_process(fp32_bundle, tmp_path):
-    """Bad payloads of every kind and a flood arrive over Zenoh while a valid stream plays."""
+    """Bad payloads of every kind and a flood arrive over Zenoh from a second publisher while a valid
+    stream plays: the runtime stays bound to the valid stream, whose every scene is planned."""
     r = _run_driver("bad_traffic_driver", fp32_bundle, tmp_path)
     bad, c, rejected = r["bad_publisher"], r["counters"], r["rejected"]
     assert bad["rc"] == 0 and r["valid_publisher"]["rc"] == 0 and r["runtime_rc"] == 0, r
@@ -312,28 +318,54 @@ def test_live_runtime_under_bad_traffic_from_a_second_publisher_process(fp32_bun
     assert {"msgpack", "size", "nonfinite", "range", "version", "map_unavailable"} <= set(bad["sent"])
     # nothing lost on the way: every payload either publisher put reached the runtime
     assert c["received"] == len(r["valid_seqs"]) + sent_bad == 120 + sent_bad
-    # every received scene is in exactly one bucket; the flood overflowed the queue, counted as dropped
+    # every received scene is in exactly one bucket; the flood overflowed the others' queue, counted as dropped
     assert c["received"] == c["dropped"] + c["rejected"] + c["unplanned"] + c["planned"] and c["pending"] == 0
     assert c["dropped"] > 0
-    # each bad payload was either rejected with its own reason or dropped by the full queue
-    for reason, n in bad["sent"].items():
-        assert rejected.get(reason, 0) <= n + (bad["flood"] if reason == bad["flood_reason"] else 0), reason
-    assert set(rejected) <= set(bad["sent"]), rejected  # no valid scene was rejected
-    # plans only from valid scenes and valid histories; each sent on CAN, intact
+    # the second publisher is another source: everything it sent is foreign, rejected undecoded or dropped
+    assert set(rejected) == {"foreign_source"} and rejected["foreign_source"] + c["dropped"] == sent_bad
+    # the live stream has a queue of its own: none of it was dropped, every scene after warm-up planned
     valid = set(r["valid_seqs"])
     assert all(rec["scene_seq"] in valid and set(rec["history_seqs"]) <= valid for rec in r["records"])
+    assert c["planned"] == 120 - 15 and c["unplanned"] == 15
     assert r["can_plans"] == [rec["scene_seq"] for rec in r["records"]] and r["can_errors"] == {}
-    # a valid scene was planned unless the queue dropped it, it was warming up, or its 1.5 s history
-    # had lost a dropped scene: nothing else (no rate limit, fault or order rejection)
-    dropped_valid = c["dropped"] - (sent_bad - sum(rejected.values()))
-    unplanned = {k[len("unplanned_"):]: v for k, v in c.items() if k.startswith("unplanned_")}
-    assert dropped_valid >= 0 and set(unplanned) <= {"warming", "history_gap"}, unplanned
-    assert c["planned"] == 120 - dropped_valid - c["unplanned"]
-    assert unplanned.get("history_gap", 0) <= 3 * dropped_valid
-    if dropped_valid == 0:  # the usual case on an idle machine: every valid scene after warm-up planned
-        assert c["planned"] == 120 - 15
-    assert "ACTIVE" in r["states"][r["states"].index("WARMING"):]
+    assert "DEGRADED" in r["states"]  # while the second publisher sent: a source conflict, said so
     assert r["states"][-1] == "STALE"  # the stream ended; the runtime is still serving
+
+
+SOURCE_CASES = {  # case: scenes of the live stream that can be planned (after each warm-up and confirmation)
+    "replay_flood": 100 - 15,
+    "second_live": 100 - 15,
+    "restart": (40 - 15) + (60 - (CONFIRM_SCENES - 1) - 15),
+    "clock_step": (40 - 15) + (60 - (CONFIRM_SCENES - 1) - 15),
+}
+
+
+@pytest.mark.parametrize("case", sorted(SOURCE_CASES))
+def test_one_stream_one_source_plans_the_live_stream(case, fp32_bundle, tmp_path):
+    """A second publisher, a restart or a clock step: at least 90 % of the live stream's plannable
+    scenes are planned and arrive on CAN in a separate receiver; the counters say why the rest were not."""
+    _namespace_or_skip()
+    res = run_in_namespace(f"{sys.executable} {HERE}/drivers/source_driver.py {case} {fp32_bundle} {tmp_path}",
+                           timeout=300)
+    assert res.returncode == 0, res.stderr[-4000:]
+    r = json.loads((tmp_path / f"{case}.json").read_text())
+    assert r["warmed_up"] and r["live_rc"] == 0 and r["second"]["rc"] == 0 and r["runtime_rc"] == 0, r
+    c = r["runtime_stats"]["counters"]
+    assert c["received"] == c["dropped"] + c["rejected"] + c["unplanned"] + c["planned"] + c["pending"]
+    assert r["can_summary"]["errors"] == {} and len(r["can_plans"]) == c["planned"]
+    assert c["planned"] >= 0.9 * SOURCE_CASES[case], (c, r["runtime_stats"]["rejected"])
+    rejected = r["runtime_stats"]["rejected"]
+    if case == "replay_flood":  # replays and flips came from other entities: foreign, never a new timeline
+        assert r["second"]["replay"] > 500 and r["second"]["bitflip_decodes"] > 50
+        assert set(rejected) <= {"foreign_source"} and c["resets"] == 0 and c["resyncs"] == c["rebinds"] == 0
+        assert r["source_conflicts"] and "DEGRADED" in r["states"]
+    elif case == "second_live":  # a duplicated node: keeps planning from the first, flags the conflict
+        assert rejected.get("foreign_source", 0) >= 50 and c["rebinds"] == 0 and c["resets"] == 0
+        assert len(r["source_conflicts"]) == 1 and "DEGRADED" in r["states"]
+    elif case == "restart":  # a new publisher process: the old stream went silent, the new one agreed
+        assert c["rebinds"] == 1 and rejected.get("foreign_source", 0) == CONFIRM_SCENES - 1
+    else:  # the clock stepped back 3 s: followed once the old timeline was silent and five agreed
+        assert c["resyncs"] == 1 and rejected == {"replay": CONFIRM_SCENES - 1} and c["unplanned"] == 30
 
 
 def test_can_bus_refusing_frames_never_stalls_planning(int8_bundle, tmp_path):

@@ -17,9 +17,13 @@ from tiwm.io.raster import Rasterizer
 from tiwm.io.scene import decode_scene
 from tiwm.io.synthetic import iter_scenes
 from tiwm.runtime.postprocess import postprocess
+from tiwm.runtime.stream import CONFIRM_SCENES
 
 HERE = Path(__file__).parent
 STREAMS = [(40, 1), (30, 2)]  # (count, seed) at 10 Hz, one after the other
+# the first scene planned per stream: after warm-up, and for a later stream (another publisher, so
+# another source) after the CONFIRM_SCENES - 1 scenes it takes to agree that it is the new live one
+FIRST_PLANNED = [15, 15 + CONFIRM_SCENES - 1]
 HISTORY_OFFSETS = (15, 10, 5, 0)  # 10 Hz scenes at t-1.5, t-1.0, t-0.5, t
 
 
@@ -59,26 +63,27 @@ def test_every_valid_scene_after_warmup_gives_exactly_one_plan(e2e):
     marks = e2e["stream_marks"] + [len(e2e["scenes"])]
     assert [b - a for a, b in zip(marks, marks[1:])] == [c for c, _ in STREAMS]
     plans = [e for e in e2e["canmon"]["events"] if e["event"] == "plan"]
-    expected = [seq for count, _ in STREAMS for seq in range(15, count)]
+    expected = [seq for (count, _), first in zip(STREAMS, FIRST_PLANNED) for seq in range(first, count)]
     assert [p["scene_seq"] for p in plans] == expected
     assert [p["scene_seq"] for p in e2e["plans"]] == expected  # the Zenoh plan topic too
     stats = e2e["runtime_stats"]
     c = stats["counters"]
     assert c["received"] == sum(n for n, _ in STREAMS)
     assert c["received"] == c["dropped"] + c["rejected"] + c["unplanned"] + c["planned"] + c["pending"]
-    assert c["planned"] == len(expected) and c["rejected"] == 0 and c["dropped"] == 0
+    assert c["planned"] == len(expected) and c["dropped"] == 0
+    assert stats["rejected"] == {"foreign_source": CONFIRM_SCENES - 1}  # the second stream's first scenes
     assert stats["unplanned"] == {"warming": 15 * len(STREAMS)}
-    assert c["resets"] == 1  # the second stream restarts: the ring is reset, never mixed
+    assert c["resets"] == 1 and c["rebinds"] == 1  # the second stream is bound anew: ring reset, never mixed
 
 
 def test_plan_points_equal_offline_inference(e2e, fp32_bundle):
     plans = [e for e in e2e["canmon"]["events"] if e["event"] == "plan"]
     marks = e2e["stream_marks"] + [len(e2e["scenes"])]
     i = 0
-    for (count, seed), a, b in zip(STREAMS, marks, marks[1:]):
+    for (count, seed), first, a, b in zip(STREAMS, FIRST_PLANNED, marks, marks[1:]):
         scenes = [decode_scene(bytes.fromhex(h)) for h in e2e["scenes"][a:b]]
         offline = _offline_plans(fp32_bundle, scenes, seed)
-        for _ in range(count - 15):
+        for _ in range(count - first):
             p = plans[i]
             i += 1
             assert np.abs(np.array(p["points"]) - offline[p["scene_seq"]]).max() <= 0.01 + 1e-6
@@ -88,7 +93,7 @@ def test_can_counters_and_crcs_are_valid(e2e):
     summary = e2e["canmon"]["events"][-1]
     assert summary["event"] == "summary"
     assert summary["errors"] == {} and summary["lost_frames"] == 0
-    assert summary["plans"] == sum(c - 15 for c, _ in STREAMS) and summary["heartbeats"] > 20
+    assert summary["plans"] == sum(c - f for (c, _), f in zip(STREAMS, FIRST_PLANNED)) and summary["heartbeats"] > 20
 
 
 def test_state_machine_and_recovery(e2e):

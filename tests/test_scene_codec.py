@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tiwm.io.scene import (MAX_AGENTS, MAX_SCENE_BYTES, Agent, Header, MapData, MapFeature, Pose, Scene, SceneError,
-                           SceneOrder, decode_map, decode_scene, encode, points_to_bytes)
+                           decode_map, decode_scene, encode, points_to_bytes)
 
 finite = st.floats(-1e5, 1e5, allow_nan=False, allow_infinity=False, width=32)
 angle = st.floats(-6.0, 6.0, allow_nan=False, width=32)
@@ -125,26 +125,3 @@ def test_bad_map_feature():
     with pytest.raises(SceneError) as err:
         decode_map(msgspec.msgpack.encode(raw))
     assert err.value.path == "$.features[0].layer"
-
-
-def test_order_moves_forward():
-    order = SceneOrder(resync_after=3)
-
-    def h(seq, t):
-        return Header(1, "ego", seq, t, "m", 1)
-
-    order.check(h(1, 100))
-    order.check(h(2, 200))
-    for dup in (h(2, 200), h(3, 200), h(3, 150)):  # duplicate, same time, reordered
-        with pytest.raises(SceneError) as err:
-            order.check(dup)
-        assert err.value.reason == "order"
-    order.check(h(0, 300))  # publisher restarted: seq back, time forward
-    assert order.restarts == 1
-    # A clock that jumps back is rejected, then accepted once consistent scenes keep coming.
-    with pytest.raises(SceneError):
-        order.check(h(1, 10))
-    with pytest.raises(SceneError):
-        order.check(h(2, 20))
-    order.check(h(3, 30))
-    assert order.resyncs == 1 and order.last_time_ns == 30

@@ -9,7 +9,8 @@ from helpers import endpoint, finish, spawn, spawn_router, stop, wait_for, zenoh
 from tiwm.io.recording import RecordingError, read_recording
 from tiwm.io.scene import decode_map, decode_scene, encode
 from tiwm.io.synthetic import iter_scenes
-from tiwm.io.transport import BoundedSubscriber, Keys, MapServer, TransportError, fetch_map, make_config, open_session
+from tiwm.io.transport import (BoundedSubscriber, Keys, MapServer, TransportError, fetch_maps, make_config,
+                               open_session)
 
 KEYS = Keys("ego")
 
@@ -31,8 +32,8 @@ def test_router_two_clients_map_query_and_lossless_20hz(router):
         sub = BoundedSubscriber(consumer, KEYS.scene, capacity=64)
         pub = producer.declare_publisher(KEYS.scene)
         assert wait_for(lambda: pub.matching_status.matching, 5)
-        got_map = fetch_map(consumer, KEYS.map)
-        assert got_map == map_payload and decode_map(got_map).map_id == world.map_id
+        got_maps = fetch_maps(consumer, KEYS.map)
+        assert got_maps == [map_payload] and decode_map(got_maps[0]).map_id == world.map_id
         t0 = time.monotonic()
         for i, p in enumerate(payloads):
             time.sleep(max(0.0, t0 + i / 20 - time.monotonic()))
@@ -46,6 +47,28 @@ def test_router_two_clients_map_query_and_lossless_20hz(router):
         assert [decode_scene(p).header.seq for p in received] == list(range(40))
         sub.close()
         server.close()
+
+
+def test_the_preferred_source_is_served_first_and_never_evicted(router):
+    """A flood from a second publisher cannot evict or delay the stream the runtime is bound to."""
+    import zenoh
+
+    with zenoh_session(router) as a, zenoh_session(router) as b, zenoh_session(router) as c:
+        sub = BoundedSubscriber(c, KEYS.scene, capacity=4)
+        live, flood = a.declare_publisher(KEYS.scene), b.declare_publisher(KEYS.scene)
+        assert wait_for(lambda: live.matching_status.matching and flood.matching_status.matching, 5)
+        live_id = f"{live.id.zid}:{live.id.eid}"
+        sub.prefer(live_id)
+        for i in range(3):
+            live.put(b"live%d" % i, source_info=zenoh.SourceInfo(live.id, i))
+            for j in range(20):
+                flood.put(b"flood")
+        assert wait_for(lambda: sub.received == 63, 5)
+        got = [sub.get(0.1) for _ in range(sub.pending())]
+        assert [g[0] for g in got[:3]] == [b"live0", b"live1", b"live2"] and {g[3] for g in got[:3]} == {live_id}
+        assert [g[0] for g in got[3:]] == [b"flood"] * 4 and got[3][3] is None  # no source_info: anonymous
+        assert sub.dropped == 56 and sub.received == len(got) + sub.dropped
+        sub.close()
 
 
 def test_bounded_subscriber_counts_drops(router):
@@ -102,7 +125,7 @@ def test_cli_router_and_scenes_deliver_20_scenes_and_the_map():
                 item = sub.get(timeout=10)
                 assert item is not None, f"only {len(scenes)} scenes arrived"
                 scenes.append(decode_scene(item[0]))
-            m = decode_map(fetch_map(s, KEYS.map))
+            m = decode_map(fetch_maps(s, KEYS.map)[0])
             assert {sc.header.map_id for sc in scenes} == {m.map_id}
             assert [sc.header.seq for sc in scenes] == list(range(20))
             rc, out, err = finish(pub)
@@ -130,13 +153,23 @@ def test_record_and_replay_reproduce_the_stream(tmp_path):
             header, records = read_recording(rec_file)
             assert header.vehicle == "ego"
             recorded = [r.payload for r in records if r.kind == "scene"]
-            assert recorded == [p for p, _, _ in live]
+            assert recorded == [p for p, *_ in live]
             gaps = [b.t_ns - a.t_ns for a, b in zip(records[1:], records[2:])]
             assert 0.05e9 < sorted(gaps)[len(gaps) // 2] < 0.15e9  # arrival times kept (10 Hz)
             replay = spawn("tiwm-scenes", "--zenoh", ep, "--replay", str(rec_file), "--speed", "4")
             replayed = [sub.get(timeout=10) for _ in range(15)]
-            assert [p for p, _, _ in replayed] == recorded
+            assert [p for p, *_ in replayed] == recorded
             assert finish(replay)[0] == 0
+            retimed = spawn("tiwm-scenes", "--zenoh", ep, "--replay", str(rec_file), "--speed", "4", "--retime")
+            got = [decode_scene(sub.get(timeout=10)[0]) for _ in range(15)]
+            assert finish(retimed)[0] == 0
+            original = [decode_scene(p) for p in recorded]
+            shift = got[0].header.capture_time_ns - original[0].header.capture_time_ns
+            assert abs(got[0].header.capture_time_ns - time.time_ns()) < 5e9 and shift > 0  # now, not then
+            for a, b in zip(original, got):  # the same scenes, moved in time by one offset
+                assert b.header.capture_time_ns - a.header.capture_time_ns == shift
+                b.header.capture_time_ns = a.header.capture_time_ns
+                assert b == a
             sub.close()
     finally:
         stop(router)
