@@ -1,6 +1,8 @@
 """End-to-end harness: a real tiwm-router and tiwm-runtime in their own processes; this process
 puts scenes on Zenoh and receives the runtime's CAN frames on udp_multicast, so each plan's
-latency runs from the Zenoh put of its scene to the arrival of its last CAN frame here.
+latency runs from the Zenoh put of its scene to the arrival of its last CAN frame here: the
+kernel's receive timestamp of the commit frame (SO_TIMESTAMPNS), so that this process's own
+decoding, slower than the wire, is not counted.
 
 udp_multicast must never leave the machine: run this inside a private network namespace
 (`python -m tiwm.bench.e2e` re-executes itself under `unshare -n` when it can).
@@ -53,6 +55,20 @@ def _proc_status(pid: int) -> dict[str, int]:
     return out
 
 
+def _thread_cpu_seconds(pid: int) -> dict[str, float]:
+    """CPU seconds by thread name (threads of one name summed): where a process spends its CPU."""
+    out: dict[str, float] = {}
+    tick = os.sysconf("SC_CLK_TCK")
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            name = (task / "comm").read_text().strip()
+            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
 def _cpu_seconds(pid: int) -> float:
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
@@ -70,7 +86,8 @@ def percentiles(values) -> dict:
 
 
 def run(bundle: Path, rate_hz: float, seconds: float, agents: int = 64, map_polygons: int = 300, seed: int = 11,
-        budget_ms: float = 25.0, runtime_args: tuple[str, ...] = (), can_outage_s: tuple[float, float] | None = None,
+        budget_ms: float | None = None, runtime_args: tuple[str, ...] = (),
+        can_outage_s: tuple[float, float] | None = None,
         progress=None) -> dict:
     """Stream `seconds` of scenes at `rate_hz` through a runtime process; returns every figure.
 
@@ -91,13 +108,14 @@ def run(bundle: Path, rate_hz: float, seconds: float, agents: int = 64, map_poly
     bus = None
     try:
         wait_listening(ep)
+        budget = ["--budget-ms", str(budget_ms)] if budget_ms is not None else []
         runtime = subprocess.Popen([str(BIN / "tiwm-runtime"), "--zenoh", ep, "--model", str(bundle), "-i",
-                                    "udp_multicast", "-c", GROUP, "--budget-ms", str(budget_ms), "--stats-json",
+                                    "udp_multicast", "-c", GROUP, *budget, "--stats-json",
                                     str(stats_path), "--quiet", *runtime_args],
                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
         bus = can.Bus(interface="udp_multicast", channel=GROUP)
         rx = PlanReceiver(fd="--fd" in runtime_args)
-        arrivals: dict[int, int] = {}
+        arrivals: dict[int, int] = {}  # scene seq -> wall ns of the commit frame's arrival (kernel timestamp)
         stop_rx = threading.Event()
 
         def receive():
@@ -107,7 +125,7 @@ def run(bundle: Path, rate_hz: float, seconds: float, agents: int = 64, map_poly
                     continue
                 for kind, value in rx.feed(msg.arbitration_id, bytes(msg.data), msg.timestamp):
                     if kind == "plan":
-                        arrivals[value.scene_seq] = time.monotonic_ns()
+                        arrivals[value.scene_seq] = round(value.timestamp * 1e9)
 
         rx_thread = threading.Thread(target=receive, daemon=True)
         rx_thread.start()
@@ -129,11 +147,12 @@ def run(bundle: Path, rate_hz: float, seconds: float, agents: int = 64, map_poly
                 sc.header.capture_time_ns = base_ns + round(i * 1e9 / rate_hz)
             payloads = [encode(sc) for sc in scenes]
             cpu0, t0 = _cpu_seconds(runtime.pid), time.monotonic() + (base_ns - time.time_ns()) / 1e9
+            threads0 = _thread_cpu_seconds(runtime.pid)
             for i, payload in enumerate(payloads):
                 delay = t0 + i / rate_hz - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
-                puts[i] = time.monotonic_ns()
+                puts[i] = time.time_ns()
                 pub.put(payload)
                 if outage_steps and i / rate_hz >= outage_steps[0][0]:
                     subprocess.run(["ip", "route", outage_steps.pop(0)[1], MULTICAST_ROUTE, "dev", "lo"], check=True)
@@ -143,6 +162,7 @@ def run(bundle: Path, rate_hz: float, seconds: float, agents: int = 64, map_poly
                     progress(1)
             time.sleep(1.0)
             cpu1 = _cpu_seconds(runtime.pid)
+            threads1 = _thread_cpu_seconds(runtime.pid)
             status = _proc_status(runtime.pid)
             rss.append((time.monotonic() - t0, status.get("VmRSS", 0)))
             pub.undeclare()
@@ -188,9 +208,13 @@ def run(bundle: Path, rate_hz: float, seconds: float, agents: int = 64, map_poly
         "stages_ms": {**{s: percentiles(r[s] for r in records if s in r)
                          for s in ("decode", "raster", "encode", "plan", "post", "check", "pack", "send")},
                       "control": percentiles(stats.get("sender", {}).get("control_ms", []))},
-        "deadline_misses": sum(1 for r in records if r["late"]), "budget_ms": budget_ms,
+        "deadline_misses": sum(1 for r in records if r["late"]), "budget_ms": stats.get("budget_ms", budget_ms),
+        "engine": stats.get("engine"),
         "peak_rss_mb": status.get("VmHWM", 0) / 2**20,
         "cpu_ms_per_tick": (cpu1 - cpu0) * 1e3 / max(1, count),
+        "cpu_ms_per_tick_by_thread": dict(sorted(
+            ((k, round((v - threads0.get(k, 0.0)) * 1e3 / max(1, count), 2)) for k, v in threads1.items()),
+            key=lambda kv: -kv[1])),
         "counters": stats.get("counters", {}), "can_errors": rx.errors, "can_lost_frames": rx.lost_frames,
         "rss_mb_over_time": [(round(t, 1), v / 2**20) for t, v in rss],
         "per_minute": {m: percentiles(v) for m, v in sorted(minutes.items())},

@@ -18,19 +18,30 @@ def markdown(r: dict) -> str:
              f"CPU: {m['cpu']}, cores used {m['cores_used']}; flags: "
              + ", ".join(k for k, v in m["flags"].items() if v)
              + "; " + ", ".join(f"{k} {v}" for k, v in m["versions"].items() if v), "",
-             "**Per tick, variants interleaved on the same scenes (ms)**", "",
-             "| variant | p50 | p90 | p99 | p99.9 | max | speed-up vs torch-full (p50) |",
-             "|---|---|---|---|---|---|---|"]
+             "**Per tick, variants interleaved on the same scenes (ms)**; the product is **bold**", "",
+             "| variant | engine | p50 | p90 | p99 | p99.9 | max | speed-up vs torch-full (p50) |",
+             "|---|---|---|---|---|---|---|---|"]
     for name, v in r["variants"].items():
-        lines.append(f"| {name} | {_f(v['p50'])} | {_f(v['p90'])} | {_f(v['p99'])} | {_f(v['p99.9'])} | "
-                     f"{_f(v['max'])} | {_f(v.get('speedup_vs_torch_full_p50'), 1)}x |")
+        label = f"**{name}**" if name == r.get("product") else name
+        lines.append(f"| {label} | {v.get('engine', '')} | {_f(v['p50'])} | {_f(v['p90'])} | {_f(v['p99'])} | "
+                     f"{_f(v['p99.9'])} | {_f(v['max'])} | {_f(v.get('speedup_vs_torch_full_p50'), 1)}x |")
+    cad = r.get("product_at_10hz")
+    if cad and cad.get("n"):
+        lines += ["", f"The product alone at the runtime's cadence (one tick every 100 ms, cores idle between): "
+                  f"p50 {_f(cad['p50'])}, p99 {_f(cad['p99'])} ms, against {_f(r['variants'][r['product']]['p50'])} ms "
+                  "back to back."]
     e = r["efficiency"]
-    lines += ["", "**Encoder efficiency against a large MatMul on the same cores**", "",
-              "| | encoder p50 ms | encoder GMAC/s | MatMul 1024³ GMAC/s | efficiency |", "|---|---|---|---|---|"]
-    for k in ("int8", "fp32"):
-        lines.append(f"| {k} | {_f(e[f'encoder_{k}_p50_ms'])} | {_f(e[f'encoder_{k}_gmacs'], 0)} | "
-                     f"{_f(e[f'{k}_matmul_gmacs'], 0)} | {e[f'encoder_{k}_efficiency']:.0%} |")
+    lines += ["", "**Encoder efficiency against a large MatMul on the same cores** (ONNX Runtime's MLAS, "
+              f"int8 U8S8 {e['int8_matmul_gmacs']:.0f} GMAC/s, fp32 {e['fp32_matmul_gmacs']:.0f} GMAC/s)", "",
+              "| encoder | p50 ms | GMAC/s | share of the MatMul of its type |", "|---|---|---|---|"]
+    for k, v in e["encoders"].items():
+        lines.append(f"| {k} | {_f(v['p50_ms'])} | {_f(v['gmacs'], 0)} | {v['efficiency']:.0%} |")
     lines.append(f"\nEncoder: {e['encoder_gmac_per_frame']:.2f} GMAC per frame.")
+    st = r.get("startup")
+    if st:
+        lines += ["", "**Start-up of the product's engine** (OpenVINO EP, both graphs): "
+                  + "; ".join(f"{k} cache {v['sessions_s']:.2f} s to build, first tick {v['first_tick_s'] * 1e3:.0f} ms"
+                              for k, v in st.items())]
     ra = r.get("raster")
     if ra:
         lines += ["", f"**Rasterizer, one core** ({ra['agents']} agents, {ra['map_polygons']} map polygons drawn once in "
@@ -38,7 +49,7 @@ def markdown(r: dict) -> str:
                   f"max {ra['max']:.2f} ms per frame."]
     if "end_to_end" in r:
         main = r["end_to_end"]["main"]
-        lines += ["", f"**Runtime process end to end (int8, 10 Hz, 64 agents, 300 map polygons, "
+        lines += ["", f"**Runtime process end to end (int8, default engine, 10 Hz, 64 agents, 300 map polygons, "
                   f"{main['plans_received']} plans)**", "",
                   "| stage | p50 | p90 | p99 | p99.9 | max |", "|---|---|---|---|---|---|"]
         for s in STAGES:
@@ -54,13 +65,27 @@ def markdown(r: dict) -> str:
                          f"{_f(v['max'])} |")
         lines += ["", f"Deadline misses: {main['deadline_misses']} of {main['planned']} against "
                   f"{main['budget_ms']:g} ms; peak RSS {main['peak_rss_mb']:.0f} MB; "
-                  f"CPU {main['cpu_ms_per_tick']:.1f} ms per tick; CAN errors {main['can_errors'] or 'none'}."]
-        spin = r["end_to_end"].get("main-spin")
-        if spin:
-            lines += ["", "**ONNX Runtime spinning (same run, `--spin`)**: end to end p50 / p99 "
-                      f"{_f(spin['end_to_end_ms']['p50'])} / {_f(spin['end_to_end_ms']['p99'])} ms with spinning vs "
-                      f"{_f(main['end_to_end_ms']['p50'])} / {_f(main['end_to_end_ms']['p99'])} ms without; CPU "
-                      f"{spin['cpu_ms_per_tick']:.1f} vs {main['cpu_ms_per_tick']:.1f} ms per tick."]
+                  f"CPU {main['cpu_ms_per_tick']:.1f} ms per tick ("
+                  + ", ".join(f"{k} {v:.1f}" for k, v in main.get("cpu_ms_per_tick_by_thread", {}).items() if v >= 0.05)
+                  + f"); CAN errors {main['can_errors'] or 'none'}."]
+        rt = r["end_to_end"].get("main-realtime")
+        if rt:
+            lines += ["", "**With real-time scheduling** (`--realtime 50`: SCHED_FIFO for the loop, inference and CAN "
+                      f"threads; same run): end to end p50 / p99 / max {_f(rt['end_to_end_ms'].get('p50'))} / "
+                      f"{_f(rt['end_to_end_ms'].get('p99'))} / {_f(rt['end_to_end_ms'].get('max'))} ms, arrival to "
+                      f"plan ready {_f(rt['runtime_latency_ms'].get('p50'))} / {_f(rt['runtime_latency_ms'].get('p99'))} / "
+                      f"{_f(rt['runtime_latency_ms'].get('max'))} ms (the default scheduler: "
+                      f"{_f(main['end_to_end_ms'].get('p50'))} / {_f(main['end_to_end_ms'].get('p99'))} / "
+                      f"{_f(main['end_to_end_ms'].get('max'))} and {_f(main['runtime_latency_ms'].get('p50'))} / "
+                      f"{_f(main['runtime_latency_ms'].get('p99'))} / {_f(main['runtime_latency_ms'].get('max'))} ms)."]
+        cpu, spin = r["end_to_end"].get("main-cpu"), r["end_to_end"].get("main-cpu-spin")
+        if cpu and spin:
+            lines += ["", "**The same run on ONNX Runtime's CPU EP** (`--engine cpu`), without and with spinning: "
+                      f"end to end p50 / p99 {_f(cpu['end_to_end_ms'].get('p50'))} / {_f(cpu['end_to_end_ms'].get('p99'))} "
+                      f"ms and {_f(spin['end_to_end_ms'].get('p50'))} / {_f(spin['end_to_end_ms'].get('p99'))} ms "
+                      f"(default engine {_f(main['end_to_end_ms'].get('p50'))} / {_f(main['end_to_end_ms'].get('p99'))} "
+                      f"ms); CPU {cpu['cpu_ms_per_tick']:.1f} and {spin['cpu_ms_per_tick']:.1f} ms per tick "
+                      f"({main['cpu_ms_per_tick']:.1f} on the default engine)."]
         outage = r["end_to_end"].get("can-outage")
         if outage:
             c = outage["counters"]
@@ -83,10 +108,15 @@ def markdown(r: dict) -> str:
         if "soak" in r["end_to_end"]:
             lines += soak_markdown(r["end_to_end"]["soak"])
     if "goals" in r:
-        lines += ["", "**Goals**", ""]
+        lines += ["", "**Goals**", "", "| goal | target | measured | |", "|---|---|---|---|"]
         for k, g in r["goals"].items():
-            val = g.get("value_ms", g.get("value"))
-            lines.append(f"- {k}: {_f(val)} -> {'met' if g['met'] else 'MISSED'}")
+            verdict = "met" if g["met"] else f"MISSED by {_f(g['distance'])}"
+            lines.append(f"| {k} | {g['target']} | {_f(g['value'])} | {verdict} |")
+        loop = r["goals"].get("in_loop_inference_vs_alone_p50", {})
+        if loop.get("vs_alone_at_10hz"):
+            lines += ["", f"In-loop encode + plan p50 {_f(loop['in_loop_p50_ms'])} ms: {_f(loop['value'])}x the engine "
+                      f"alone back to back ({_f(loop['alone_p50_ms'])} ms), {_f(loop['vs_alone_at_10hz'])}x the engine "
+                      f"alone at the same 10 Hz cadence ({_f(loop['alone_at_10hz_p50_ms'])} ms)."]
     for k, n in r["notes"].items():
         lines.append(f"- note ({k}): {n}")
     return "\n".join(lines) + "\n"

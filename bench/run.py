@@ -1,14 +1,18 @@
 """tiwm-bench: where every millisecond of a tick goes on 2 cores, against what a user would
 otherwise run, measured side by side in one run.
 
-Variants (same recorded synthetic scene sequence, interleaved A B C ... per round):
-  torch-full   torch eager, re-encoding all 4 frames every tick (the paper's model as is)
-  torch-ring   torch eager, encoding only the newest frame (token ring)
-  ort-full     ONNX Runtime fp32 full.onnx (4 frames every tick)
-  ort-ring     ONNX Runtime fp32 encoder + planner with the ring
-  int8-ring    ONNX Runtime int8 bundle with the ring (the product)
-  openvino-*   OpenVINO on the same ONNX (fp32, int8) with the ring, where it installs
-Then the real runtime process end to end, stage by stage, scaling and (optionally) a soak.
+Variants (same recorded synthetic scene sequence, interleaved A B C ... per round), each with
+the engine it ran on (tiwm.engine):
+  torch-full            torch eager, re-encoding all 4 frames every tick (the paper's model as is)
+  torch-ring            torch eager, encoding only the newest frame (token ring)
+  cpu-fp32-full         ONNX Runtime CPU EP, fp32 full.onnx (4 frames every tick)
+  cpu-{fp32,int8}-ring  ONNX Runtime CPU EP, encoder + planner with the ring
+  openvino-{fp32,bf16,int8}-ring
+                        ONNX Runtime with the OpenVINO EP plugin, with the ring; int8 is the product
+  bare-openvino-{bf16,int8}-ring
+                        OpenVINO's own compile_model on the same ONNX files: the peer a user would assemble
+Then the real runtime process end to end (default engine, and the CPU EP), stage by stage,
+scaling, the engines' start-up, and (optionally) a soak.
 """
 from __future__ import annotations
 
@@ -56,14 +60,10 @@ def machine_info() -> dict:
 
 
 def _ort(path: Path, threads: int = CORES):
-    import onnxruntime as ort
+    """ONNX Runtime's CPU EP (the MatMul roofline and the encoders' efficiency)."""
+    from tiwm import engine as engines
 
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    opts.log_severity_level = 3
-    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    return engines.session(path, engines.reference(threads))
 
 
 def _ring_tick(encode_fn, plan_fn, cache: list, bev: np.ndarray):
@@ -74,9 +74,16 @@ def _ring_tick(encode_fn, plan_fn, cache: list, bev: np.ndarray):
     return plan_fn(np.stack(cache))
 
 
-def build_variants(fp32: Path, int8: Path | None, frames: np.ndarray, notes: dict) -> dict:
-    """Callables that each run one tick on the next frame of the recorded sequence."""
+PRODUCT = "openvino-int8-ring"  # what tiwm-runtime runs by default on this machine (engine auto, int8 bundle)
+
+
+def build_variants(fp32: Path, int8: Path | None, frames: np.ndarray, notes: dict) -> tuple[dict, dict]:
+    """Callables that each run one tick on the next frame of the recorded sequence, and for each
+    variant the engine, precision and bundle it runs."""
+    from tiwm import engine as engines
+
     variants: dict = {}
+    info: dict = {}
     cursor = {"i": 0}
 
     def next_frame():
@@ -109,43 +116,100 @@ def build_variants(fp32: Path, int8: Path | None, frames: np.ndarray, notes: dic
                 return model.planner(torch.stack(tcache)[None])
 
         variants["torch-full"], variants["torch-ring"] = torch_full, torch_ring
+        info["torch-full"] = info["torch-ring"] = {"engine": f"torch {torch.__version__} eager", "precision": "fp32"}
     except ImportError:
         notes["torch"] = "torch is not installed (pip install '.[export]'): torch variants skipped"
-    full, enc, plan = _ort(fp32 / "full.onnx"), _ort(fp32 / "encoder.onnx"), _ort(fp32 / "planner.onnx")
-
-    def ort_full():
+    cpu = engines.reference(CORES)
+    full = engines.session(fp32 / "full.onnx", cpu)
+    def cpu_full():
         k = next_frame()
         return full.run(None, {"bev_history": frames[k - 3: k + 1][None]})
 
-    fp_cache: list = []
-    variants["ort-full"] = ort_full
-    variants["ort-ring"] = lambda: _ring_tick(lambda b: enc.run(None, {"bev": b[None]})[0][0],
-                                              lambda t: plan.run(None, {"tokens": t[None]}),
-                                              fp_cache, frames[next_frame()])
-    if int8 is not None:
-        qenc, qplan = _ort(int8 / "encoder.onnx"), _ort(int8 / "planner.onnx")
-        q_cache: list = []
-        variants["int8-ring"] = lambda: _ring_tick(lambda b: qenc.run(None, {"bev": b[None]})[0][0],
-                                                   lambda t: qplan.run(None, {"tokens": t[None]}),
-                                                   q_cache, frames[next_frame()])
+    variants["cpu-fp32-full"] = cpu_full
+    info["cpu-fp32-full"] = {"engine": cpu.describe(), "precision": "fp32", "bundle": str(fp32)}
+    runs = [("cpu-fp32-ring", fp32, cpu), ("cpu-int8-ring", int8, cpu)]
+    ov = engines.openvino_device()
+    if ov[0] is not None:
+        f32 = engines.resolve(engines.EngineConfig(engine="openvino", threads=CORES))
+        bf16 = engines.resolve(engines.EngineConfig(engine="openvino", precision="bf16", threads=CORES))
+        runs += [("openvino-fp32-ring", fp32, f32), ("openvino-bf16-ring", fp32, bf16), (PRODUCT, int8, f32)]
+    else:
+        notes["openvino"] = f"the OpenVINO EP is not available here ({ov[1]}): its variants are absent"
+    for name, bundle, engine in runs:
+        if bundle is None:
+            continue
+        enc, plan = engines.session(bundle / "encoder.onnx", engine), engines.session(bundle / "planner.onnx", engine)
+        cache: list = []
+        variants[name] = (lambda enc=enc, plan=plan, cache=cache: _ring_tick(
+            lambda b: enc.run(None, {"bev": b[None]})[0][0], lambda t: plan.run(None, {"tokens": t[None]}),
+            cache, frames[next_frame()]))
+        info[name] = {"engine": engine.describe(), "precision": "bf16" if "bf16" in name else
+                      ("int8" if bundle == int8 else "fp32"), "bundle": str(bundle)}
     try:
-        import openvino as ov
+        import openvino as ov_bare
 
-        core = ov.Core()
-        cfg = {"INFERENCE_NUM_THREADS": str(CORES), "PERFORMANCE_HINT": "LATENCY"}
-        for name, bundle in (("openvino-fp32-ring", fp32), ("openvino-int8-ring", int8)):
+        core = ov_bare.Core()
+        for name, bundle, hint in (("bare-openvino-bf16-ring", fp32, "bf16"), ("bare-openvino-int8-ring", int8, "f32")):
             if bundle is None:
                 continue
+            cfg = {"INFERENCE_NUM_THREADS": str(CORES), "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": "1",
+                   "INFERENCE_PRECISION_HINT": hint}
             ce = core.compile_model(str(bundle / "encoder.onnx"), "CPU", cfg)
             cp = core.compile_model(str(bundle / "planner.onnx"), "CPU", cfg)
-            cache: list = []
+            cache = []
             variants[name] = (lambda ce=ce, cp=cp, cache=cache: _ring_tick(
                 lambda b: ce([b[None]])[0][0], lambda t: cp([t[None]])[0], cache, frames[next_frame()]))
+            info[name] = {"engine": f"OpenVINO {ov_bare.__version__} compile_model, hint {hint}",
+                          "precision": "bf16" if hint == "bf16" else "int8", "bundle": str(bundle)}
     except ImportError:
-        notes["openvino"] = "OpenVINO is not installed (pip install '.[openvino]'): its variants are absent"
+        notes["bare_openvino"] = "the openvino package is not installed (pip install '.[openvino]'): the peer is absent"
     except Exception as exc:  # a model OpenVINO cannot compile is reported, not fatal
-        notes["openvino"] = f"OpenVINO could not run these graphs: {type(exc).__name__}: {exc}"
-    return variants
+        notes["bare_openvino"] = f"OpenVINO could not run these graphs: {type(exc).__name__}: {exc}"
+    return variants, info
+
+
+def cadenced(fn, period_s: float, reps: int) -> list[float]:
+    """Milliseconds per call of fn called once every period_s, as the runtime calls its engine:
+    a tick after the cores sat idle costs more than one right after another (docs/benchmark.md)."""
+    out = []
+    next_t = time.perf_counter()
+    for _ in range(reps):
+        next_t += period_s
+        time.sleep(max(0.0, next_t - time.perf_counter()))
+        t0 = time.perf_counter()
+        fn()
+        out.append((time.perf_counter() - t0) * 1e3)
+    return out
+
+
+def engine_startup(bundle: Path) -> dict:
+    """Seconds to build the product's sessions with a cold and a warm compile cache, and the first tick."""
+    import shutil
+    import tempfile
+
+    from tiwm import engine as engines
+    from tiwm.io.bundle import load_bundle
+
+    if engines.openvino_device()[0] is None:
+        return {}
+    b = load_bundle(bundle)
+    cache = Path(tempfile.mkdtemp(prefix="tiwm-bench-cache-"))
+    out = {}
+    try:
+        engine = engines.resolve(engines.EngineConfig(engine="openvino", threads=CORES, cache_dir=cache))
+        bev = np.zeros((1, *b.spec.raster_shape), np.float32)
+        for label in ("cold", "warm"):
+            t0 = time.perf_counter()
+            enc = engines.session(b.path("encoder"), engine, f"{b.short_hash}/encoder")
+            plan = engines.session(b.path("planner"), engine, f"{b.short_hash}/planner")
+            built = time.perf_counter() - t0
+            enc.run(None, {"bev": bev})
+            plan.run(None, {"tokens": np.zeros((1, b.spec.history.frames, b.spec.tokens.count, b.spec.tokens.dim),
+                                               np.float32)})
+            out[label] = {"sessions_s": built, "first_tick_s": time.perf_counter() - t0 - built}
+    finally:
+        shutil.rmtree(cache, ignore_errors=True)
+    return out
 
 
 def raster_benchmark(spec: Spec, reps: int) -> dict:
@@ -230,7 +294,7 @@ def _summary(times: list[float]) -> dict:
 
 
 def run_suite(args) -> int:
-    from tqdm import tqdm
+    from tiwm.io.progress import Progress
 
     quick = args.quick
     rounds = args.rounds or (10 if quick else 300)
@@ -251,34 +315,45 @@ def run_suite(args) -> int:
         # the recorded sequence: one synthetic scene stream at 2 Hz, rasterized once
         seq = synthetic_sequences(spec, [77], 12 if quick else 24, vehicles=48, pedestrians=16)
         frames = seq.frames[0]
-        variants = build_variants(args.fp32, args.int8, frames, result["notes"])
-        with tqdm(total=rounds, desc="variants (interleaved)", dynamic_ncols=True) as bar:
+        variants, info = build_variants(args.fp32, args.int8, frames, result["notes"])
+        with Progress(total=rounds, desc="variants (interleaved)") as bar:
             times = interleaved(variants, rounds, warmup=3 if quick else 10, progress=bar.update)
-        result["variants"] = {name: _summary(t) for name, t in times.items()}
+        result["variants"] = {name: {**_summary(t), **info[name]} for name, t in times.items()}
+        result["product"] = PRODUCT if PRODUCT in variants else "cpu-int8-ring"
         base = result["variants"].get("torch-full", {}).get("p50")
         for name, v in result["variants"].items():
             v["speedup_vs_torch_full_p50"] = base / v["p50"] if base else None
         result["variant_samples_ms"] = {k: [round(x, 3) for x in v] for k, v in times.items()}
+        # the product alone at the runtime's own cadence, 10 Hz: the cost of idle cores between ticks
+        product = variants[result["product"]]
+        result["product_at_10hz"] = _summary(cadenced(product, 0.1, 20 if quick else 150))
         macs = encoder_macs(args.fp32 / "encoder.onnx")
         roof = gemm_roofline(10 if quick else 40)
-        enc = {"fp32": _ort(args.fp32 / "encoder.onnx"), "int8": _ort(args.int8 / "encoder.onnx")}
+        encoders = _encoder_sessions(args)
         bev = frames[:1]
-        et = interleaved({k: (lambda s=s: s.run(None, {"bev": bev})) for k, s in enc.items()}, 20 if quick else 100)
-        eff = {"encoder_gmac_per_frame": macs / 1e9, **roof}
-        for k in ("int8", "fp32"):
-            eff[f"encoder_{k}_p50_ms"] = float(np.median(et[k]))
-            eff[f"encoder_{k}_gmacs"] = macs / (eff[f"encoder_{k}_p50_ms"] / 1e3) / 1e9
-            eff[f"encoder_{k}_efficiency"] = eff[f"encoder_{k}_gmacs"] / roof[f"{k}_matmul_gmacs"]
+        et = interleaved({k: (lambda s=s: s.run(None, {"bev": bev})) for k, s in encoders.items()}, 20 if quick else 100)
+        eff = {"encoder_gmac_per_frame": macs / 1e9, **roof, "encoders": {}}
+        for k, t in et.items():
+            p50 = float(np.median(t))
+            gmacs = macs / (p50 / 1e3) / 1e9
+            eff["encoders"][k] = {"p50_ms": p50, "gmacs": gmacs,
+                                  "efficiency": gmacs / roof["fp32_matmul_gmacs" if "fp32" in k else "int8_matmul_gmacs"]}
         result["efficiency"] = eff
+        result["startup"] = engine_startup(args.int8)
         result["raster"] = raster_benchmark(spec, 50 if quick else 500)
     why = e2e.namespace_unavailable()
     if why:
         result["notes"]["end_to_end"] = f"skipped: {why}"
     else:
-        runs = [("main", dict(rate_hz=10.0, seconds=seconds, agents=64, map_polygons=300))]
-        if not quick:  # spinning measured with the Zenoh and CAN threads alive, as deployed
-            runs += [("main-spin", dict(rate_hz=10.0, seconds=seconds, agents=64, map_polygons=300,
-                                        runtime_args=("--spin",)))]
+        engine_args = ("--engine", args.engine)
+        runs = [("main", dict(rate_hz=10.0, seconds=seconds, agents=64, map_polygons=300, runtime_args=engine_args))]
+        if not quick:  # with real-time scheduling; the CPU EP with and without spinning; as deployed
+            runs += [("main-realtime", dict(rate_hz=10.0, seconds=seconds, agents=64, map_polygons=300,
+                                            runtime_args=(*engine_args, "--realtime", "50")))]
+            runs += [("main-cpu", dict(rate_hz=10.0, seconds=seconds, agents=64, map_polygons=300,
+                                       runtime_args=("--engine", "cpu")))]
+            runs += [("main-cpu-spin", dict(rate_hz=10.0, seconds=seconds, agents=64, map_polygons=300,
+                                            runtime_args=("--engine", "cpu", "--spin")))]
             runs += [(f"agents-{a}", dict(rate_hz=10.0, seconds=seconds / 2, agents=a, map_polygons=300))
                      for a in (0, 16, 256)]
             runs += [(f"map-{m}", dict(rate_hz=10.0, seconds=seconds / 2, agents=64, map_polygons=m))
@@ -287,16 +362,19 @@ def run_suite(args) -> int:
                                           map_polygons=300)) for r in (2.0, 20.0)]
             runs += [("can-outage", dict(rate_hz=10.0, seconds=seconds, agents=64, map_polygons=300,
                                          can_outage_s=(seconds / 3, 2 * seconds / 3)))]
+            for name, kw in runs[4:]:
+                kw.setdefault("runtime_args", engine_args)
         if args.soak:
-            runs.append(("soak", dict(rate_hz=10.0, seconds=args.soak * 60, agents=64, map_polygons=300)))
+            runs.append(("soak", dict(rate_hz=10.0, seconds=args.soak * 60, agents=64, map_polygons=300,
+                                      runtime_args=engine_args)))
         result["end_to_end"] = {}
-        for name, kw in tqdm(runs, desc="end to end (runtime process)", dynamic_ncols=True):
+        for name, kw in Progress(runs, desc="end to end (runtime process)"):
             result["end_to_end"][name] = e2e.run_isolated(args.out / f"e2e-{name}.json", timeout=kw["seconds"] + 300,
                                                            bundle=args.int8.resolve(), budget_ms=args.budget_ms, **kw)
         main_run = result["end_to_end"]["main"]
         scaling = {"agents": {}, "map_polygons": {}, "rate_hz": {}}
         for name, r in result["end_to_end"].items():
-            if name in ("main-spin", "can-outage"):
+            if name in ("main-realtime", "main-cpu", "main-cpu-spin", "can-outage"):
                 continue
             if name == "main":
                 scaling["agents"][64] = scaling["map_polygons"][300] = scaling["rate_hz"][10.0] = r["end_to_end_ms"]
@@ -339,14 +417,52 @@ def run_soak(args) -> int:
     return 0
 
 
+GOALS = {  # issue 14: the product must be the fastest way to run TIWM on this machine
+    "end_to_end_p99_ms": ("<=", 12.0),
+    "end_to_end_p50_ms": ("<=", 8.0),
+    "speedup_vs_torch_full_p50": (">=", 20.0),
+    "in_loop_inference_vs_alone_p50": ("<=", 1.15),
+    "encoder_share_of_int8_matmul": (">=", 0.40),
+}
+
+
 def goals(result: dict, main_run: dict) -> dict:
-    v = result["variants"]
-    e2e_p99 = main_run["end_to_end_ms"].get("p99")
-    speed = v.get("int8-ring", {}).get("speedup_vs_torch_full_p50")
-    eff = result["efficiency"]["encoder_int8_efficiency"]
-    return {"end_to_end_p99_le_15ms": {"value_ms": e2e_p99, "met": e2e_p99 is not None and e2e_p99 <= 15.0},
-            "speedup_ge_10x_vs_torch_full_p50": {"value": speed, "met": speed is not None and speed >= 10.0},
-            "encoder_int8_efficiency_ge_50pct": {"value": eff, "met": eff >= 0.5}}
+    """Each goal with its measured value, met or MISSED, and the distance to it."""
+    product = result["variants"][result["product"]]
+    stages = main_run["stages_ms"]
+    in_loop = (stages["encode"].get("p50", 0) + stages["plan"].get("p50", 0)) if stages["encode"].get("n") else None
+    values = {
+        "end_to_end_p99_ms": main_run["end_to_end_ms"].get("p99"),
+        "end_to_end_p50_ms": main_run["end_to_end_ms"].get("p50"),
+        "speedup_vs_torch_full_p50": product.get("speedup_vs_torch_full_p50"),
+        "in_loop_inference_vs_alone_p50": in_loop / product["p50"] if in_loop else None,
+        "encoder_share_of_int8_matmul": result["efficiency"]["encoders"].get(result["product"], {}).get("efficiency"),
+    }
+    out = {}
+    for name, (op, target) in GOALS.items():
+        v = values[name]
+        met = v is not None and (v <= target if op == "<=" else v >= target)
+        out[name] = {"target": f"{op} {target:g}", "value": v, "met": met,
+                     "distance": None if v is None or met else abs(v - target)}
+    # the loop's own share: against the engine alone at the same 10 Hz cadence, idle cores and all
+    cadence = result["product_at_10hz"].get("p50")
+    out["in_loop_inference_vs_alone_p50"].update(
+        in_loop_p50_ms=in_loop, alone_p50_ms=product["p50"], alone_at_10hz_p50_ms=cadence,
+        vs_alone_at_10hz=in_loop / cadence if in_loop and cadence else None)
+    return out
+
+
+def _encoder_sessions(args) -> dict:
+    """The encoders whose MAC/s the efficiency table reports, by variant name."""
+    from tiwm import engine as engines
+
+    cpu = engines.reference(CORES)
+    out = {"cpu-fp32-ring": engines.session(args.fp32 / "encoder.onnx", cpu),
+           "cpu-int8-ring": engines.session(args.int8 / "encoder.onnx", cpu)}
+    if engines.openvino_device()[0] is not None:
+        ov = engines.resolve(engines.EngineConfig(engine="openvino", threads=CORES))
+        out[PRODUCT] = engines.session(args.int8 / "encoder.onnx", ov)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -360,7 +476,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=None, help="end-to-end run length at 10 Hz (s)")
     p.add_argument("--soak", type=float, default=0.0, metavar="MIN", help="also soak N minutes at 10 Hz")
     p.add_argument("--soak-only", action="store_true", help="run only the soak (the hour run: --soak 60 --soak-only)")
-    p.add_argument("--budget-ms", type=float, default=25.0, help="deadline for the runtime's ticks")
+    p.add_argument("--budget-ms", type=float, default=None, help="deadline for the runtime's ticks "
+                   "(default: tiwm-runtime's)")
+    p.add_argument("--engine", choices=("auto", "openvino", "cpu"), default="auto",
+                   help="the engine of the end-to-end runs (the variants table measures every engine)")
     return run_suite(p.parse_args(argv))
 
 

@@ -8,14 +8,14 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from tiwm import engine as engines
+
 from .data import FrameSet, RasterReader, TokenReader
 
 
-def session(path: str | Path, threads: int = 2) -> ort.InferenceSession:
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.log_severity_level = 3
-    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+def session(path: str | Path, threads: int = 2, engine: engines.Resolved | None = None) -> ort.InferenceSession:
+    """A session on `engine`; None is ONNX Runtime's CPU EP, the fp32 reference."""
+    return engines.session(path, engine or engines.reference(threads))
 
 
 def sqnr_db(reference: np.ndarray, test: np.ndarray) -> float:
@@ -70,10 +70,13 @@ def worst_tensors(float_model: Path, qdq_model: Path, reader, top: int = 5) -> l
     return sorted(rows, key=lambda r: r["sqnr_db"])[:top]
 
 
-def evaluate(fp32: dict[str, Path], int8: dict[str, Path], ev: FrameSet, threads: int = 2) -> dict:
-    """The accuracy report: per-graph SQNR, token cosine, trajectory drift, on held-out frames."""
+def evaluate(fp32: dict[str, Path], int8: dict[str, Path], ev: FrameSet, threads: int = 2,
+             engine: engines.Resolved | None = None, planner_engine: engines.Resolved | None = None) -> dict:
+    """The accuracy report: per-graph SQNR, token cosine, trajectory drift, on held-out frames; the
+    fp32 graphs on the reference (ONNX Runtime's CPU EP), the others on `engine` (the one that will
+    run; the planner on `planner_engine` where its precision differs)."""
     s = {k: session(v, threads) for k, v in fp32.items()}
-    q = {k: session(v, threads) for k, v in int8.items()}
+    q = {k: session(v, threads, planner_engine or engine if k == "planner" else engine) for k, v in int8.items()}
     tok_f = encode_all(s["encoder"], ev.rasters)
     tok_q = encode_all(q["encoder"], ev.rasters)
     traj_f = plan_all(s["planner"], tok_f, ev.windows)
@@ -81,6 +84,7 @@ def evaluate(fp32: dict[str, Path], int8: dict[str, Path], ev: FrameSet, threads
     traj_q = plan_all(q["planner"], tok_q, ev.windows)
     cos = cosine(tok_f, tok_q)
     return {
+        "engine": (engine or engines.reference(threads)).describe(),
         "frames": int(len(ev.rasters)), "windows": int(len(ev.windows)),
         "sqnr_db": {"encoder_tokens": sqnr_db(tok_f, tok_q), "planner_trajectory": sqnr_db(traj_f, traj_planner_only),
                     "end_to_end_trajectory": sqnr_db(traj_f, traj_q)},

@@ -6,7 +6,7 @@ import sys
 import numpy as np
 
 from tiwm.io import plan_msg
-from tiwm.io.signals import stop_event
+from tiwm.io.process import stop_event
 from tiwm.io.transport import Keys, make_config, open_session
 
 

@@ -54,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--eval-scenes", type=int, default=12, help="held-out synthetic scene sequences for the "
                    "accuracy report (default 12; recordings use their last 30%%)")
     q.add_argument("--cores", type=int, default=2, help="cores for the fp32/int8 speed check (default 2)")
+    from tiwm.engine import add_engine_args
+
+    add_engine_args(p, tuning=False)  # the engine that will run the bundle: the drift gate and speed measure it
     return p
 
 
@@ -163,10 +166,14 @@ def _int8(args, fp32_dir: Path, fp32_manifest: dict, stage, random_init: bool) -
     out: Path = args.out
     spec = preset(fp32_manifest["spec"]["preset"])
     max_drift = args.max_drift_m if args.max_drift_m is not None else int8.DEFAULT_MAX_DRIFT_M
+    from tiwm.engine import EngineError, config_from_args, resolve
+
     try:
+        engine = resolve(config_from_args(args, threads=args.cores))
+        stage("engine", engine.describe())
         q = int8.quantize(fp32_dir, out, spec, args.calibration or int8.DEFAULT_CALIBRATION, args.calib_method,
-                          max_drift, args.cores, stage, args.eval_scenes)
-    except CalibrationError as exc:
+                          max_drift, args.cores, stage, args.eval_scenes, engine)
+    except (CalibrationError, EngineError) as exc:
         print(f"tiwm-export: error: {exc}", file=sys.stderr)
         return 2
     shutil.copyfile(fp32_dir / "full.onnx", out / "full.onnx")  # the monolithic fp32 graph, for comparison
@@ -179,7 +186,8 @@ def _int8(args, fp32_dir: Path, fp32_manifest: dict, stage, random_init: bool) -
     print(format_report(q), flush=True)
     if "note" in q:
         print(f"NOTE: {q['note']}", flush=True)
-    planner_precision = {"fp32": "fp32", "dynamic": "int8-dynamic", "static": "int8"}[q["choices"]["planner"]["choice"]]
+    planner_precision = {"fp32": "fp32", "dynamic": "int8-dynamic", "static": "int8",
+                         "bf16": "bf16"}[q["choices"]["planner"]["choice"]]
     files = {}
     for role, precision in (("encoder", "int8"), ("planner", planner_precision), ("full", "fp32")):
         name = GRAPHS[role][0]

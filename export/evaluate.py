@@ -7,9 +7,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from tiwm.io.dataset import synthetic_sequences
+from tiwm.io.progress import Progress
 from tiwm.io.spec import Spec
 
 EVAL_SEEDS_FROM = 2_000_000  # disjoint from training (0..), validation (1e6..) and int8 (3e6.., 4e6..)
@@ -44,21 +44,29 @@ def situations(gt: np.ndarray, dt_s: float) -> dict[str, np.ndarray]:
     return {"standing": ~moving, "stopping": moving & halts, "driving": moving & ~halts}
 
 
-def _bundle_predictions(bundle_dir: Path, bev: np.ndarray) -> np.ndarray:
-    import onnxruntime as ort
-
+def _bundle_predictions(bundle_dir: Path, bev: np.ndarray, engine=None) -> np.ndarray:
+    """Every window's plan from a bundle on `engine` (tiwm.engine.Resolved; None: ONNX Runtime's CPU EP)."""
+    from tiwm import engine as engines
     from tiwm.io.bundle import load_bundle
 
     b = load_bundle(bundle_dir)
-    enc = ort.InferenceSession(str(b.path("encoder")), providers=["CPUExecutionProvider"])
-    plan = ort.InferenceSession(str(b.path("planner")), providers=["CPUExecutionProvider"])
+    run_on = engine or engines.reference()
+    enc = engines.session(b.path("encoder"), run_on, f"{b.short_hash}/encoder")
+    plan = engines.session(b.path("planner"), run_on, f"{b.short_hash}/planner")
     out = []
-    for seq in tqdm(bev, desc="predicting", leave=False):  # [T, C, H, W]: encode each frame once, plan every window
+    for seq in Progress(bev, desc="predicting"):  # [T, C, H, W]: encode each frame once, plan every window
         tokens = np.stack([enc.run(None, {"bev": seq[i: i + 1]})[0][0] for i in range(len(seq))])
         f = b.spec.history.frames
         out.append(np.stack([plan.run(None, {"tokens": tokens[k - f + 1: k + 1][None]})[0][0]
                              for k in range(f - 1, len(seq))]))
     return np.stack(out)
+
+
+def reference_bundle(bundle_dir: Path) -> Path:
+    """The fp32 bundle an int8 bundle was quantized from (its `reference`), or the bundle itself."""
+    manifest = json.loads((Path(bundle_dir) / "manifest.json").read_text())
+    ref = manifest.get("reference", {}).get("bundle")
+    return Path(bundle_dir) / ref if ref else Path(bundle_dir)
 
 
 def _checkpoint_predictions(path: Path, bev: np.ndarray) -> np.ndarray:
@@ -70,15 +78,22 @@ def _checkpoint_predictions(path: Path, bev: np.ndarray) -> np.ndarray:
     model, _ = load_checkpoint(path)
     with torch.no_grad():
         return np.stack([windows_forward(model, torch.from_numpy(s[None]), model.spec.history.frames)[0].numpy()
-                         for s in tqdm(bev, desc="predicting", leave=False)])
+                         for s in Progress(bev, desc="predicting")])
 
 
-def evaluate(spec: Spec, predict, scenes: int, seeds_from: int = EVAL_SEEDS_FROM, limits=None) -> dict:
-    with tqdm(total=scenes, desc="rasterizing held-out scenes", leave=False) as bar:
+def evaluate(spec: Spec, predict, scenes: int, seeds_from: int = EVAL_SEEDS_FROM, limits=None, reference=None) -> dict:
+    """ADE/FDE of predict(frames) on held-out scenes; with reference(frames) (the ORT fp32 plans) also
+    the drift from it in metres, as the int8 gate measures it."""
+    with Progress(total=scenes, desc="rasterizing held-out scenes") as bar:
         seqs = synthetic_sequences(spec, list(range(seeds_from, seeds_from + scenes)), EVAL_FRAMES, progress=bar.update)
     f = spec.history.frames
     pred = predict(seqs.frames)  # [S, W, P, 2]
     gate = _gate_report(pred, seqs.poses[:, f - 1:], spec.trajectory.dt_s, limits)
+    drift = None
+    if reference is not None:
+        d = np.linalg.norm(pred - reference(seqs.frames), axis=-1)
+        drift = {"mean_m": float(d.mean()), "p95_m": float(np.percentile(d, 95)), "max_m": float(d.max()),
+                 "final_mean_m": float(d[..., -1].mean())}
     gt, valid = seqs.futures[:, f - 1:], seqs.valid[:, f - 1:]
     pred, gt, scene = pred[valid], gt[valid], np.nonzero(valid)[0]
     result = _metrics(pred, gt)
@@ -89,6 +104,8 @@ def evaluate(spec: Spec, predict, scenes: int, seeds_from: int = EVAL_SEEDS_FROM
     result["stand_still_ade_m"] = _metrics(np.zeros_like(gt), gt)["ade_m"]
     result["scenes"] = f"synthetic seeds {seeds_from}..{seeds_from + scenes - 1}, {EVAL_FRAMES} frames at 2 Hz"
     result["gate"] = gate
+    if drift is not None:
+        result["drift_vs_ort_fp32"] = drift
     return result
 
 
@@ -113,8 +130,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, help="also write the figures to this JSON file")
     p.add_argument("--vehicle-limits", type=Path, metavar="FILE", help="limits for the plan check and the "
                    "command gate report (default: the packaged defaults)")
+    from tiwm.engine import add_engine_args
+
+    add_engine_args(p)  # --bundle runs on the engine the runtime would use; the drift is against ORT fp32
     args = p.parse_args(argv)
     try:
+        from tiwm.engine import config_from_args, resolve
         from tiwm.safety.limits import load_limits
 
         limits = load_limits(args.vehicle_limits)
@@ -122,8 +143,12 @@ def main(argv: list[str] | None = None) -> int:
             from tiwm.io.bundle import load_bundle
 
             spec = load_bundle(args.bundle).spec
-            result = evaluate(spec, lambda bev: _bundle_predictions(args.bundle, bev), args.scenes, limits=limits)
+            engine = resolve(config_from_args(args))
+            ref = reference_bundle(args.bundle)
+            result = evaluate(spec, lambda bev: _bundle_predictions(args.bundle, bev, engine), args.scenes,
+                              limits=limits, reference=lambda bev: _bundle_predictions(ref, bev))
             result["model"] = f"bundle {args.bundle}"
+            result["engine"] = engine.describe()
         else:
             from .checkpoint import load_checkpoint
 
@@ -131,10 +156,11 @@ def main(argv: list[str] | None = None) -> int:
             result = evaluate(spec, lambda bev: _checkpoint_predictions(args.checkpoint, bev), args.scenes,
                               limits=limits)
             result["model"] = f"checkpoint {args.checkpoint}"
-    except ValueError as exc:  # BundleError, CheckpointError, SpecError, LimitsError
+    except ValueError as exc:  # BundleError, CheckpointError, SpecError, LimitsError, EngineError
         print(f"tiwm-eval: error: {exc}", file=sys.stderr)
         return 2
-    print(f"{'model':<10}{result['model']}\n{'scenes':<10}{result['scenes']} ({result['windows']} windows)")
+    print(f"{'model':<10}{result['model']}" + (f" on {result['engine']}" if "engine" in result else "")
+          + f"\n{'scenes':<10}{result['scenes']} ({result['windows']} windows)")
     lo, hi = result["ade_ci95_m"]
     print(f"{'ADE':<10}{result['ade_m']:.3f} m (p95 {result['ade_p95_m']:.3f}; 95 % interval over scenes "
           f"{lo:.3f}..{hi:.3f})\n"
@@ -143,6 +169,10 @@ def main(argv: list[str] | None = None) -> int:
     for name, m in result["by_situation"].items():  # where the error comes from
         line = f"ADE {m['ade_m']:.3f} m, FDE {m['fde_m']:.3f} m" if m["windows"] else "none"
         print(f"{name:<10}{line} ({m['windows']} windows)")
+    if "drift_vs_ort_fp32" in result:
+        d = result["drift_vs_ort_fp32"]
+        print(f"{'drift':<10}{d['mean_m']:.3f} m mean over all points from ONNX Runtime fp32 (p95 {d['p95_m']:.3f}, "
+              f"final point {d['final_mean_m']:.3f})")
     g = result["gate"]
     print(f"{'check':<10}{g['plans_invalid']} of {g['plans']} plans fail the plan check "
           f"({100 * g['invalid_share']:.1f} %){': ' + json.dumps(g['failed_checks']) if g['failed_checks'] else ''}")

@@ -1,6 +1,7 @@
 """tiwm-export --int8: static QDQ int8 encoder, a measured planner choice, an accuracy gate."""
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import statistics
 import tempfile
@@ -26,9 +27,9 @@ PLANNER_DRIFT_SHARE = 0.25  # ... and use at most this share of the drift budget
 
 
 def _progress(desc: str, total: int):
-    from tqdm import tqdm
+    from tiwm.io.progress import Progress
 
-    return tqdm(total=total, desc=desc, leave=False, dynamic_ncols=True)
+    return Progress(total=total or None, desc=desc)
 
 
 def _static(src: Path, dst: Path, reader, method: str, op_types=None) -> None:
@@ -43,20 +44,25 @@ def _median_ms(times: list[float]) -> float:
 
 
 def quantize(fp32_dir: Path, out: Path, spec: Spec, source: str, method: str, max_drift_m: float, cores: int,
-             stage, eval_scenes: int = 12) -> dict:
-    """Write int8 encoder/planner into `out`; returns the manifest's quantization section."""
+             stage, eval_scenes: int = 12, engine=None) -> dict:
+    """Write int8 encoder/planner into `out`; returns the manifest's quantization section.
+
+    `engine` (tiwm.engine.Resolved; None: ONNX Runtime's CPU EP) is the engine that will run the
+    bundle: the planner's choice, the drift gate and the speed check are measured on it, always
+    against the fp32 graphs on ONNX Runtime's CPU EP."""
     with _progress("calibration scenes", 0) as bar:
         cal, ev, split = load_sets(spec, source, eval_scenes, progress=bar.update)
     stage("calibration data", f"{len(cal.rasters)} calibration frames / {len(cal.windows)} windows, "
           f"{len(ev.rasters)} held-out frames / {len(ev.windows)} windows ({split['rule']})")
     tmp = Path(tempfile.mkdtemp(prefix="tiwm-int8-"))
     try:
-        return _quantize(fp32_dir, out, tmp, spec, cal, ev, split, method, max_drift_m, cores, stage)
+        return _quantize(fp32_dir, out, tmp, spec, cal, ev, split, method, max_drift_m, cores, stage, engine)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _quantize(fp32_dir, out, tmp, spec, cal: FrameSet, ev: FrameSet, split, method, max_drift_m, cores, stage):
+def _quantize(fp32_dir, out, tmp, spec, cal: FrameSet, ev: FrameSet, split, method, max_drift_m, cores, stage,
+              engine):
     pre = {}
     for role in ("encoder", "planner"):
         pre[role] = tmp / f"{role}.pre.onnx"
@@ -78,7 +84,10 @@ def _quantize(fp32_dir, out, tmp, spec, cal: FrameSet, ev: FrameSet, split, meth
     ev_tokens = accuracy.encode_all(f32["encoder"], ev.rasters)
     ref = accuracy.plan_all(f32["planner"], ev_tokens, ev.windows)
     feed = {"tokens": ev_tokens[ev.windows[0]][None]}
-    sessions = {name: accuracy.session(p, cores) for name, p in candidates.items()}
+    sessions = {name: accuracy.session(p, cores, engine) for name, p in candidates.items()}
+    if engine is not None and engine.name == "openvino":  # the fp32 graph computed in bf16 (AMX): measured too
+        sessions["bf16"] = accuracy.session(pre["planner"], cores, dataclasses.replace(engine, precision="bf16"))
+        candidates["bf16"] = pre["planner"]
     with pinned(cores):
         times = interleaved({n: (lambda s=s: s.run(None, feed)) for n, s in sessions.items()}, SPEED_REPS)
     measured = {}
@@ -86,9 +95,9 @@ def _quantize(fp32_dir, out, tmp, spec, cal: FrameSet, ev: FrameSet, split, meth
         d = accuracy.drift(ref, accuracy.plan_all(sess, ev_tokens, ev.windows))
         measured[name] = {"p50_ms": _median_ms(times[name]), "drift_mean_m": d["all_points"]["mean"],
                           "drift_max_m": d["all_points"]["max"]}
-    choice, reason = "fp32", "no quantized planner was both faster and within its drift share"
+    choice, reason = "fp32", "no quantized or bf16 planner was both faster and within its drift share"
     fp32_ms = measured["fp32"]["p50_ms"]
-    for name in sorted(("dynamic", "static"), key=lambda n: measured[n]["p50_ms"]):
+    for name in sorted((n for n in measured if n != "fp32"), key=lambda n: measured[n]["p50_ms"]):
         m = measured[name]
         if fp32_ms / m["p50_ms"] >= PLANNER_MIN_GAIN and m["drift_mean_m"] <= PLANNER_DRIFT_SHARE * max_drift_m:
             choice = name
@@ -100,18 +109,21 @@ def _quantize(fp32_dir, out, tmp, spec, cal: FrameSet, ev: FrameSet, split, meth
         f"{n} {m['p50_ms']:.2f} ms / {m['drift_mean_m']:.4f} m" for n, m in measured.items()))
     # --- accuracy against the fp32 bundle on held-out scenes ------------------------------------
     int8_paths = {"encoder": out / "encoder.onnx", "planner": out / "planner.onnx"}
-    report = accuracy.evaluate({r: fp32_dir / f"{r}.onnx" for r in ("encoder", "planner")}, int8_paths, ev, cores)
+    planner_engine = dataclasses.replace(engine, precision="bf16") if choice == "bf16" else engine
+    report = accuracy.evaluate({r: fp32_dir / f"{r}.onnx" for r in ("encoder", "planner")}, int8_paths, ev, cores,
+                               engine, planner_engine)
     # frames spread over the held-out scenes: a scene's first frames can carry a tenth of the usual
     # token norm, and SQNR over those alone reads ~20 dB lower than over the whole set
     spread = np.linspace(0, len(ev.rasters) - 1, min(WORST_TENSOR_FRAMES, len(ev.rasters))).round().astype(int)
     worst = accuracy.worst_tensors(pre["encoder"], out / "encoder.onnx", RasterReader(ev.rasters[spread]))
     # --- speed, side by side on the user's cores -------------------------------------------------
-    enc = {"fp32": accuracy.session(fp32_dir / "encoder.onnx", cores),
-           "int8": accuracy.session(out / "encoder.onnx", cores)}
+    enc = {"fp32": accuracy.session(fp32_dir / "encoder.onnx", cores, engine),
+           "int8": accuracy.session(out / "encoder.onnx", cores, engine)}
     bev = {"bev": ev.rasters[:1]}
     with pinned(cores) as used:
         enc_times = interleaved({n: (lambda s=s: s.run(None, bev)) for n, s in enc.items()}, SPEED_REPS)
-    speed = {"cores": used, "reps": SPEED_REPS, "encoder_fp32_p50_ms": _median_ms(enc_times["fp32"]),
+    speed = {"cores": used, "reps": SPEED_REPS, "engine": report["engine"],
+             "encoder_fp32_p50_ms": _median_ms(enc_times["fp32"]),
              "encoder_int8_p50_ms": _median_ms(enc_times["int8"]),
              "planner_fp32_p50_ms": fp32_ms, "planner_chosen_p50_ms": measured[choice]["p50_ms"]}
     speed["encoder_speedup"] = speed["encoder_fp32_p50_ms"] / speed["encoder_int8_p50_ms"]

@@ -42,14 +42,14 @@ def load_or_make(spec, seeds: list[int], length: int, cache: Path | None, desc: 
     """Rasterized sequences, cached as uint8 (rasters are in [0, 1]) so reruns skip the simulator.
 
     Frames stay uint8 in memory (a quarter of float32; `as_float` converts a batch)."""
-    from tqdm import tqdm
+    from tiwm.io.progress import Progress
 
     if cache is not None:
         path = cache / f"{desc}-{spec.preset}-{seeds[0]}-{len(seeds)}x{length}.npz"
         if path.is_file():
             z = np.load(path)
             return RasterSequences(z["frames"], z["futures"], z["valid"], list(z["seeds"]))
-    with tqdm(total=len(seeds), desc=f"rasterizing {desc} scenes", leave=False) as bar:
+    with Progress(total=len(seeds), desc=f"rasterizing {desc} scenes") as bar:
         seqs = synthetic_sequences(spec, seeds, length, progress=bar.update, **world)
     seqs.frames = np.round(seqs.frames * 255).astype(np.uint8)
     if cache is not None:
@@ -141,7 +141,7 @@ def _setup_ddp(rank: int, world: int) -> None:
 
 
 def train(args, rank: int = 0, world: int = 1) -> dict:
-    from tqdm import tqdm
+    from tiwm.io.progress import Progress
 
     if world > 1:
         _setup_ddp(rank, world)
@@ -188,7 +188,7 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
 
     t0 = time.monotonic()
     val_ade = float("nan")
-    bar = tqdm(total=args.steps, initial=step, desc="tiwm-train", disable=rank != 0, dynamic_ncols=True)
+    bar = Progress(total=args.steps, initial=step, desc="tiwm-train", enabled=rank == 0)
     while step < args.steps:
         idx = rng.choice(shard, size=args.batch, replace=False)
         bev = as_float(data.frames[idx])

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import can
 
 from .can_protocol import Frame, Plan, Protocol
+from .process import named
 from .trajectory import control_target
 
 DEFAULT_INTERFACE = "virtual"
@@ -128,7 +129,7 @@ class CanSender:
         self._latest: _PendingPlan | None = None  # the last plan sent: source of control targets
         self._plan_send_ms: dict[int, float] = {}
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="tiwm-can-sender", daemon=True)
+        self._thread = threading.Thread(target=named(self._run, "tiwm-can-tx"), name="tiwm-can-tx", daemon=True)
         self._start = time.monotonic()
 
     # --- the planning loop's side: never blocks ---------------------------------------------

@@ -27,7 +27,8 @@ MAX_BAD_COUNTERS = 5  # opendbc: a message is invalid after 5 bad counters in a 
 MAX_DELTA_COUNTER = 3  # a step of 2..3 is accepted with the loss counted; more is a wrong sequence
 STATUS = ("OK", "WARMING", "DEGRADED", "LATE", "STALE", "FAULT", "INVALID")
 STATE = ("INIT", "WARMING", "ACTIVE", "DEGRADED", "STALE", "FAULT", "STOPPED")
-PRECISION = ("FP32", "INT8", "MIXED")
+PRECISION = ("FP32", "INT8", "MIXED", "BF16")
+ENGINE = ("CPU", "OPENVINO")
 
 # Message roles per set. The layouts come from the DBC; only the names are code.
 MESSAGE_SETS = {
@@ -81,6 +82,57 @@ class Frame:
     name: str
 
 
+class Layout:
+    """One message's signals compiled from the DBC once: the raw value of each field is put at its
+    bit position with integer arithmetic, exactly as cantools' encode does (round half to even of
+    (value - offset) / scale, two's complement in the field), without its per-call overhead."""
+
+    def __init__(self, msg):
+        self.name, self.length = msg.name, msg.length
+        self.words = -(-msg.length // 8)
+        self.fields = {}
+        for sig in msg.signals:
+            if sig.byte_order != "little_endian" or sig.is_float or sig.multiplexer_ids:
+                raise ProtocolError(f"{msg.name}.{sig.name}: only plain little-endian integer signals are packed")
+            scaled = type(sig.conversion).__name__ == "LinearConversion"
+            self.fields[sig.name] = (sig.start, sig.length, (1 << sig.length) - 1, scaled, sig.scale, sig.offset)
+        self._compiled: dict = {}
+
+    def pack(self, values: dict) -> bytearray:
+        """One frame, CRC byte 0 left to the caller."""
+        word = 0
+        for name, value in values.items():
+            start, _, mask, scaled, scale, offset = self.fields[name]
+            raw = round((value - offset) / scale) if scaled else round(value)
+            word |= (raw & mask) << start
+        return bytearray(word.to_bytes(self.length, "little"))
+
+    def pack_many(self, names: tuple[str, ...], values: np.ndarray) -> bytearray:
+        """len(values) frames at once: values [n, len(names)], one column per signal; n * length bytes."""
+        start, length, mask, scaled, scale, offset = self._columns(names)
+        v = np.asarray(values, np.float64)
+        raw = np.where(scaled, np.round((v - offset) / scale), v).astype(np.int64)
+        raw = (raw & mask).astype(np.uint64)
+        words = np.zeros((len(v), self.words), np.uint64)
+        word, bit = start // 64, (start % 64).astype(np.uint64)
+        for w in np.unique(word):
+            cols = word == w
+            words[:, w] = np.bitwise_or.reduce(raw[:, cols] << bit[cols], axis=1)
+            spill = cols & (start % 64 + length > 64)  # a field crossing into the next 64-bit word
+            if spill.any():
+                words[:, w + 1] |= np.bitwise_or.reduce(raw[:, spill] >> (np.uint64(64) - bit[spill]), axis=1)
+        data = words.astype("<u8").view(np.uint8).reshape(len(v), self.words * 8)[:, : self.length]
+        return bytearray(data.tobytes())
+
+    def _columns(self, names: tuple[str, ...]):
+        if names not in self._compiled:
+            f = [self.fields[n] for n in names]
+            self._compiled[names] = (np.array([x[0] for x in f]), np.array([x[1] for x in f]),
+                                     np.array([x[2] for x in f], np.int64), np.array([x[3] for x in f]),
+                                     np.array([x[4] for x in f], np.float64), np.array([x[5] for x in f], np.float64))
+        return self._compiled[names]
+
+
 def _clip_to(signal, value: float) -> float:
     lo = signal.minimum if signal.minimum is not None else -math.inf
     hi = signal.maximum if signal.maximum is not None else math.inf
@@ -106,22 +158,40 @@ class Protocol:
             if msg.is_fd != fd:
                 raise ProtocolError(f"{msg.name}: frame format does not match the {'FD' if fd else 'classic'} set")
         self.data_id = {name: int(m.dbc.attributes["E2EDataID"].value) for name, m in self.msgs.items()}
+        self.layouts = {name: Layout(m) for name, m in self.msgs.items()}
         self.counters = {name: 0 for name in self.msgs}
         pts = self.msgs[self.roles["points"]]
         self.points_per_frame = sum(1 for s in pts.signals if s.name.startswith("X"))
         self._point_scale = pts.get_signal_by_name("X" if not fd else "X00").scale
         xs = pts.get_signal_by_name("X" if not fd else "X00")
         self._point_raw_limits = (xs.minimum, xs.maximum)
+        self._fd_point_names = ("CHUNK_INDEX", "PLAN_SEQ",
+                                *(f"{a}{j:02d}" for j in range(self.points_per_frame) for a in "XY"))
 
     # --- framing ----------------------------------------------------------------------------
     def frame(self, name: str, values: dict) -> Frame:
-        msg = self.msgs[name]
+        """One frame: values (clipped to the DBC's ranges by the callers), the counter, then the CRC."""
         counter = self.counters[name]
         self.counters[name] = (counter + 1) % COUNTER_MODULO
-        # values are clipped to the DBC's ranges by the callers, so the cheaper non-strict encode is exact
-        data = bytearray(msg.encode({**values, "CRC": 0, "COUNTER": counter}, strict=False))
+        data = self.layouts[name].pack({**values, "COUNTER": counter})
         e2e_protect(data, self.data_id[name])
-        return Frame(msg.frame_id, bytes(data), name)
+        return Frame(self.msgs[name].frame_id, bytes(data), name)
+
+    def frames(self, name: str, names: tuple[str, ...], values: np.ndarray) -> list[Frame]:
+        """len(values) frames of one message in one go (the plan's point frames), each with its own
+        counter: values [n, len(names)], the counter column added here."""
+        n = len(values)
+        first = self.counters[name]
+        self.counters[name] = (first + n) % COUNTER_MODULO
+        layout, data_id, frame_id = self.layouts[name], self.data_id[name], self.msgs[name].frame_id
+        counters = ((first + np.arange(n)) % COUNTER_MODULO)[:, None]
+        buf = layout.pack_many((*names, "COUNTER"), np.hstack([values, counters]))
+        view, size, out = memoryview(buf), layout.length, []
+        for i in range(n):
+            chunk = view[i * size: (i + 1) * size]
+            e2e_protect(chunk, data_id)
+            out.append(Frame(frame_id, bytes(chunk), name))
+        return out
 
     def _clipped(self, name: str, values: dict) -> dict:
         msg = self.msgs[name]
@@ -144,9 +214,8 @@ class Protocol:
                 "LATENCY": float(plan.latency_ms)})),
                 self.frame(r["source"], {"SCENE_SEQ": plan.scene_seq & 0xFFFFF,
                                          "CAPTURE_TIME_US": (plan.capture_time_ns // 1000) & 0xFFFFFFFF})]
-            for i, (x, y) in enumerate(pts):
-                frames.append(self.frame(r["points"], {"POINT_INDEX": i, "PLAN_SEQ": plan.plan_seq & 0xFF,
-                                                       "X": float(x), "Y": float(y)}))
+            values = np.column_stack([np.arange(n), np.full(n, plan.plan_seq & 0xFF), pts])
+            frames += self.frames(r["points"], ("POINT_INDEX", "PLAN_SEQ", "X", "Y"), values)
             commit = {"PLAN_SEQ": plan.plan_seq & 0xFFFF}
         else:
             frames = [self.frame(r["header"], self._clipped(r["header"], {
@@ -154,12 +223,13 @@ class Protocol:
                 "SCENE_SEQ": plan.scene_seq & 0xFFFFFFFF, "CAPTURE_TIME_US": plan.capture_time_ns // 1000,
                 "LATENCY": float(plan.latency_ms)}))]
             k = self.points_per_frame
-            for chunk in range(math.ceil(n / k)):
-                values = {"CHUNK_INDEX": chunk, "PLAN_SEQ": plan.plan_seq & 0xFFFF}
-                for j in range(k):
-                    x, y = pts[chunk * k + j] if chunk * k + j < n else (0.0, 0.0)
-                    values[f"X{j:02d}"], values[f"Y{j:02d}"] = float(x), float(y)
-                frames.append(self.frame(r["points"], values))
+            chunks = math.ceil(n / k)
+            values = np.zeros((chunks, 2 + 2 * k))
+            values[:, 0], values[:, 1] = np.arange(chunks), plan.plan_seq & 0xFFFF
+            grid = np.zeros((chunks * k, 2))
+            grid[:n] = pts
+            values[:, 2:] = grid.reshape(chunks, 2 * k)  # X00, Y00, X01, Y01, ... as _fd_point_names
+            frames += self.frames(r["points"], self._fd_point_names, values)
             commit = {"PLAN_SEQ": plan.plan_seq & 0xFFFFFFFF}
         commit["PLAN_CRC"] = plan_crc(frames)
         frames.append(self.frame(r["commit"], commit))
@@ -182,17 +252,18 @@ class Protocol:
 
     def pack_heartbeat(self, state: str, received: int, rejected: int, plans_sent: int, deadline_misses: int,
                        bundle_hash: str, precision: str, uptime_s: float, gate_clamps: int = 0,
-                       limits_hash: str = "", source_conflict: bool = False) -> list[Frame]:
+                       limits_hash: str = "", source_conflict: bool = False, engine: str = "CPU") -> list[Frame]:
         common = {"STATE": STATE.index(state), "BUNDLE_HASH": int(bundle_hash[:8] or "0", 16),
                   "PRECISION": PRECISION.index(precision), "LIMITS_HASH": int(limits_hash[:8] or "0", 16),
-                  "SOURCE_CONFLICT": int(source_conflict)}
+                  "SOURCE_CONFLICT": int(source_conflict), "ENGINE": ENGINE.index(engine)}
         if self.fd:
             m = 0xFFFFFFFF
             name = self.roles["heartbeat"][0]
             return [self.frame(name, self._clipped(name, {
                 **common, "SCENES_RECEIVED": received & m, "SCENES_REJECTED": rejected & m,
                 "PLANS_SENT": plans_sent & m, "DEADLINE_MISSES": deadline_misses & m, "UPTIME": float(uptime_s),
-                "GATE_CLAMPS": gate_clamps & m, "SOURCE_CONFLICT": common["SOURCE_CONFLICT"]}))]
+                "GATE_CLAMPS": gate_clamps & m, "SOURCE_CONFLICT": common["SOURCE_CONFLICT"],
+                "ENGINE": common["ENGINE"]}))]
         m = 0xFFFF
         hb, info, config = self.roles["heartbeat"]
         return [self.frame(hb, {"STATE": common["STATE"], "SCENES_RECEIVED": received & m,
@@ -200,7 +271,7 @@ class Protocol:
                 self.frame(info, {"PRECISION": common["PRECISION"], "FD": 0, "DEADLINE_MISSES": deadline_misses & m,
                                   "BUNDLE_HASH": common["BUNDLE_HASH"]}),
                 self.frame(config, {"GATE_CLAMPS": gate_clamps & m, "LIMITS_HASH": common["LIMITS_HASH"],
-                                    "SOURCE_CONFLICT": common["SOURCE_CONFLICT"]})]
+                                    "SOURCE_CONFLICT": common["SOURCE_CONFLICT"], "ENGINE": common["ENGINE"]})]
 
 
 def plan_crc(frames: list[Frame]) -> int:

@@ -18,7 +18,7 @@ import can
 
 from .can_bus import add_can_args, bus_kwargs, open_bus
 from .can_protocol import STATE, PlanReceiver
-from .signals import stop_event
+from .process import stop_event
 
 
 def _checker(path: Path | None):

@@ -31,7 +31,7 @@ class StatusMessage(msgspec.Struct, forbid_unknown_fields=True):
     rejected: dict[str, int]  # by reason
     drop_ratio: float  # smoothed share of scenes missing from the stream (seq gaps)
     bundle_hash: str
-    precision: str
+    precision: str  # FP32 / INT8 / MIXED / BF16: what the encoder computes in
     last_plan_seq: int
     uptime_s: float
     plan_check: dict[str, int]  # plans that failed each check of the plan check
@@ -40,6 +40,8 @@ class StatusMessage(msgspec.Struct, forbid_unknown_fields=True):
     limits_hash: str
     source: str  # the bound scene source ("zid:eid" of its publisher, or "anonymous"); "" before the first
     source_conflicts: list[str]  # other sources publishing on the scene key within the last second
+    engine: str  # openvino or cpu (tiwm.engine)
+    engine_detail: str  # why that engine, its float precision, the sessions' build times
 
 
 _enc = msgspec.msgpack.Encoder()

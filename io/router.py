@@ -8,7 +8,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .signals import stop_event
+from .process import stop_event
 from .transport import DEFAULT_ENDPOINT, TransportError, make_config, open_session
 
 

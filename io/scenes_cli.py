@@ -11,7 +11,7 @@ import zenoh
 
 from .recording import RecordingError, RecordingWriter, read_recording
 from .scene import SceneError, decode_map, decode_scene, encode
-from .signals import stop_event
+from .process import stop_event
 from .transport import Keys, MapServer, TransportError, add_zenoh_args, config_from_args, fetch_maps, open_session
 
 

@@ -17,18 +17,21 @@ from tiwm.io.bundle import BundleError, load_bundle
 from tiwm.io.signing import verify_signature
 from tiwm.io.can_bus import CanSender, add_can_args, bus_kwargs, open_bus
 from tiwm.io.can_protocol import Protocol
-from tiwm.io.signals import stop_event
+from tiwm.io.process import named, normal_scheduling, realtime, stop_event
+from tiwm.engine import add_engine_args
+from tiwm.engine import config_from_args as engine_config
 from tiwm.io.transport import TransportError, add_zenoh_args, config_from_args, open_session
 from tiwm.safety.gate import CommandGate, Resolution
 from tiwm.safety.limits import LimitsError, load_limits
 
-from .engine import Engine, ThreadConfig
+from .engine import Engine
 from .loop import DEFAULT_BUDGET_MS, STAGES, Runtime, RuntimeConfig
 
 DEFAULT_BUNDLE = Path("build/tiwm")
 STOP_DEADLINE_S = 2.0  # SIGINT/SIGTERM end the process within this, in every state
 SERVE_JOIN_S = 0.8  # the serving thread's time to stop by itself; the rest is for a bounded close
 CLOSE_STEP_S = 0.35  # each part's close (status, final heartbeat, Zenoh session)
+DEFAULT_REALTIME_PRIORITY = 0  # off: SCHED_FIFO measured worse, the GIL inverts priorities (docs/benchmark.md)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -36,13 +39,12 @@ def build_parser() -> argparse.ArgumentParser:
                                 "bundle on the CPU within a latency budget, and send plans on CAN.")
     add_zenoh_args(p)
     add_can_args(p)
+    add_engine_args(p)
     p.add_argument("--model", type=Path, default=DEFAULT_BUNDLE, help=f"bundle directory (default {DEFAULT_BUNDLE})")
     p.add_argument("--trusted-key", type=Path, help="Ed25519 public key (PEM): refuse a bundle whose "
                    "manifest.json.sig it did not sign (tiwm-sign; needs the 'signing' extra)")
     p.add_argument("--budget-ms", type=float, default=DEFAULT_BUDGET_MS,
                    help=f"latency budget from scene arrival to plan ready (default {DEFAULT_BUDGET_MS:g} ms)")
-    p.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads (default 2)")
-    p.add_argument("--spin", action="store_true", help="let ONNX Runtime threads spin between ops (see README)")
     p.add_argument("--vehicle-limits", type=Path, metavar="FILE",
                    help="vehicle limits (.toml or .json) for the plan check and the command gate; "
                    "default: the packaged conservative passenger-car limits (docs/safety.md)")
@@ -52,6 +54,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-scene-age-ms", type=float, default=1000.0,
                    help="reject a scene captured longer ago than this by the wall clock as stale (default 1000 ms; "
                    "0 disables it, e.g. to replay a recording with its original capture times)")
+    p.add_argument("--realtime", type=int, default=DEFAULT_REALTIME_PRIORITY, metavar="PRIORITY",
+                   help="run the loop, the inference threads and the CAN sender under SCHED_FIFO at this priority "
+                   "(1..99; needs CAP_SYS_NICE, else the default scheduler with a note), as openpilot does; "
+                   "default 0, off: measured, it made the tail worse (docs/benchmark.md)")
+    p.add_argument("--cpus", type=lambda v: [int(c) for c in v.split(",")], metavar="LIST",
+                   help="pin the loop, inference and CAN threads to these CPUs (e.g. 0,1); default: all")
     p.add_argument("--duration", type=float, help="stop after S seconds (default: until SIGINT/SIGTERM)")
     p.add_argument("--stats-json", type=Path, help="write every plan's stage timings and the counters at exit")
     p.add_argument("--quiet", action="store_true", help="no state-change lines")
@@ -119,11 +127,12 @@ def _open_first_bus(kw: dict):
 
 def _serve(args, stop: threading.Event, log, parts: Parts) -> None:
     log("tiwm-runtime: state INIT")
+    scheduling = realtime(args.realtime, args.cpus) if args.realtime or args.cpus else None  # before the engine's threads
     try:
         bundle = load_bundle(args.model)
         if args.trusted_key:
             verify_signature(bundle.root, args.trusted_key)
-        engine = Engine(bundle, ThreadConfig(intra_op=args.threads, spinning=args.spin))
+        engine = Engine(bundle, engine_config(args))
     except BundleError as exc:
         print(f"tiwm-runtime: error: refusing bundle: {exc}", file=sys.stderr)
         parts.rc = 2
@@ -142,12 +151,15 @@ def _serve(args, stop: threading.Event, log, parts: Parts) -> None:
         parts.rc = 2
         return
     try:
+        normal_scheduling()  # Zenoh's own threads keep the default scheduler
         parts.session = open_session(config_from_args(args))
     except TransportError as exc:
         bus.shutdown()
         print(f"tiwm-runtime: error: {exc}", file=sys.stderr)
         parts.rc = 2
         return
+    if scheduling is not None:
+        log(f"tiwm-runtime: {realtime(args.realtime, args.cpus)}")  # the loop and what it starts: warm-up, sender
     proto = Protocol(fd=args.fd)
     gate = CommandGate(limits, Resolution(**proto.control_resolution()))
     parts.sender = sender = CanSender(proto, lambda: open_bus(kw), lambda: runtime.heartbeat(), gate,
@@ -158,6 +170,7 @@ def _serve(args, stop: threading.Event, log, parts: Parts) -> None:
         vehicle=args.vehicle, budget_ms=args.budget_ms, max_rate_hz=args.max_rate, limits=limits,
         max_scene_age_s=max_age), log)
     sender.start(bus)
+    log(f"tiwm-runtime: {engine.describe()}")
     log(f"tiwm-runtime: bundle {bundle.root} ({bundle.precision}, {bundle.short_hash}"
         f"{', signature valid' if args.trusted_key else ''}), "
         f"CAN {kw.get('interface', 'configured')} {'FD' if args.fd else 'classic'}, budget {args.budget_ms:g} ms, "
@@ -171,7 +184,8 @@ def _serve(args, stop: threading.Event, log, parts: Parts) -> None:
     print("tiwm-runtime: latency summary (scene arrival to plan ready, by stage)\n"
           + latency_summary(list(runtime.records)), flush=True)
     if args.stats_json:
-        args.stats_json.write_text(json.dumps({"counters": counters, "rejected": runtime.counters.rejected,
+        args.stats_json.write_text(json.dumps({"budget_ms": args.budget_ms, "engine": engine.describe(),
+                                               "counters": counters, "rejected": runtime.counters.rejected,
                                                "unplanned": runtime.counters.unplanned,
                                                "sender": sender.stats.to_dict(),
                                                "records": list(runtime.records)}))
@@ -185,7 +199,8 @@ def main(argv: list[str] | None = None) -> int:
     stop = stop_event()
     log = (lambda *a: None) if args.quiet else (lambda msg: print(msg, flush=True))
     parts = Parts()
-    worker = threading.Thread(target=_serve, args=(args, stop, log, parts), name="tiwm-serve", daemon=True)
+    worker = threading.Thread(target=named(_serve, "tiwm-loop"), args=(args, stop, log, parts), name="tiwm-loop",
+                              daemon=True)
     worker.start()
     ends = time.monotonic() + args.duration if args.duration else None
     while worker.is_alive() and not stop.wait(0.05):

@@ -1,24 +1,17 @@
-"""ONNX Runtime sessions for a bundle's encoder and planner, checked against its spec."""
+"""A bundle's encoder and planner on the chosen engine (tiwm.engine), checked against its spec."""
 from __future__ import annotations
 
-import os
-from dataclasses import dataclass
+import dataclasses
 
 import numpy as np
 import onnxruntime as ort
 
-from tiwm.io.bundle import GRAPHS, Bundle, BundleError, load_bundle
+from tiwm.engine import EngineConfig, EngineError, resolve, timed_session
+from tiwm.io.bundle import GRAPHS, Bundle, BundleError
 from tiwm.io.spec import MAP_LAYERS, Spec
 
 SUPPORTED_SOURCES = {"ego", "agents", "map", "route"}
 SUPPORTED_ORIENTATION = "nuplan-heading-up"
-
-
-@dataclass(frozen=True)
-class ThreadConfig:
-    intra_op: int = 2  # the vehicle computer's 2 cores
-    spinning: bool = False  # measured: spinning steals the Zenoh/CAN threads' core on 2 cores (README)
-    optimized_model_dir: str | None = None  # cache ORT's optimized graphs here
 
 
 def check_servable(spec: Spec) -> None:
@@ -48,10 +41,16 @@ def _expect_shape(session: ort.InferenceSession, role: str, side: str, expected:
 class Engine:
     """encode(bev [C, H, W]) -> tokens [N, D]; plan(tokens [F, N, D]) -> trajectory [P, 2]."""
 
-    def __init__(self, bundle: Bundle, threads: ThreadConfig = ThreadConfig()):
+    def __init__(self, bundle: Bundle, config: EngineConfig = EngineConfig()):
         self.bundle, self.spec = bundle, bundle.spec
         check_servable(self.spec)
-        self.sessions = {role: self._session(role, threads) for role in ("encoder", "planner")}
+        try:
+            self.resolved = resolve(config)
+        except EngineError as exc:
+            raise BundleError(str(exc)) from None
+        self.sessions, self.compile_s, self.cache_warm = {}, {}, {}
+        for role in ("encoder", "planner"):
+            self.sessions[role], self.compile_s[role], self.cache_warm[role] = self._session(role)
         s = self.spec
         _expect_shape(self.sessions["encoder"], "encoder", "input", s.raster_shape,
                       ("spec.raster.channels (count)", "spec.raster.height", "spec.raster.width"))
@@ -64,19 +63,39 @@ class Engine:
         self._enc_in = np.zeros((1, *s.raster_shape), np.float32)  # reused: no allocation per tick
         self._plan_in = np.zeros((1, s.history.frames, s.tokens.count, s.tokens.dim), np.float32)
 
-    def _session(self, role: str, threads: ThreadConfig) -> ort.InferenceSession:
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads.intra_op
-        opts.inter_op_num_threads = 1
-        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if threads.spinning else "0")
-        opts.log_severity_level = 3
-        if threads.optimized_model_dir:
-            os.makedirs(threads.optimized_model_dir, exist_ok=True)
-            opts.optimized_model_filepath = os.path.join(threads.optimized_model_dir, f"{role}.opt.onnx")
+    def _role_precision(self, role: str) -> str:
+        return self.bundle.manifest["files"][GRAPHS[role][0]]["precision"]
+
+    @property
+    def name(self) -> str:
+        return self.resolved.name
+
+    @property
+    def precision(self) -> str:
+        """What the encoder computes in, as the heartbeat's PRECISION names it."""
+        if self.bundle.precision == "int8":
+            return "INT8"
+        return "BF16" if self.resolved.precision == "bf16" else "FP32"
+
+    def describe(self) -> str:
+        compile_s = ", ".join(f"{r} {self.compile_s[r]:.2f} s ({'cache warm' if self.cache_warm[r] else 'cold'})"
+                              for r in self.sessions) if self.name == "openvino" else \
+            ", ".join(f"{r} {self.compile_s[r]:.2f} s" for r in self.sessions)
+        planner = self._role_precision("planner")
+        if planner == "bf16" and self.name != "openvino":
+            planner = "bf16 graph run in fp32 (the CPU EP has no bf16 mode)"
+        return (f"engine {self.resolved.describe()}, encoder {self.precision}, planner {planner}; "
+                f"sessions built: {compile_s}")
+
+    def _session(self, role: str):
+        engine = self.resolved
+        # a planner exported as bf16 (its fp32 graph measured fastest in bf16 on OpenVINO) runs so there
+        if role == "planner" and self._role_precision(role) == "bf16" and engine.name == "openvino":
+            engine = dataclasses.replace(engine, precision="bf16")
         try:
-            return ort.InferenceSession(str(self.bundle.path(role)), opts, providers=["CPUExecutionProvider"])
+            return timed_session(self.bundle.path(role), engine, f"{self.bundle.short_hash}/{role}")
+        except EngineError as exc:
+            raise BundleError(str(exc)) from None
         except Exception as exc:  # ORT raises its own types for a graph it cannot load
             raise BundleError(f"{GRAPHS[role][0]} cannot be loaded by ONNX Runtime: {exc}") from None
 
@@ -96,7 +115,3 @@ class Engine:
                 return
             self.encode(zeros_bev)
             self.plan(zeros_tok)
-
-
-def open_engine(bundle_dir, threads: ThreadConfig = ThreadConfig()) -> Engine:
-    return Engine(load_bundle(bundle_dir), threads)

@@ -31,7 +31,7 @@ from .ring import TokenRing
 from .stream import NEW_TIMELINE, LiveStream
 
 STAGES = ("decode", "raster", "encode", "plan", "post", "check", "pack", "send")
-DEFAULT_BUDGET_MS = 25.0
+DEFAULT_BUDGET_MS = 15.0  # above the default engine's worst tick measured on 2 cores (13.7 ms; docs/benchmark.md)
 STALE_PERIODS = 3  # watchdog: no accepted scene for this many expected periods -> STALE
 RESET_PERIODS = 3  # a capture-time gap longer than this many periods resets the ring
 DEGRADE_DROP_RATIO = 0.2  # openpilot degrades above 20 % dropped frames
@@ -90,7 +90,7 @@ class Runtime:
         self.log = log
         self.keys = Keys(config.vehicle)
         self.bundle_hash = engine.bundle.short_hash
-        self.precision = "INT8" if engine.bundle.precision == "int8" else "FP32"
+        self.precision = engine.precision
         h, t = self.spec.history, self.spec.tokens
         self.ring = TokenRing(h.frames, h.stride_s, h.tolerance_s, t.count, t.dim, config.max_rate_hz)
         self.rasterizer = Rasterizer(self.spec)
@@ -122,7 +122,7 @@ class Runtime:
                 "rejected": sum(self.counters.rejected.values()), "deadline_misses": self.counters.late,
                 "bundle_hash": self.bundle_hash, "precision": self.precision,
                 "gate_clamps": self.sender.gate.commands_clamped, "limits_hash": self.cfg.limits.short_hash,
-                "source_conflict": bool(self.stream.conflicts(time.monotonic()))}
+                "source_conflict": bool(self.stream.conflicts(time.monotonic())), "engine": self.engine.name.upper()}
 
     def counter_snapshot(self) -> dict[str, int]:
         c = self.counters
@@ -144,7 +144,8 @@ class Runtime:
             precision=self.precision, last_plan_seq=self._plan_seq - 1, uptime_s=time.monotonic() - self._started,
             plan_check=dict(self.counters.plan_check), gate_clamps=dict(self.sender.gate.clamps),
             limits=self.cfg.limits.to_dict(), limits_hash=self.cfg.limits.short_hash,
-            source=self.stream.source or "", source_conflicts=self.stream.conflicts(time.monotonic()))
+            source=self.stream.source or "", source_conflicts=self.stream.conflicts(time.monotonic()),
+            engine=self.engine.name, engine_detail=self.engine.describe())
         try:
             self.status_pub.put(plan_msg.encode(msg))
         except Exception:  # a closing session must not take the loop down

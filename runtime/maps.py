@@ -10,6 +10,7 @@ from __future__ import annotations
 import threading
 import time
 
+from tiwm.io.process import named
 from tiwm.io.scene import SceneError, decode_map
 from tiwm.io.transport import fetch_maps
 
@@ -41,7 +42,8 @@ class MapCache:
                     self._last_try.pop(next(iter(self._last_try)))
                 self._last_try[key] = time.monotonic()
                 self.fetches += 1
-                self._thread = threading.Thread(target=self._fetch, args=(key,), name="tiwm-map-fetch",
+                self._thread = threading.Thread(target=named(self._fetch, "tiwm-map-fetch"), args=(key,),
+                                                name="tiwm-map-fetch",
                                                 daemon=True)
                 self._thread.start()
             thread = self._thread

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from helpers import spawn, spawn_router, stop, wait_for, zenoh_session  # noqa: E402
+from helpers import BIN, spawn, spawn_router, stop, wait_for, zenoh_session  # noqa: E402
 
 from tiwm.io import plan_msg  # noqa: E402
 from tiwm.io.transport import Keys  # noqa: E402
@@ -27,7 +27,10 @@ def main() -> None:
     can = ["-i", "udp_multicast", "-c", "239.74.163.2"]
     keys = Keys("ego")
     router = spawn_router(ep)
-    mon = spawn("tiwm-canmon", *can, "--json")
+    mon_log = out_dir / "canmon.jsonl"
+    mon_sink = open(mon_log, "w")  # a file, not a pipe: a full pipe would stall canmon's reading
+    mon = subprocess.Popen([str(BIN / "tiwm-canmon"), *can, "--json", "--heartbeats"], stdout=mon_sink,
+                           stderr=subprocess.PIPE, text=True)
     runtime = spawn("tiwm-runtime", "--zenoh", ep, "--model", bundle, *can, "--stats-json",
                     str(out_dir / "runtime.json"))
     scenes, plans, states = [], [], []
@@ -72,9 +75,10 @@ def main() -> None:
     rc, out, err = stop(runtime, 20)
     result["runtime"] = {"rc": rc, "stdout": out[-4000:], "stderr": err[-2000:]}
     time.sleep(0.3)
-    rc, out, err = stop(mon, 10)
-    result["canmon"] = {"rc": rc, "events": [json.loads(x) for x in out.splitlines() if x.startswith("{")],
-                        "stderr": err[-2000:]}
+    rc, _, err = stop(mon, 10)
+    mon_sink.close()
+    result["canmon"] = {"rc": rc, "events": [json.loads(x) for x in mon_log.read_text().splitlines()
+                                             if x.startswith("{")], "stderr": err[-2000:]}
     stop(router)
     result.update(scenes=scenes, plans=plans, states=states, stream_marks=stream_marks)
     (out_dir / "e2e.json").write_text(json.dumps(result))

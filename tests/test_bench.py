@@ -11,7 +11,7 @@ import pytest
 from tiwm.calibration.speed import interleaved
 from tiwm.runtime.loop import Stopwatch
 
-VARIANTS = {"torch-full", "torch-ring", "ort-full", "ort-ring", "int8-ring"}
+VARIANTS = {"torch-full", "torch-ring", "cpu-fp32-full", "cpu-fp32-ring", "cpu-int8-ring"}
 
 
 def test_quick_run_writes_valid_json_with_every_variant(int8_bundle, tmp_path):
@@ -20,9 +20,17 @@ def test_quick_run_writes_valid_json_with_every_variant(int8_bundle, tmp_path):
                           "--int8", str(bundle), "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     r = json.loads((tmp_path / "bench.json").read_text())
+    from tiwm.engine import openvino_device
+
+    have_ov = openvino_device()[0] is not None
     assert VARIANTS <= set(r["variants"])
+    if have_ov:  # the product, on the engine auto picks, and the peer a user would assemble
+        assert r["product"] == "openvino-int8-ring" and {"openvino-fp32-ring", "openvino-bf16-ring",
+                                                         "bare-openvino-int8-ring"} <= set(r["variants"])
     for name, v in r["variants"].items():
         assert v["n"] >= 10 and 0 < v["p50"] <= v["p90"] <= v["p99"] <= v["p99.9"] <= v["max"], name
+        assert v["engine"] and v["precision"] in ("fp32", "int8", "bf16"), name
+    assert r["product_at_10hz"]["n"] >= 10 and r["efficiency"]["encoders"][r["product"]]["gmacs"] > 0
     assert r["machine"]["cores_used"] and "avx512_vnni" in r["machine"]["flags"]
     assert r["efficiency"]["encoder_gmac_per_frame"] > 1.5  # ResNet-18 at 224 px is ~1.8-2 GMAC
     assert (tmp_path / "bench.md").read_text().startswith("### tiwm-bench")
@@ -33,8 +41,11 @@ def test_quick_run_writes_valid_json_with_every_variant(int8_bundle, tmp_path):
         assert set(main["stages_ms"]) == {"decode", "raster", "encode", "plan", "post", "check", "pack", "send",
                                           "control"}
         assert main["can_errors"] == {} and (tmp_path / "stages.png").is_file()
-        assert set(r["goals"]) == {"end_to_end_p99_le_15ms", "speedup_ge_10x_vs_torch_full_p50",
-                                   "encoder_int8_efficiency_ge_50pct"}
+        assert set(r["goals"]) == {"end_to_end_p99_ms", "end_to_end_p50_ms", "speedup_vs_torch_full_p50",
+                                   "in_loop_inference_vs_alone_p50", "encoder_share_of_int8_matmul"}
+        for g in r["goals"].values():  # each measured, met or missed by a stated distance
+            assert g["value"] is not None and (g["met"] or g["distance"] > 0)
+        assert main["engine"].startswith("engine openvino" if have_ov else "engine cpu")
     else:
         assert "end_to_end" in r["notes"]
 

@@ -337,3 +337,75 @@ def test_cross_process_plans_over_udp_multicast_in_a_private_namespace(fd, tmp_p
                          + (["--fd"] if fd else []), capture_output=True, text=True, timeout=60)
     replayed = [json.loads(x) for x in res.stdout.splitlines()]
     assert [e["plan_seq"] for e in replayed if e["event"] == "plan"] == list(range(10))
+
+
+def _cantools_frames(proto: Protocol, plan: Plan, counters: dict) -> list[bytes]:
+    """The plan's frames encoded by cantools itself, signal by signal, with counters kept in `counters`."""
+    from e2e.p11 import e2e_p11_protect
+
+    from tiwm.io.can_protocol import STATUS, Frame
+
+    r, n, out = proto.roles, len(plan.points), []
+    pts = proto.quantize(plan.points)
+
+    def enc(name, values):
+        c = counters.get(name, 0)
+        counters[name] = (c + 1) % COUNTER_MODULO
+        data = bytearray(proto.msgs[name].encode({**values, "CRC": 0, "COUNTER": c}, strict=False))
+        e2e_p11_protect(data, proto.data_id[name], increment_counter=False)
+        out.append(bytes(data))
+
+    header = {"STATUS": STATUS.index(plan.status), "N_POINTS": n, "POINT_DT": plan.point_dt,
+              "LATENCY": float(plan.latency_ms)}
+    if not proto.fd:
+        enc(r["header"], proto._clipped(r["header"], {**header, "PLAN_SEQ": plan.plan_seq & 0xFFFF}))
+        enc(r["source"], {"SCENE_SEQ": plan.scene_seq & 0xFFFFF,
+                          "CAPTURE_TIME_US": (plan.capture_time_ns // 1000) & 0xFFFFFFFF})
+        for i, (x, y) in enumerate(pts):
+            enc(r["points"], {"POINT_INDEX": i, "PLAN_SEQ": plan.plan_seq & 0xFF, "X": float(x), "Y": float(y)})
+        commit = {"PLAN_SEQ": plan.plan_seq & 0xFFFF}
+    else:
+        enc(r["header"], proto._clipped(r["header"], {
+            **header, "PLAN_SEQ": plan.plan_seq & 0xFFFFFFFF, "SCENE_SEQ": plan.scene_seq & 0xFFFFFFFF,
+            "CAPTURE_TIME_US": plan.capture_time_ns // 1000}))
+        k = proto.points_per_frame
+        for chunk in range(-(-n // k)):
+            values = {"CHUNK_INDEX": chunk, "PLAN_SEQ": plan.plan_seq & 0xFFFF}
+            for j in range(k):
+                x, y = pts[chunk * k + j] if chunk * k + j < n else (0.0, 0.0)
+                values[f"X{j:02d}"], values[f"Y{j:02d}"] = float(x), float(y)
+            enc(r["points"], values)
+        commit = {"PLAN_SEQ": plan.plan_seq & 0xFFFFFFFF}
+    commit["PLAN_CRC"] = plan_crc([Frame(0, d, "") for d in out])
+    enc(r["commit"], commit)
+    return out
+
+
+@pytest.mark.parametrize("fd", [False, True])
+def test_compiled_packing_is_byte_identical_with_cantools(fd):
+    """The packer compiles each message's layout from the DBC; over many random plans (points beyond
+    the DBC's range, exact halves of a step, negative values, big sequence numbers) every frame
+    equals cantools' own encode of the same values, byte for byte."""
+    rng = np.random.default_rng(7)
+    proto, counters = Protocol(fd), {}
+    for i in range(300):
+        pts = rng.normal(0, [1.0, 5.0, 50.0, 400.0][i % 4], (80, 2))
+        pts[rng.integers(80)] = rng.integers(-5000, 5000, 2) * 0.005  # exact halves of the 0.01 m step
+        plan = Plan(int(rng.integers(0, 2**40)), int(rng.integers(0, 2**40)), int(rng.integers(1, 2**62)),
+                    ["OK", "LATE", "DEGRADED", "INVALID"][i % 4], pts, 0.1, float(rng.uniform(0, 3000)))
+        assert [f.data for f in proto.pack_plan(plan)] == _cantools_frames(proto, plan, counters), i
+    for i in range(100):  # the periodic frames too
+        args = (int(rng.integers(0, 2**40)), "OK", float(rng.uniform(0, 60)), float(rng.uniform(-25, 25)),
+                float(rng.uniform(-2, 2)), 200.0)
+        f = proto.pack_control(*args, clamped=bool(i % 2))
+        name = proto.roles["control"]
+        c = counters.get(name, 0)
+        counters[name] = (c + 1) % COUNTER_MODULO
+        values = proto._clipped(name, {"STATUS": 0, "PLAN_SEQ": args[0] & (0xFFFFFFFF if fd else 0xFF),
+                                       "TARGET_SPEED": args[2], "TARGET_ACCEL": args[3], "TARGET_CURVATURE": args[4],
+                                       "CLAMPED": i % 2, **({"ACTUATOR_DELAY": 200.0} if fd else {})})
+        ref = bytearray(proto.msgs[name].encode({**values, "CRC": 0, "COUNTER": c}, strict=False))
+        from e2e.p11 import e2e_p11_protect
+
+        e2e_p11_protect(ref, proto.data_id[name], increment_counter=False)
+        assert f.data == bytes(ref)

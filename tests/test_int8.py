@@ -48,11 +48,27 @@ def test_report_recomputed_independently(int8_bundle):
     q = m["quantization"]
     assert "note" not in q and "SQNR encoder tokens" in stdout  # a trained model: no random-init note
     _, ev, _ = load_sets(preset("tiwm"), CAL, EVAL)  # the same held-out scenes, rebuilt here
-    run = lambda path, feed: ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, feed)[0]  # noqa
+    # fp32 on ONNX Runtime's CPU EP, the int8 bundle on the engine the export measured (the one that runs it)
+    import dataclasses
+
+    from tiwm import engine as engines
+
+    engine = engines.resolve(engines.EngineConfig())
+    planner_engine = dataclasses.replace(engine, precision="bf16") if \
+        m["files"]["planner.onnx"]["precision"] == "bf16" else engine
+    sessions = {}
+
+    def run(path, feed, on=engines.reference()):
+        if path not in sessions:
+            sessions[path] = engines.session(path, on)
+        return sessions[path].run(None, feed)[0]
+
     enc_f = np.concatenate([run(out / "fp32/encoder.onnx", {"bev": ev.rasters[i: i + 1]}) for i in range(len(ev.rasters))])
-    enc_q = np.concatenate([run(out / "encoder.onnx", {"bev": ev.rasters[i: i + 1]}) for i in range(len(ev.rasters))])
+    enc_q = np.concatenate([run(out / "encoder.onnx", {"bev": ev.rasters[i: i + 1]}, engine)
+                            for i in range(len(ev.rasters))])
     traj_f = np.concatenate([run(out / "fp32/planner.onnx", {"tokens": enc_f[w][None]}) for w in ev.windows])
-    traj_q = np.concatenate([run(out / "planner.onnx", {"tokens": enc_q[w][None]}) for w in ev.windows])
+    traj_q = np.concatenate([run(out / "planner.onnx", {"tokens": enc_q[w][None]}, planner_engine)
+                             for w in ev.windows])
     d = np.linalg.norm(traj_f - traj_q, axis=-1)
     drift = q["accuracy"]["trajectory_drift_m"]
     assert drift["all_points"]["mean"] == pytest.approx(d.mean(), rel=1e-4, abs=1e-7)
@@ -62,8 +78,10 @@ def test_report_recomputed_independently(int8_bundle):
     assert q["accuracy"]["sqnr_db"]["encoder_tokens"] == pytest.approx(sqnr, abs=1e-3)
     cos = (enc_f * enc_q).sum(-1) / (np.linalg.norm(enc_f, axis=-1) * np.linalg.norm(enc_q, axis=-1))
     assert q["accuracy"]["token_cosine"]["min"] == pytest.approx(cos.min(), abs=1e-6)
-    assert q["choices"]["planner"]["choice"] in ("fp32", "dynamic", "static") and q["choices"]["planner"]["reason"]
-    assert set(q["choices"]["planner"]["measured"]) == {"fp32", "dynamic", "static"}
+    assert q["choices"]["planner"]["choice"] in ("fp32", "dynamic", "static", "bf16") and q["choices"]["planner"]["reason"]
+    expected = {"fp32", "dynamic", "static"} | ({"bf16"} if engine.name == "openvino" else set())
+    assert set(q["choices"]["planner"]["measured"]) == expected  # bf16 is an OpenVINO mode
+    assert q["accuracy"]["engine"] == engine.describe()
     assert q["speed"]["encoder_speedup"] > 0 and q["worst_tensors"]
     assert q["gate"]["passed"] is True and q["gate"]["max_drift_m"] == 1.0
 

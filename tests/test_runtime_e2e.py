@@ -94,6 +94,11 @@ def test_can_counters_and_crcs_are_valid(e2e):
     assert summary["event"] == "summary"
     assert summary["errors"] == {} and summary["lost_frames"] == 0
     assert summary["plans"] == sum(c - f for (c, _), f in zip(STREAMS, FIRST_PLANNED)) and summary["heartbeats"] > 20
+    config = [e for e in e2e["canmon"]["events"] if e.get("message") == "TIWM_HEARTBEAT_CONFIG"]
+    from tiwm.engine import openvino_device
+
+    default = 1 if openvino_device()[0] is not None else 0  # the default engine: OPENVINO where it registers
+    assert config and {e["ENGINE"] for e in config} == {default}
 
 
 def test_state_machine_and_recovery(e2e):

@@ -198,12 +198,13 @@ def test_curvature_keeps_up_with_speed():
 # --- the real runtime on a random-init bundle -------------------------------------------------------------
 def test_random_init_runtime_never_puts_a_target_beyond_the_limits_on_can(random_fp32_bundle, tmp_path):
     """tiwm-runtime on random weights over the synthetic stream; tiwm-canmon, a separate process,
-    decodes every control frame off udp_multicast and checks it against the same limits."""
+    decodes every control frame off udp_multicast and checks it against the same limits. The runtime
+    runs on ONNX Runtime's CPU EP here (forced), so that the engine's fallback path is a system test too."""
     why = namespace_unavailable()
     if why:
         pytest.skip(why)
-    res = run_in_namespace(f"{sys.executable} {HERE}/drivers/gate_driver.py {random_fp32_bundle} {tmp_path} 60",
-                           timeout=300)
+    res = run_in_namespace(f"{sys.executable} {HERE}/drivers/gate_driver.py {random_fp32_bundle} {tmp_path} 60 "
+                           "--engine cpu", timeout=300)
     assert res.returncode == 0, res.stderr[-4000:]
     out = json.loads((tmp_path / "gate.json").read_text())
     events = out["canmon"]["events"]
@@ -221,3 +222,6 @@ def test_random_init_runtime_never_puts_a_target_beyond_the_limits_on_can(random
     stats = out["runtime_stats"]
     assert stats["counters"]["plans_invalid"] == stats["counters"]["planned"] > 0
     assert stats["counters"]["controls_clamped"] > 0 and out["runtime"]["rc"] == 0
+    config = [e for e in events if e["event"] == "heartbeat" and e["message"] == "TIWM_HEARTBEAT_CONFIG"]
+    assert config and {e["ENGINE"] for e in config} == {0}  # CPU, as the DBC's value table names it
+    assert "engine cpu (asked for" in out["runtime"]["stdout"]

@@ -1,6 +1,6 @@
 """Command-gate driver, run inside a private network namespace by test_safety.py.
 
-Separate processes: tiwm-router, tiwm-runtime on the given bundle (CAN on udp_multicast),
+Separate processes: tiwm-router, tiwm-runtime on the given bundle and extra arguments (CAN on udp_multicast),
 tiwm-canmon checking every control target against the default vehicle limits, and one
 tiwm-scenes stream. Writes gate.json with canmon's events and the runtime's statistics.
 """
@@ -19,17 +19,17 @@ CATCH_UP_S = 0.5  # the last frames in canmon's socket
 
 
 def main() -> None:
-    bundle, out_dir, count = sys.argv[1], Path(sys.argv[2]), int(sys.argv[3])
+    bundle, out_dir, count, runtime_args = sys.argv[1], Path(sys.argv[2]), int(sys.argv[3]), sys.argv[4:]
     ep = "tcp/127.0.0.1:7447"
     can = ["-i", "udp_multicast", "-c", "239.74.163.2"]
     limits = Path(__file__).parents[2] / "safety" / "vehicle_limits.toml"
     router = spawn_router(ep)
     events = out_dir / "canmon.jsonl"  # a file, not a pipe: a full pipe would stall canmon's reading
     with open(events, "w") as sink:
-        mon = subprocess.Popen([str(BIN / "tiwm-canmon"), *can, "--json", "--controls", "--vehicle-limits",
-                                str(limits)], stdout=sink, stderr=subprocess.PIPE, text=True)
+        mon = subprocess.Popen([str(BIN / "tiwm-canmon"), *can, "--json", "--controls", "--heartbeats",
+                                "--vehicle-limits", str(limits)], stdout=sink, stderr=subprocess.PIPE, text=True)
     stats = out_dir / "runtime.json"
-    runtime = spawn("tiwm-runtime", "--zenoh", ep, "--model", bundle, *can, "--stats-json", str(stats))
+    runtime = spawn("tiwm-runtime", "--zenoh", ep, "--model", bundle, *can, "--stats-json", str(stats), *runtime_args)
     lines: list[str] = []
     wait_for(lambda: runtime.poll() is not None or _warmed(runtime, lines), 120)
     pub = spawn("tiwm-scenes", "--zenoh", ep, "--count", str(count), "--rate", "10", "--quiet")
