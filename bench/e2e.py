@@ -25,12 +25,12 @@ from pathlib import Path
 import can
 import numpy as np
 
-from tiwm.io import netns
-from tiwm.io.can_protocol import PlanReceiver
-from tiwm.io.netns import wait_listening
-from tiwm.io.scene import encode
-from tiwm.io.synthetic import iter_scenes
-from tiwm.io.transport import Keys, MapServer, make_config, open_session
+from tiwm.io.host import netns
+from tiwm.io.can.protocol import PlanReceiver
+from tiwm.io.host.netns import wait_listening
+from tiwm.io.scene.schema import encode
+from tiwm.io.sim.world import iter_scenes
+from tiwm.io.zenoh.transport import Keys, MapServer, make_config, open_session
 
 BIN = Path(sys.executable).parent
 GROUP = "239.74.163.2"

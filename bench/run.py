@@ -26,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from tiwm.calibration.speed import interleaved, pinned
-from tiwm.io.dataset import synthetic_sequences
-from tiwm.io.spec import Spec
+from tiwm.calibration.timing import interleaved, pinned
+from tiwm.io.sim.dataset import synthetic_sequences
+from tiwm.io.bundle.spec import Spec
 
 from . import e2e
 from .report import markdown, plots, soak_markdown
@@ -188,7 +188,7 @@ def engine_startup(bundle: Path) -> dict:
     import tempfile
 
     from tiwm import engine as engines
-    from tiwm.io.bundle import load_bundle
+    from tiwm.io.bundle.manifest import load_bundle
 
     if engines.openvino_device()[0] is None:
         return {}
@@ -214,8 +214,8 @@ def engine_startup(bundle: Path) -> dict:
 
 def raster_benchmark(spec: Spec, reps: int) -> dict:
     """Rasterizing on one core: 64 agents, ~300 map polygons, the route (the issue's target case)."""
-    from tiwm.io.raster import Rasterizer
-    from tiwm.io.synthetic import generate
+    from tiwm.io.scene.raster import Rasterizer
+    from tiwm.io.sim.world import generate
 
     world, samples = generate(seed=5, count=8, rate_hz=2, vehicles=48, pedestrians=16, map_polygons=300)
     rz = Rasterizer(spec)
@@ -294,7 +294,7 @@ def _summary(times: list[float]) -> dict:
 
 
 def run_suite(args) -> int:
-    from tiwm.io.progress import Progress
+    from tiwm.io.host.progress import Progress
 
     quick = args.quick
     rounds = args.rounds or (10 if quick else 300)

@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 from onnxruntime.quantization import CalibrationDataReader
 
-from tiwm.io.dataset import synthetic_sequences
-from tiwm.io.raster import Rasterizer
-from tiwm.io.recording import RecordingError, read_recording
-from tiwm.io.scene import SceneError, decode_map, decode_scene
-from tiwm.io.spec import Spec
+from tiwm.io.sim.dataset import synthetic_sequences
+from tiwm.io.scene.raster import Rasterizer
+from tiwm.io.sim.recording import RecordingError, read_recording
+from tiwm.io.scene.schema import SceneError, decode_map, decode_scene
+from tiwm.io.bundle.spec import Spec
 
 CALIBRATION_SEEDS_FROM = 3_000_000
 EVALUATION_SEEDS_FROM = 4_000_000

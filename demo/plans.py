@@ -5,9 +5,9 @@ import sys
 
 import numpy as np
 
-from tiwm.io import plan_msg
-from tiwm.io.process import stop_event
-from tiwm.io.transport import Keys, make_config, open_session
+from tiwm.io.zenoh import messages as plan_msg
+from tiwm.io.host.process import stop_event
+from tiwm.io.zenoh.transport import Keys, make_config, open_session
 
 
 def main() -> None:

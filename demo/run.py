@@ -16,7 +16,7 @@ import threading
 import time
 from pathlib import Path
 
-from tiwm.io.netns import command, namespace_unavailable, run_in_namespace, wait_listening
+from tiwm.io.host.netns import command, namespace_unavailable, run_in_namespace, wait_listening
 
 BIN = Path(sys.executable).parent
 ENDPOINT = "tcp/127.0.0.1:7447"

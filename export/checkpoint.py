@@ -8,7 +8,7 @@ from pathlib import Path
 
 import torch
 
-from tiwm.io.spec import Spec, SpecError
+from tiwm.io.bundle.spec import Spec, SpecError
 
 from .model import TIWM, ModelConfig
 

@@ -8,8 +8,8 @@ import sys
 import time
 from pathlib import Path
 
-from tiwm.io.bundle import BUNDLE_FORMAT, BUNDLE_FORMAT_VERSION, GRAPHS, sha256_file, write_manifest
-from tiwm.io.spec import DEFAULT_PRESET, PRESETS, SpecError, preset
+from tiwm.io.bundle.manifest import BUNDLE_FORMAT, BUNDLE_FORMAT_VERSION, GRAPHS, sha256_file, write_manifest
+from tiwm.io.bundle.spec import DEFAULT_PRESET, PRESETS, SpecError, preset
 
 VERIFY_SEEDS = (9001, 9002)  # scene seeds for parity rasters, apart from calibration/eval seeds
 VERIFY_LENGTH = 6
@@ -79,7 +79,7 @@ def _export(args) -> int:
     import onnxruntime
     import torch
 
-    from tiwm.io.dataset import synthetic_sequences
+    from tiwm.io.sim.dataset import synthetic_sequences
 
     from . import onnx_export
     from .checkpoint import load_checkpoint
@@ -149,7 +149,7 @@ def _export(args) -> int:
 
 def _sign(args, out: Path, stage) -> None:
     if args.sign_key:
-        from tiwm.io.signing import sign_bundle
+        from tiwm.io.bundle.signing import sign_bundle
 
         stage("sign", f"{sign_bundle(out, args.sign_key)} (Ed25519 over manifest.json)")
 

@@ -13,8 +13,8 @@ from onnxruntime.quantization import quantize_static
 
 from tiwm.calibration import accuracy
 from tiwm.calibration.data import FrameSet, RasterReader, TokenReader, load_sets
-from tiwm.calibration.speed import interleaved, pinned
-from tiwm.io.spec import Spec
+from tiwm.calibration.timing import interleaved, pinned
+from tiwm.io.bundle.spec import Spec
 
 METHODS = {"minmax": CalibrationMethod.MinMax, "entropy": CalibrationMethod.Entropy,
            "percentile": CalibrationMethod.Percentile}
@@ -27,7 +27,7 @@ PLANNER_DRIFT_SHARE = 0.25  # ... and use at most this share of the drift budget
 
 
 def _progress(desc: str, total: int):
-    from tiwm.io.progress import Progress
+    from tiwm.io.host.progress import Progress
 
     return Progress(total=total or None, desc=desc)
 

@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from tiwm.io.spec import Spec
+from tiwm.io.bundle.spec import Spec
 
 # Finite, so that calibration statistics and int8 stay finite (DESIGN.md).
 MASK_NEG = -1.0e4

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from tiwm.io.bundle import GRAPHS
+from tiwm.io.bundle.manifest import GRAPHS
 
 from .model import TIWM
 

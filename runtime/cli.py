@@ -13,14 +13,14 @@ from pathlib import Path
 
 import numpy as np
 
-from tiwm.io.bundle import BundleError, load_bundle
-from tiwm.io.signing import verify_signature
-from tiwm.io.can_bus import CanSender, add_can_args, bus_kwargs, open_bus
-from tiwm.io.can_protocol import Protocol
-from tiwm.io.process import named, normal_scheduling, realtime, stop_event
+from tiwm.io.bundle.manifest import BundleError, load_bundle
+from tiwm.io.bundle.signing import verify_signature
+from tiwm.io.can.bus import CanSender, add_can_args, bus_kwargs, open_bus
+from tiwm.io.can.protocol import Protocol
+from tiwm.io.host.process import named, normal_scheduling, realtime, stop_event
 from tiwm.engine import add_engine_args
 from tiwm.engine import config_from_args as engine_config
-from tiwm.io.transport import TransportError, add_zenoh_args, config_from_args, open_session
+from tiwm.io.zenoh.transport import TransportError, add_zenoh_args, config_from_args, open_session
 from tiwm.safety.gate import CommandGate, Resolution
 from tiwm.safety.limits import LimitsError, load_limits
 

@@ -7,8 +7,8 @@ import numpy as np
 import onnxruntime as ort
 
 from tiwm.engine import EngineConfig, EngineError, resolve, timed_session
-from tiwm.io.bundle import GRAPHS, Bundle, BundleError
-from tiwm.io.spec import MAP_LAYERS, Spec
+from tiwm.io.bundle.manifest import GRAPHS, Bundle, BundleError
+from tiwm.io.bundle.spec import MAP_LAYERS, Spec
 
 SUPPORTED_SOURCES = {"ego", "agents", "map", "route"}
 SUPPORTED_ORIENTATION = "nuplan-heading-up"

@@ -16,11 +16,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tiwm.io import plan_msg
-from tiwm.io.can_protocol import Plan
-from tiwm.io.raster import Rasterizer
-from tiwm.io.scene import SceneError, decode_scene, points_to_bytes
-from tiwm.io.transport import BoundedSubscriber, Keys
+from tiwm.io.zenoh import messages as plan_msg
+from tiwm.io.can.protocol import Plan
+from tiwm.io.scene.raster import Rasterizer
+from tiwm.io.scene.schema import SceneError, decode_scene, points_to_bytes
+from tiwm.io.zenoh.transport import BoundedSubscriber, Keys
 from tiwm.safety.limits import VehicleLimits, load_limits
 from tiwm.safety.plan_check import DEVIATION_BASE_S, PlanPose, check_plan
 
@@ -332,6 +332,6 @@ class Runtime:
 
 
 def _empty_scene(vehicle: str):
-    from tiwm.io.scene import Header, Pose, Scene
+    from tiwm.io.scene.schema import Header, Pose, Scene
 
     return Scene(Header(1, vehicle, 0, 1, "warmup", 0), Pose(0.0, 0.0, 0.0), [], b"")

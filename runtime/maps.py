@@ -10,9 +10,9 @@ from __future__ import annotations
 import threading
 import time
 
-from tiwm.io.process import named
-from tiwm.io.scene import SceneError, decode_map
-from tiwm.io.transport import fetch_maps
+from tiwm.io.host.process import named
+from tiwm.io.scene.schema import SceneError, decode_map
+from tiwm.io.zenoh.transport import fetch_maps
 
 MAP_RETRY_S = 1.0
 MAP_FETCH_TIMEOUT_S = 0.5

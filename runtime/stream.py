@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from tiwm.io.scene import Header, SceneError
+from tiwm.io.scene.schema import Header, SceneError
 
 ANONYMOUS = "anonymous"
 SILENCE_PERIODS = 3  # the bound stream is silent after this many expected periods without a scene

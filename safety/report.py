@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tiwm.io.trajectory import control_target
+from tiwm.safety.control import control_target
 
 from .gate import CommandGate, Resolution
 from .limits import VehicleLimits

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import msgspec
 
-from tiwm.io.netns import listening
-from tiwm.io.scene import SceneError, decode_scene, encode
+from tiwm.io.host.netns import listening
+from tiwm.io.scene.schema import SceneError, decode_scene, encode
 
 BIN = Path(sys.executable).parent
 INT8_CALIBRATION = "synthetic:3"  # small sets keep CI fast; the defaults are larger
@@ -65,7 +65,7 @@ def wait_for(predicate, timeout: float = 10.0, interval: float = 0.05) -> bool:
 
 
 def zenoh_session(ep: str, mode: str = "client"):
-    from tiwm.io.transport import make_config, open_session
+    from tiwm.io.zenoh.transport import make_config, open_session
 
     return open_session(make_config([ep], mode))
 

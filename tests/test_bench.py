@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from tiwm.calibration.speed import interleaved
+from tiwm.calibration.timing import interleaved
 from tiwm.runtime.loop import Stopwatch
 
 VARIANTS = {"torch-full", "torch-ring", "cpu-fp32-full", "cpu-fp32-ring", "cpu-int8-ring"}

@@ -13,9 +13,9 @@ import cantools
 import numpy as np
 import pytest
 
-from tiwm.io.netns import namespace_unavailable, run_in_namespace
-from tiwm.io.can_bus import CanSender, bus_kwargs, open_bus
-from tiwm.io.can_protocol import COUNTER_MODULO, MESSAGE_SETS, Plan, PlanReceiver, Protocol, bus_load, dbc_path, plan_crc
+from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
+from tiwm.io.can.bus import CanSender, bus_kwargs, open_bus
+from tiwm.io.can.protocol import COUNTER_MODULO, MESSAGE_SETS, Plan, PlanReceiver, Protocol, bus_load, dbc_path, plan_crc
 from tiwm.safety.gate import CommandGate, Resolution
 from tiwm.safety.limits import load_limits
 
@@ -301,7 +301,7 @@ def test_canmon_replays_a_recorded_log(tmp_path):
         writer.on_message_received(can.Message(timestamp=i * 0.001, arbitration_id=f.arbitration_id, data=f.data,
                                                is_extended_id=False))
     writer.stop()
-    res = subprocess.run([sys.executable, "-m", "tiwm.io.canmon", "--replay", str(log), "--json"],
+    res = subprocess.run([sys.executable, "-m", "tiwm.io.can.monitor", "--replay", str(log), "--json"],
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr
     lines = [json.loads(x) for x in res.stdout.splitlines()]
@@ -319,9 +319,9 @@ def test_cross_process_plans_over_udp_multicast_in_a_private_namespace(fd, tmp_p
     py = sys.executable
     mon_out = tmp_path / "mon.json"
     fd_flag = "--fd" if fd else ""
-    script = (f"{py} -m tiwm.io.canmon -i udp_multicast -c 239.74.163.2 {fd_flag} --json --duration 4 "
+    script = (f"{py} -m tiwm.io.can.monitor -i udp_multicast -c 239.74.163.2 {fd_flag} --json --duration 4 "
               f"--log {tmp_path}/bus.blf > {mon_out} & MON=$!; sleep 0.5; "
-              f"{py} {HERE}/can_sender_proc.py udp_multicast 239.74.163.2 {'fd' if fd else 'classic'} 10; wait $MON")
+              f"{py} {HERE}/drivers/can_sender_proc.py udp_multicast 239.74.163.2 {'fd' if fd else 'classic'} 10; wait $MON")
     res = run_in_namespace(script)
     assert res.returncode == 0, res.stderr[-3000:]
     sent = json.loads(res.stdout.strip().splitlines()[-1])
@@ -333,7 +333,7 @@ def test_cross_process_plans_over_udp_multicast_in_a_private_namespace(fd, tmp_p
     for got, want in zip(plans, sent["plans"]):
         assert np.allclose(got["points"], want, atol=1e-6)
     # the recorded log decodes offline to the same plans
-    res = subprocess.run([py, "-m", "tiwm.io.canmon", "--replay", str(tmp_path / "bus.blf"), "--json"]
+    res = subprocess.run([py, "-m", "tiwm.io.can.monitor", "--replay", str(tmp_path / "bus.blf"), "--json"]
                          + (["--fd"] if fd else []), capture_output=True, text=True, timeout=60)
     replayed = [json.loads(x) for x in res.stdout.splitlines()]
     assert [e["plan_seq"] for e in replayed if e["event"] == "plan"] == list(range(10))
@@ -343,7 +343,7 @@ def _cantools_frames(proto: Protocol, plan: Plan, counters: dict) -> list[bytes]
     """The plan's frames encoded by cantools itself, signal by signal, with counters kept in `counters`."""
     from e2e.p11 import e2e_p11_protect
 
-    from tiwm.io.can_protocol import STATUS, Frame
+    from tiwm.io.can.protocol import STATUS, Frame
 
     r, n, out = proto.roles, len(plan.points), []
     pts = proto.quantize(plan.points)

@@ -6,7 +6,7 @@ import json
 import pytest
 from helpers import finish, spawn
 
-from tiwm.io.netns import namespace_unavailable
+from tiwm.io.host.netns import namespace_unavailable
 
 
 def test_demo_plans_every_scene_after_warm_up_and_the_monitor_decodes_them(fp32_bundle):

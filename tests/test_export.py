@@ -11,8 +11,8 @@ import pytest
 torch = pytest.importorskip("torch")
 ort = pytest.importorskip("onnxruntime")
 
-from tiwm.io.bundle import BundleError, load_bundle, sha256_file  # noqa: E402
-from tiwm.io.dataset import synthetic_sequences  # noqa: E402
+from tiwm.io.bundle.manifest import BundleError, load_bundle, sha256_file  # noqa: E402
+from tiwm.io.sim.dataset import synthetic_sequences  # noqa: E402
 
 
 def test_manifest(random_fp32_bundle):
@@ -40,7 +40,7 @@ def test_manifest(random_fp32_bundle):
 def test_graphs_match_torch_independently(random_fp32_bundle):
     """Recompute parity here from the bundle and a freshly seeded model, on other scenes."""
     from tiwm.export.model import TIWM
-    from tiwm.io.spec import preset
+    from tiwm.io.bundle.spec import preset
 
     torch.manual_seed(0)
     model = TIWM(preset("tiwm")).eval()

@@ -12,8 +12,8 @@ import pytest
 pytest.importorskip("torch")
 
 from tiwm.calibration.data import CalibrationError, load_sets  # noqa: E402
-from tiwm.io.bundle import load_bundle  # noqa: E402
-from tiwm.io.spec import preset  # noqa: E402
+from tiwm.io.bundle.manifest import load_bundle  # noqa: E402
+from tiwm.io.bundle.spec import preset  # noqa: E402
 
 from helpers import INT8_CALIBRATION as CAL, INT8_EVAL_SCENES as EVAL  # noqa: E402
 
@@ -105,9 +105,9 @@ def test_calibration_and_evaluation_are_disjoint(int8_bundle):
 
 
 def test_recording_split_is_disjoint_in_time(tmp_path):
-    from tiwm.io.recording import RecordingWriter
-    from tiwm.io.scene import encode
-    from tiwm.io.synthetic import generate
+    from tiwm.io.sim.recording import RecordingWriter
+    from tiwm.io.scene.schema import encode
+    from tiwm.io.sim.world import generate
 
     world, samples = generate(seed=8, count=60, rate_hz=10)
     path = tmp_path / "rec.tiwm"

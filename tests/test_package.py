@@ -18,7 +18,7 @@ def _run(code: str, cwd: Path, env: dict | None = None) -> str:
 
 
 def test_runtime_and_io_import_without_torch(tmp_path):
-    code = ("import sys, tiwm.runtime, tiwm.io, tiwm.io.scene, tiwm.io.raster, tiwm.io.bundle, tiwm.io.synthetic; "
+    code = ("import sys, tiwm.runtime, tiwm.io, tiwm.io.scene.schema, tiwm.io.scene.raster, tiwm.io.bundle.manifest, tiwm.io.sim.world; "
             "print('torch' in sys.modules)")
     assert _run(code, tmp_path) == "False"
 
@@ -41,5 +41,5 @@ def test_plain_install_layout(tmp_path):
         assert (target / "tiwm" / pkg / "__init__.py").is_file()
     assert not (target / "io").exists()
     env = dict(os.environ, PYTHONPATH=str(target))
-    code = "import tiwm.io.spec as s; print(s.__file__)"
+    code = "import tiwm.io.bundle.spec as s; print(s.__file__)"
     assert _run(code, tmp_path, env).startswith(str(target))

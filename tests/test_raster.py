@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from tiwm.io.raster import Rasterizer, ego_to_pixel
-from tiwm.io.scene import Agent, Header, MapData, MapFeature, Pose, Scene, points_to_bytes
-from tiwm.io.spec import preset
+from tiwm.io.scene.raster import Rasterizer, ego_to_pixel
+from tiwm.io.scene.schema import Agent, Header, MapData, MapFeature, Pose, Scene, points_to_bytes
+from tiwm.io.bundle.spec import preset
 
 PRESETS = ["tiwm", "nuplan"]
 

@@ -19,13 +19,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from tiwm.io.netns import namespace_unavailable, run_in_namespace
-from tiwm.io.bundle import load_bundle
-from tiwm.io.can_bus import CanSender, open_bus
-from tiwm.io.can_protocol import PlanReceiver, Protocol
-from tiwm.io.scene import SceneError, decode_scene, encode
-from tiwm.io.synthetic import iter_scenes
-from tiwm.io.transport import MapServer, make_config, open_session
+from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
+from tiwm.io.bundle.manifest import load_bundle
+from tiwm.io.can.bus import CanSender, open_bus
+from tiwm.io.can.protocol import PlanReceiver, Protocol
+from tiwm.io.scene.schema import SceneError, decode_scene, encode
+from tiwm.io.sim.world import iter_scenes
+from tiwm.io.zenoh.transport import MapServer, make_config, open_session
 
 HERE = Path(__file__).parent
 sys.path.insert(0, str(HERE))
@@ -294,7 +294,7 @@ def _run_driver(driver: str, bundle, tmp_path) -> dict:
     """A driver script run inside a private network namespace; the JSON document it wrote."""
     _namespace_or_skip()
     out = tmp_path / f"{driver}.json"
-    res = run_in_namespace(f"{sys.executable} {HERE}/{driver}.py {bundle} {out}", timeout=300)
+    res = run_in_namespace(f"{sys.executable} {HERE}/drivers/{driver}.py {bundle} {out}", timeout=300)
     assert res.returncode == 0, res.stderr[-4000:]
     return json.loads(out.read_text())
 

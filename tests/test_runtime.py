@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from helpers import endpoint, spawn, spawn_router, stop, wait_for, zenoh_session
-from tiwm.io import plan_msg
-from tiwm.io.transport import Keys
+from tiwm.io.zenoh import messages as plan_msg
+from tiwm.io.zenoh.transport import Keys
 from tiwm.runtime.postprocess import InvalidPlan, headings, postprocess
 from tiwm.runtime.ring import TokenRing
 

@@ -10,12 +10,12 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-from tiwm.io.netns import namespace_unavailable, run_in_namespace
-from tiwm.io.bundle import load_bundle
-from tiwm.io.can_protocol import Protocol
-from tiwm.io.raster import Rasterizer
-from tiwm.io.scene import decode_scene
-from tiwm.io.synthetic import iter_scenes
+from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
+from tiwm.io.bundle.manifest import load_bundle
+from tiwm.io.can.protocol import Protocol
+from tiwm.io.scene.raster import Rasterizer
+from tiwm.io.scene.schema import decode_scene
+from tiwm.io.sim.world import iter_scenes
 from tiwm.runtime.postprocess import postprocess
 from tiwm.runtime.stream import CONFIRM_SCENES
 
@@ -34,7 +34,7 @@ def e2e(fp32_bundle, tmp_path_factory):
         pytest.skip(why)
     out = tmp_path_factory.mktemp("e2e")
     streams = ",".join(f"{c}:{s}" for c, s in STREAMS)
-    res = run_in_namespace(f"{sys.executable} {HERE}/e2e_driver.py {fp32_bundle} {out} {streams}", timeout=300)
+    res = run_in_namespace(f"{sys.executable} {HERE}/drivers/e2e_driver.py {fp32_bundle} {out} {streams}", timeout=300)
     assert res.returncode == 0, res.stderr[-4000:]
     data = json.loads((out / "e2e.json").read_text())
     data["runtime_stats"] = json.loads((out / "runtime.json").read_text())

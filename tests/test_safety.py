@@ -11,10 +11,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from tiwm.io.can_protocol import PlanReceiver, Protocol
-from tiwm.io.netns import namespace_unavailable, run_in_namespace
-from tiwm.io.synthetic import generate
-from tiwm.io.trajectory import control_target
+from tiwm.io.can.protocol import PlanReceiver, Protocol
+from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
+from tiwm.io.sim.world import generate
+from tiwm.safety.control import control_target
 from tiwm.safety.gate import CHECK_GAP_CYCLES, CommandGate, ControlChecker, ControlCommand, Resolution, violations
 from tiwm.safety.limits import LimitsError, load_limits
 from tiwm.safety.plan_check import PlanPose, check_plan

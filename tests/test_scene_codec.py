@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tiwm.io.scene import (MAX_AGENTS, MAX_SCENE_BYTES, Agent, Header, MapData, MapFeature, Pose, Scene, SceneError,
+from tiwm.io.scene.schema import (MAX_AGENTS, MAX_SCENE_BYTES, Agent, Header, MapData, MapFeature, Pose, Scene, SceneError,
                            decode_map, decode_scene, encode, points_to_bytes)
 
 finite = st.floats(-1e5, 1e5, allow_nan=False, allow_infinity=False, width=32)

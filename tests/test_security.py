@@ -11,7 +11,7 @@ pytest.importorskip("cryptography")
 
 from certs import make_ca, make_leaf  # noqa: E402
 from helpers import finish, free_port, spawn, stop, wait_for  # noqa: E402
-from tiwm.io.transport import TransportError, make_config, open_session  # noqa: E402
+from tiwm.io.zenoh.transport import TransportError, make_config, open_session  # noqa: E402
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
 
@@ -90,7 +90,7 @@ def _runtime(*args: str) -> tuple[int, str, str]:
 
 
 def test_runtime_with_a_trusted_key_serves_only_bundles_that_key_signed(fp32_bundle, tmp_path):
-    from tiwm.io.signing import generate_key, sign_bundle
+    from tiwm.io.bundle.signing import generate_key, sign_bundle
 
     bundle = tmp_path / "bundle"
     shutil.copytree(fp32_bundle, bundle)

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from tiwm.io.spec import PRESETS, Spec, SpecError, preset
+from tiwm.io.bundle.spec import PRESETS, Spec, SpecError, preset
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))

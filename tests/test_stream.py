@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from tiwm.io.scene import Header, SceneError
+from tiwm.io.scene.schema import Header, SceneError
 from tiwm.runtime.stream import CONFIRM_SCENES, SILENCE_PERIODS, LiveStream
 
 P = 0.1  # the stream's period, s

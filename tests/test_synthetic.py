@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from tiwm.io.scene import decode_map, decode_scene, encode
-from tiwm.io.synthetic import Simulator, generate, iter_scenes
+from tiwm.io.scene.schema import decode_map, decode_scene, encode
+from tiwm.io.sim.world import Simulator, generate, iter_scenes
 
 
 def test_deterministic_by_seed():

@@ -13,7 +13,7 @@ TINY = ["--train-scenes", "3", "--val-scenes", "1", "--val-every", "2", "--batch
 
 
 def _train(out, cache, *extra, timeout=600):
-    return subprocess.run([sys.executable, "-m", "tiwm.export.train", "--out", str(out), "--cache", str(cache),
+    return subprocess.run([sys.executable, "-m", "tiwm.train.train", "--out", str(out), "--cache", str(cache),
                            *TINY, *extra], capture_output=True, text=True, timeout=timeout)
 
 
@@ -51,7 +51,7 @@ def test_stop_line_sequences_join_the_training_data(tmp_path):
 def test_eval_and_viz(tmp_path, int8_bundle):
     bundle, _ = int8_bundle
     out = tmp_path / "eval.json"
-    res = subprocess.run([sys.executable, "-m", "tiwm.export.evaluate", "--bundle", str(bundle), "--scenes", "1",
+    res = subprocess.run([sys.executable, "-m", "tiwm.train.evaluate", "--bundle", str(bundle), "--scenes", "1",
                           "--json", str(out)], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     r = json.loads(out.read_text())
@@ -61,12 +61,12 @@ def test_eval_and_viz(tmp_path, int8_bundle):
     assert sum(m["windows"] for m in r["by_situation"].values()) == 13
     from tiwm.export.checkpoint import save_checkpoint
     from tiwm.export.model import TIWM
-    from tiwm.io.spec import preset
+    from tiwm.io.bundle.spec import preset
 
     ck = tmp_path / "ck.pt"
     save_checkpoint(ck, TIWM(preset("tiwm")), {})
     for name, frames in (("v.png", 1), ("v.gif", 2)):
-        res = subprocess.run([sys.executable, "-m", "tiwm.export.viz", "--checkpoint", str(ck), "--frames",
+        res = subprocess.run([sys.executable, "-m", "tiwm.train.viz", "--checkpoint", str(ck), "--frames",
                               str(frames), "--out", str(tmp_path / name)], capture_output=True, text=True, timeout=300)
         assert res.returncode == 0, res.stderr
         assert (tmp_path / name).stat().st_size > 20_000
@@ -75,7 +75,7 @@ def test_eval_and_viz(tmp_path, int8_bundle):
 def test_eval_situations_and_scene_bootstrap():
     import numpy as np
 
-    from tiwm.export.evaluate import ade_ci95, situations
+    from tiwm.train.evaluate import ade_ci95, situations
 
     t = np.arange(1, 81)[:, None] * 0.1
     standing = np.zeros((80, 2))

@@ -20,8 +20,8 @@ import zenoh
 sys.path.insert(0, str(Path(__file__).parents[1]))
 from helpers import zenoh_session  # noqa: E402
 
-from tiwm.io.scene import SceneError, decode_scene  # noqa: E402
-from tiwm.io.transport import Keys  # noqa: E402
+from tiwm.io.scene.schema import SceneError, decode_scene  # noqa: E402
+from tiwm.io.zenoh.transport import Keys  # noqa: E402
 
 REPLAY_MIN_AGE = 3  # scenes: a replay is at least this many scenes older than the newest live one
 RATE_HZ = 300

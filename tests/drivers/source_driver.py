@@ -23,8 +23,8 @@ HERE = Path(__file__).parent
 sys.path.insert(0, str(HERE.parent))
 from helpers import BIN, finish, spawn, spawn_router, stop, wait_for, zenoh_session  # noqa: E402
 
-from tiwm.io import plan_msg  # noqa: E402
-from tiwm.io.transport import Keys  # noqa: E402
+from tiwm.io.zenoh import messages as plan_msg  # noqa: E402
+from tiwm.io.zenoh.transport import Keys  # noqa: E402
 
 EP = "tcp/127.0.0.1:7447"
 CAN = ["-i", "udp_multicast", "-c", "239.74.163.2"]

@@ -17,8 +17,9 @@ from collections import Counter
 import atheris
 
 with atheris.instrument_imports():
-    from tiwm.io import can_protocol, scene
-    from tiwm.io.synthetic import generate
+    from tiwm.io.can import protocol as can_protocol
+    from tiwm.io.scene import schema as scene
+    from tiwm.io.sim.world import generate
 
 TARGET, RUNS, OUT = sys.argv[1], int(sys.argv[2]), sys.argv[3]
 counts: Counter = Counter()

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import can
 
-from .can_bus import add_can_args, bus_kwargs, open_bus
-from .can_protocol import STATE, PlanReceiver
-from .process import stop_event
+from tiwm.io.can.bus import add_can_args, bus_kwargs, open_bus
+from tiwm.io.can.protocol import STATE, PlanReceiver
+from tiwm.io.host.process import stop_event
 
 
 def _checker(path: Path | None):

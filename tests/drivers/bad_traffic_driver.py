@@ -12,14 +12,14 @@ import threading
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).parent))
+sys.path.insert(0, str(Path(__file__).parents[1]))
 import can  # noqa: E402
 from helpers import finish, spawn, spawn_router, stop, wait_for, zenoh_session  # noqa: E402
 
-from tiwm.io import plan_msg  # noqa: E402
-from tiwm.io.can_protocol import PlanReceiver  # noqa: E402
-from tiwm.io.scene import SceneError, decode_scene  # noqa: E402
-from tiwm.io.transport import Keys  # noqa: E402
+from tiwm.io.zenoh import messages as plan_msg  # noqa: E402
+from tiwm.io.can.protocol import PlanReceiver  # noqa: E402
+from tiwm.io.scene.schema import SceneError, decode_scene  # noqa: E402
+from tiwm.io.zenoh.transport import Keys  # noqa: E402
 
 VALID_SCENES = 120  # 12 s at 10 Hz
 BAD_SECONDS = 8.0

@@ -13,11 +13,11 @@ import threading
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).parent))
+sys.path.insert(0, str(Path(__file__).parents[1]))
 from helpers import BIN, spawn, spawn_router, stop, wait_for, zenoh_session  # noqa: E402
 
-from tiwm.io import plan_msg  # noqa: E402
-from tiwm.io.transport import Keys  # noqa: E402
+from tiwm.io.zenoh import messages as plan_msg  # noqa: E402
+from tiwm.io.zenoh.transport import Keys  # noqa: E402
 
 
 def main() -> None:

@@ -1,4 +1,4 @@
-"""Scene schema v1: the runtime's input, msgpack on the wire (documented in io/SCENE_SCHEMA.md).
+"""Scene schema v1: the runtime's input, msgpack on the wire (documented in docs/scene-schema.md).
 
 A tick's Scene is small: header, ego pose, agents, route. The static map travels once as a
 MapData message (served by a Zenoh queryable) and is cached by map id and version.
@@ -16,7 +16,7 @@ import numpy as np
 
 SCHEMA_VERSION = 1
 
-# Limits (also in SCENE_SCHEMA.md). Generous for a real stack, tight enough to bound memory.
+# Limits (also in docs/scene-schema.md). Generous for a real stack, tight enough to bound memory.
 MAX_SCENE_BYTES = 1 << 20  # 1 MiB
 MAX_MAP_BYTES = 32 << 20  # 32 MiB
 MAX_AGENTS = 512

@@ -10,7 +10,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from .spec import Spec, SpecError
+from tiwm.io.bundle.spec import Spec, SpecError
 
 BUNDLE_FORMAT = "tiwm-bundle"
 BUNDLE_FORMAT_VERSION = 1

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .scene import SCHEMA_VERSION, Agent, Header, MapData, MapFeature, Pose, Scene, points_to_bytes
+from tiwm.io.scene.schema import SCHEMA_VERSION, Agent, Header, MapData, MapFeature, Pose, Scene, points_to_bytes
 
 SIM_HZ = 20
 SIM_DT = 1.0 / SIM_HZ

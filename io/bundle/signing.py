@@ -18,7 +18,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .bundle import MANIFEST, BundleError
+from tiwm.io.bundle.manifest import MANIFEST, BundleError
 
 SIGNATURE = MANIFEST + ".sig"
 
@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     v.add_argument("--pubkey", type=Path, required=True)
     v.add_argument("bundle", type=Path, nargs="+")
     args = p.parse_args(argv)
-    from .bundle import load_bundle
+    from tiwm.io.bundle.manifest import load_bundle
 
     try:
         if args.cmd == "keygen":

@@ -8,9 +8,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .raster import Rasterizer
-from .spec import Spec
-from .synthetic import generate
+from tiwm.io.scene.raster import Rasterizer
+from tiwm.io.bundle.spec import Spec
+from tiwm.io.sim.world import generate
 
 
 @dataclass

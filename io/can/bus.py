@@ -21,9 +21,9 @@ from dataclasses import dataclass, field
 
 import can
 
-from .can_protocol import Frame, Plan, Protocol
-from .process import named
-from .trajectory import control_target
+from tiwm.io.can.protocol import Frame, Plan, Protocol
+from tiwm.io.host.process import named
+from tiwm.safety.control import control_target
 
 DEFAULT_INTERFACE = "virtual"
 DEFAULT_CHANNEL = "tiwm"

@@ -18,8 +18,8 @@ import math
 import cv2
 import numpy as np
 
-from .scene import MapData, Scene, points_from_bytes
-from .spec import MAP_LAYERS, RasterSpec, Spec
+from tiwm.io.scene.schema import MapData, Scene, points_from_bytes
+from tiwm.io.bundle.spec import MAP_LAYERS, RasterSpec, Spec
 
 SHIFT = 4  # sub-pixel bits for cv2 drawing
 _SCALE = float(1 << SHIFT)

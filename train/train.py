@@ -18,11 +18,11 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from tiwm.io.dataset import RasterSequences, synthetic_sequences
-from tiwm.io.spec import DEFAULT_PRESET, PRESETS, preset
+from tiwm.io.sim.dataset import RasterSequences, synthetic_sequences
+from tiwm.io.bundle.spec import DEFAULT_PRESET, PRESETS, preset
 
-from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from .model import TIWM, ModelConfig, intent_alignment_loss, trajectory_loss
+from tiwm.export.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from tiwm.export.model import TIWM, ModelConfig, intent_alignment_loss, trajectory_loss
 
 TRAIN_SEEDS_FROM = 0  # scene seeds [0, N) train; validation and evaluation use disjoint ranges
 VAL_SEEDS_FROM = 1_000_000  # tiwm-eval uses 2_000_000.. (export/evaluate.py)
@@ -42,7 +42,7 @@ def load_or_make(spec, seeds: list[int], length: int, cache: Path | None, desc: 
     """Rasterized sequences, cached as uint8 (rasters are in [0, 1]) so reruns skip the simulator.
 
     Frames stay uint8 in memory (a quarter of float32; `as_float` converts a batch)."""
-    from tiwm.io.progress import Progress
+    from tiwm.io.host.progress import Progress
 
     if cache is not None:
         path = cache / f"{desc}-{spec.preset}-{seeds[0]}-{len(seeds)}x{length}.npz"
@@ -141,7 +141,7 @@ def _setup_ddp(rank: int, world: int) -> None:
 
 
 def train(args, rank: int = 0, world: int = 1) -> dict:
-    from tiwm.io.progress import Progress
+    from tiwm.io.host.progress import Progress
 
     if world > 1:
         _setup_ddp(rank, world)

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import zenoh
 
-from .recording import RecordingError, RecordingWriter, read_recording
-from .scene import SceneError, decode_map, decode_scene, encode
-from .process import stop_event
-from .transport import Keys, MapServer, TransportError, add_zenoh_args, config_from_args, fetch_maps, open_session
+from tiwm.io.sim.recording import RecordingError, RecordingWriter, read_recording
+from tiwm.io.scene.schema import SceneError, decode_map, decode_scene, encode
+from tiwm.io.host.process import stop_event
+from tiwm.io.zenoh.transport import Keys, MapServer, TransportError, add_zenoh_args, config_from_args, fetch_maps, open_session
 
 
 def _served_map(session, key_expr: str, key: tuple[str, int]) -> bytes | None:
@@ -109,7 +109,7 @@ def scenes_main(argv: list[str] | None = None) -> int:
             items = (((r.t_ns - t_first) / 1e9 / args.speed, payload) for r, payload in zip(scenes, payloads))
             map_payload = maps[-1]
         else:
-            from .synthetic import iter_scenes
+            from tiwm.io.sim.world import iter_scenes
 
             vehicles = max(0, args.agents - args.agents // 4)
             world, gen = iter_scenes(args.seed, args.rate, args.vehicle, vehicles=vehicles,
@@ -144,7 +144,7 @@ def record_main(argv: list[str] | None = None) -> int:
     except TransportError as exc:
         print(f"tiwm-record: error: {exc}", file=sys.stderr)
         return 2
-    from .transport import BoundedSubscriber
+    from tiwm.io.zenoh.transport import BoundedSubscriber
 
     sub = BoundedSubscriber(session, keys.scene, capacity=1024)
     maps_seen: set[tuple[str, int]] = set()

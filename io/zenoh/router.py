@@ -8,8 +8,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from .process import stop_event
-from .transport import DEFAULT_ENDPOINT, TransportError, make_config, open_session
+from tiwm.io.host.process import stop_event
+from tiwm.io.zenoh.transport import DEFAULT_ENDPOINT, TransportError, make_config, open_session
 
 
 def main(argv: list[str] | None = None) -> int:

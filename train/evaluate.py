@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from tiwm.io.dataset import synthetic_sequences
-from tiwm.io.progress import Progress
-from tiwm.io.spec import Spec
+from tiwm.io.sim.dataset import synthetic_sequences
+from tiwm.io.host.progress import Progress
+from tiwm.io.bundle.spec import Spec
 
 EVAL_SEEDS_FROM = 2_000_000  # disjoint from training (0..), validation (1e6..) and int8 (3e6.., 4e6..)
 EVAL_FRAMES = 16
@@ -47,7 +47,7 @@ def situations(gt: np.ndarray, dt_s: float) -> dict[str, np.ndarray]:
 def _bundle_predictions(bundle_dir: Path, bev: np.ndarray, engine=None) -> np.ndarray:
     """Every window's plan from a bundle on `engine` (tiwm.engine.Resolved; None: ONNX Runtime's CPU EP)."""
     from tiwm import engine as engines
-    from tiwm.io.bundle import load_bundle
+    from tiwm.io.bundle.manifest import load_bundle
 
     b = load_bundle(bundle_dir)
     run_on = engine or engines.reference()
@@ -72,8 +72,8 @@ def reference_bundle(bundle_dir: Path) -> Path:
 def _checkpoint_predictions(path: Path, bev: np.ndarray) -> np.ndarray:
     import torch
 
-    from .checkpoint import load_checkpoint
-    from .train import windows_forward
+    from tiwm.export.checkpoint import load_checkpoint
+    from tiwm.train.train import windows_forward
 
     model, _ = load_checkpoint(path)
     with torch.no_grad():
@@ -111,7 +111,7 @@ def evaluate(spec: Spec, predict, scenes: int, seeds_from: int = EVAL_SEEDS_FROM
 
 def _gate_report(plans: np.ndarray, poses: np.ndarray, dt: float, limits) -> dict:
     """The plan check and the command gate on every window's plan (classic CAN's resolution)."""
-    from tiwm.io.can_protocol import Protocol
+    from tiwm.io.can.protocol import Protocol
     from tiwm.safety.gate import Resolution
     from tiwm.safety.limits import load_limits
     from tiwm.safety.report import gate_report
@@ -140,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
 
         limits = load_limits(args.vehicle_limits)
         if args.bundle:
-            from tiwm.io.bundle import load_bundle
+            from tiwm.io.bundle.manifest import load_bundle
 
             spec = load_bundle(args.bundle).spec
             engine = resolve(config_from_args(args))
@@ -150,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
             result["model"] = f"bundle {args.bundle}"
             result["engine"] = engine.describe()
         else:
-            from .checkpoint import load_checkpoint
+            from tiwm.export.checkpoint import load_checkpoint
 
             spec = load_checkpoint(args.checkpoint)[0].spec
             result = evaluate(spec, lambda bev: _checkpoint_predictions(args.checkpoint, bev), args.scenes,

@@ -7,8 +7,8 @@ import time
 
 import numpy as np
 
-from tiwm.io.can_bus import CanSender, open_bus
-from tiwm.io.can_protocol import Plan, Protocol
+from tiwm.io.can.bus import CanSender, open_bus
+from tiwm.io.can.protocol import Plan, Protocol
 from tiwm.safety.gate import CommandGate, Resolution
 from tiwm.safety.limits import load_limits
 

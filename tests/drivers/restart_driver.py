@@ -13,11 +13,11 @@ import threading
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).parent))
+sys.path.insert(0, str(Path(__file__).parents[1]))
 import can  # noqa: E402
 from helpers import spawn, spawn_router, stop  # noqa: E402
 
-from tiwm.io.can_protocol import STATE, PlanReceiver  # noqa: E402
+from tiwm.io.can.protocol import STATE, PlanReceiver  # noqa: E402
 
 
 def main() -> None:

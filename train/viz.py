@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tiwm.io.dataset import synthetic_sequences
-from tiwm.io.raster import ego_to_pixel
+from tiwm.io.sim.dataset import synthetic_sequences
+from tiwm.io.scene.raster import ego_to_pixel
 
 LAYER_COLOURS = {"ego": (1.0, 0.25, 0.25), "agents": (0.2, 0.6, 1.0), "lane": (0.35, 0.35, 0.35),
                  "roadmap": (0.35, 0.35, 0.35), "intersection": (0.5, 0.45, 0.25), "stop_line": (1.0, 0.9, 0.1),
@@ -66,8 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     import matplotlib.pyplot as plt
     import torch
 
-    from .checkpoint import CheckpointError, load_checkpoint
-    from .weights import embedded_checkpoint
+    from tiwm.export.checkpoint import CheckpointError, load_checkpoint
+    from tiwm.export.weights import embedded_checkpoint
 
     ck = args.checkpoint or embedded_checkpoint()
     if ck is None:

@@ -1,4 +1,4 @@
-"""The CAN trajectory protocol: io/tiwm.dbc is the source of truth, read by cantools.
+"""The CAN trajectory protocol: io/can/tiwm.dbc is the source of truth, read by cantools.
 
 Every frame is protected by AUTOSAR E2E Profile 11 (the profile AUTOSAR defines for CAN),
 DataIDMode BOTH, header at offset 0: byte 0 is the CRC-8 SAE J1850 over the 16-bit data ID
@@ -46,7 +46,7 @@ class ProtocolError(ValueError):
 
 
 def dbc_path():
-    return resources.files("tiwm.io") / "tiwm.dbc"
+    return resources.files("tiwm.io.can") / "tiwm.dbc"
 
 
 def load_database():

@@ -1,0 +1,1 @@
+"""tiwm.io.host: the host process: signals, thread names and scheduling, progress output, network namespaces."""

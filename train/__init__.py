@@ -1,0 +1,1 @@
+"""tiwm.train: training (tiwm-train), evaluation (tiwm-eval) and attention views (tiwm-viz)."""
