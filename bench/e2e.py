@@ -8,6 +8,7 @@ udp_multicast must never leave the machine: run this inside a private network na
 (`python -m tiwm.bench.e2e` re-executes itself under `unshare -n` when it can).
 It also serves the soak test: per-minute latency percentiles and RSS.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -25,8 +26,8 @@ from pathlib import Path
 import can
 import numpy as np
 
-from tiwm.io.host import netns
 from tiwm.io.can.protocol import PlanReceiver
+from tiwm.io.host import netns
 from tiwm.io.host.netns import wait_listening
 from tiwm.io.scene.schema import encode
 from tiwm.io.sim.world import iter_scenes
@@ -81,14 +82,28 @@ def percentiles(values) -> dict:
     v = np.asarray(list(values), float)
     if len(v) == 0:
         return {"n": 0}
-    return {"n": int(len(v)), "p50": float(np.percentile(v, 50)), "p90": float(np.percentile(v, 90)),
-            "p99": float(np.percentile(v, 99)), "p99.9": float(np.percentile(v, 99.9)), "max": float(v.max())}
+    return {
+        "n": int(len(v)),
+        "p50": float(np.percentile(v, 50)),
+        "p90": float(np.percentile(v, 90)),
+        "p99": float(np.percentile(v, 99)),
+        "p99.9": float(np.percentile(v, 99.9)),
+        "max": float(v.max()),
+    }
 
 
-def run(bundle: Path, rate_hz: float, seconds: float, agents: int = 64, map_polygons: int = 300, seed: int = 11,
-        budget_ms: float | None = None, runtime_args: tuple[str, ...] = (),
-        can_outage_s: tuple[float, float] | None = None,
-        progress=None) -> dict:
+def run(
+    bundle: Path,
+    rate_hz: float,
+    seconds: float,
+    agents: int = 64,
+    map_polygons: int = 300,
+    seed: int = 11,
+    budget_ms: float | None = None,
+    runtime_args: tuple[str, ...] = (),
+    can_outage_s: tuple[float, float] | None = None,
+    progress=None,
+) -> dict:
     """Stream `seconds` of scenes at `rate_hz` through a runtime process; returns every figure.
 
     can_outage_s=(start, end): between those stream times the namespace's multicast route is
@@ -109,10 +124,28 @@ def run(bundle: Path, rate_hz: float, seconds: float, agents: int = 64, map_poly
     try:
         wait_listening(ep)
         budget = ["--budget-ms", str(budget_ms)] if budget_ms is not None else []
-        runtime = subprocess.Popen([str(BIN / "tiwm-runtime"), "--zenoh", ep, "--model", str(bundle), "-i",
-                                    "udp_multicast", "-c", GROUP, *budget, "--stats-json",
-                                    str(stats_path), "--quiet", *runtime_args],
-                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        runtime = subprocess.Popen(
+            [
+                str(BIN / "tiwm-runtime"),
+                "--zenoh",
+                ep,
+                "--model",
+                str(bundle),
+                "-i",
+                "udp_multicast",
+                "-c",
+                GROUP,
+                *budget,
+                "--stats-json",
+                str(stats_path),
+                "--quiet",
+                *runtime_args,
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
         bus = can.Bus(interface="udp_multicast", channel=GROUP)
         rx = PlanReceiver(fd="--fd" in runtime_args)
         arrivals: dict[int, int] = {}  # scene seq -> wall ns of the commit frame's arrival (kernel timestamp)
@@ -130,8 +163,15 @@ def run(bundle: Path, rate_hz: float, seconds: float, agents: int = 64, map_poly
         rx_thread = threading.Thread(target=receive, daemon=True)
         rx_thread.start()
         vehicles = agents - agents // 4
-        world, gen = iter_scenes(seed, rate_hz, "ego", vehicles=vehicles, pedestrians=agents - vehicles,
-                                 map_polygons=map_polygons, base_time_ns=time.time_ns())
+        world, gen = iter_scenes(
+            seed,
+            rate_hz,
+            "ego",
+            vehicles=vehicles,
+            pedestrians=agents - vehicles,
+            map_polygons=map_polygons,
+            base_time_ns=time.time_ns(),
+        )
         count = int(seconds * rate_hz)
         scenes = [next(gen) for _ in range(count)]
         agents_seen = [len(sc.agents) for sc in scenes]
@@ -194,31 +234,51 @@ def run(bundle: Path, rate_hz: float, seconds: float, agents: int = 64, map_poly
         a, b = (round(x * rate_hz) for x in can_outage_s)
         for name, lo, hi in (("before", 0, a), ("during", a, b), ("after", b, count)):
             recs = [r for r in records if lo <= r["scene_seq"] < hi]
-            phases[name] = {"scenes": hi - lo, "plans": len(recs),
-                            "plans_received": sum(1 for q in e2e if lo <= q < hi),
-                            "runtime_latency_ms": percentiles(r["latency_ms"] for r in recs),
-                            "late": sum(1 for r in recs if r["late"])}
+            phases[name] = {
+                "scenes": hi - lo,
+                "plans": len(recs),
+                "plans_received": sum(1 for q in e2e if lo <= q < hi),
+                "runtime_latency_ms": percentiles(r["latency_ms"] for r in recs),
+                "late": sum(1 for r in recs if r["late"]),
+            }
     return {
-        "rate_hz": rate_hz, "seconds": seconds, "agents": agents, "map_polygons": map_polygons, "scenes": count,
-        "can_outage_s": can_outage_s, "can_outage_phases": phases,
+        "rate_hz": rate_hz,
+        "seconds": seconds,
+        "agents": agents,
+        "map_polygons": map_polygons,
+        "scenes": count,
+        "can_outage_s": can_outage_s,
+        "can_outage_phases": phases,
         "agents_in_scenes": {"min": min(agents_seen), "max": max(agents_seen)},
         "map_polygons_in_map": len(world.features),
-        "plans_received": len(e2e), "end_to_end_ms": percentiles(e2e.values()),
+        "plans_received": len(e2e),
+        "end_to_end_ms": percentiles(e2e.values()),
         "runtime_latency_ms": percentiles(r["latency_ms"] for r in records),
-        "stages_ms": {**{s: percentiles(r[s] for r in records if s in r)
-                         for s in ("decode", "raster", "encode", "plan", "post", "check", "pack", "send")},
-                      "control": percentiles(stats.get("sender", {}).get("control_ms", []))},
-        "deadline_misses": sum(1 for r in records if r["late"]), "budget_ms": stats.get("budget_ms", budget_ms),
+        "stages_ms": {
+            **{
+                s: percentiles(r[s] for r in records if s in r)
+                for s in ("decode", "raster", "encode", "plan", "post", "check", "pack", "send")
+            },
+            "control": percentiles(stats.get("sender", {}).get("control_ms", [])),
+        },
+        "deadline_misses": sum(1 for r in records if r["late"]),
+        "budget_ms": stats.get("budget_ms", budget_ms),
         "engine": stats.get("engine"),
         "peak_rss_mb": status.get("VmHWM", 0) / 2**20,
         "cpu_ms_per_tick": (cpu1 - cpu0) * 1e3 / max(1, count),
-        "cpu_ms_per_tick_by_thread": dict(sorted(
-            ((k, round((v - threads0.get(k, 0.0)) * 1e3 / max(1, count), 2)) for k, v in threads1.items()),
-            key=lambda kv: -kv[1])),
-        "counters": stats.get("counters", {}), "can_errors": rx.errors, "can_lost_frames": rx.lost_frames,
+        "cpu_ms_per_tick_by_thread": dict(
+            sorted(
+                ((k, round((v - threads0.get(k, 0.0)) * 1e3 / max(1, count), 2)) for k, v in threads1.items()),
+                key=lambda kv: -kv[1],
+            )
+        ),
+        "counters": stats.get("counters", {}),
+        "can_errors": rx.errors,
+        "can_lost_frames": rx.lost_frames,
         "rss_mb_over_time": [(round(t, 1), v / 2**20) for t, v in rss],
         "per_minute": {m: percentiles(v) for m, v in sorted(minutes.items())},
-        "planned": planned, "runtime_stderr": err[-2000:],
+        "planned": planned,
+        "runtime_stderr": err[-2000:],
         "e2e_samples_ms": [round(v, 3) for v in e2e.values()],
     }
 
@@ -247,8 +307,15 @@ def run_isolated(out: Path, timeout: float, **kwargs) -> dict:
         result = run(**kwargs)
         out.write_text(json.dumps(result))
         return result
-    args = [sys.executable, "-m", "tiwm.bench.e2e", "--out", str(out), "--json-args", json.dumps(
-        {k: (str(v) if isinstance(v, Path) else v) for k, v in kwargs.items()})]
+    args = [
+        sys.executable,
+        "-m",
+        "tiwm.bench.e2e",
+        "--out",
+        str(out),
+        "--json-args",
+        json.dumps({k: (str(v) if isinstance(v, Path) else v) for k, v in kwargs.items()}),
+    ]
     res = netns.run_in_namespace(netns.command(args), timeout=timeout, env=dict(os.environ, **{NS_MARK: "1"}))
     if res.returncode != 0:
         raise RuntimeError(f"end-to-end run failed: {res.stderr[-3000:]}")

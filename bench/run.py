@@ -14,6 +14,7 @@ the engine it ran on (tiwm.engine):
 Then the real runtime process end to end (default engine, and the CPU EP), stage by stage,
 scaling, the engines' start-up, and (optionally) a soak.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,13 +28,14 @@ from pathlib import Path
 import numpy as np
 
 from tiwm.calibration.timing import interleaved, pinned
-from tiwm.io.sim.dataset import synthetic_sequences
 from tiwm.io.bundle.spec import Spec
+from tiwm.io.sim.dataset import synthetic_sequences
 
 from . import e2e
 from .report import markdown, plots, soak_markdown
 
 CORES = 2
+
 
 def machine_info() -> dict:
     import onnxruntime
@@ -54,9 +56,14 @@ def machine_info() -> dict:
             versions[mod] = getattr(m, "__version__", "installed")
         except ImportError:
             versions[mod] = None
-    return {"cpu": model, "cores_used": sorted(os.sched_getaffinity(0)), "logical_cpus": os.cpu_count(),
-            "flags": {f: f in flags for f in ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_int8", "amx_bf16")},
-            "versions": versions, "kernel": platform.release()}
+    return {
+        "cpu": model,
+        "cores_used": sorted(os.sched_getaffinity(0)),
+        "logical_cpus": os.cpu_count(),
+        "flags": {f: f in flags for f in ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_int8", "amx_bf16")},
+        "versions": versions,
+        "kernel": platform.release(),
+    }
 
 
 def _ort(path: Path, threads: int = CORES):
@@ -105,12 +112,12 @@ def build_variants(fp32: Path, int8: Path | None, frames: np.ndarray, notes: dic
         def torch_full():
             k = next_frame()
             with torch.inference_mode():
-                return model(tframes[k - 3: k + 1][None])
+                return model(tframes[k - 3 : k + 1][None])
 
         def torch_ring():
             k = next_frame()
             with torch.inference_mode():
-                tokens = model.encoder(tframes[k: k + 1])[0]
+                tokens = model.encoder(tframes[k : k + 1])[0]
                 tcache.extend([tokens] * (4 - len(tcache)) if len(tcache) < 3 else [tokens])
                 del tcache[:-4]
                 return model.planner(torch.stack(tcache)[None])
@@ -121,9 +128,10 @@ def build_variants(fp32: Path, int8: Path | None, frames: np.ndarray, notes: dic
         notes["torch"] = "torch is not installed (pip install '.[export]'): torch variants skipped"
     cpu = engines.reference(CORES)
     full = engines.session(fp32 / "full.onnx", cpu)
+
     def cpu_full():
         k = next_frame()
-        return full.run(None, {"bev_history": frames[k - 3: k + 1][None]})
+        return full.run(None, {"bev_history": frames[k - 3 : k + 1][None]})
 
     variants["cpu-fp32-full"] = cpu_full
     info["cpu-fp32-full"] = {"engine": cpu.describe(), "precision": "fp32", "bundle": str(fp32)}
@@ -140,11 +148,17 @@ def build_variants(fp32: Path, int8: Path | None, frames: np.ndarray, notes: dic
             continue
         enc, plan = engines.session(bundle / "encoder.onnx", engine), engines.session(bundle / "planner.onnx", engine)
         cache: list = []
-        variants[name] = (lambda enc=enc, plan=plan, cache=cache: _ring_tick(
-            lambda b: enc.run(None, {"bev": b[None]})[0][0], lambda t: plan.run(None, {"tokens": t[None]}),
-            cache, frames[next_frame()]))
-        info[name] = {"engine": engine.describe(), "precision": "bf16" if "bf16" in name else
-                      ("int8" if bundle == int8 else "fp32"), "bundle": str(bundle)}
+        variants[name] = lambda enc=enc, plan=plan, cache=cache: _ring_tick(
+            lambda b: enc.run(None, {"bev": b[None]})[0][0],
+            lambda t: plan.run(None, {"tokens": t[None]}),
+            cache,
+            frames[next_frame()],
+        )
+        info[name] = {
+            "engine": engine.describe(),
+            "precision": "bf16" if "bf16" in name else ("int8" if bundle == int8 else "fp32"),
+            "bundle": str(bundle),
+        }
     try:
         import openvino as ov_bare
 
@@ -152,15 +166,23 @@ def build_variants(fp32: Path, int8: Path | None, frames: np.ndarray, notes: dic
         for name, bundle, hint in (("bare-openvino-bf16-ring", fp32, "bf16"), ("bare-openvino-int8-ring", int8, "f32")):
             if bundle is None:
                 continue
-            cfg = {"INFERENCE_NUM_THREADS": str(CORES), "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": "1",
-                   "INFERENCE_PRECISION_HINT": hint}
+            cfg = {
+                "INFERENCE_NUM_THREADS": str(CORES),
+                "PERFORMANCE_HINT": "LATENCY",
+                "NUM_STREAMS": "1",
+                "INFERENCE_PRECISION_HINT": hint,
+            }
             ce = core.compile_model(str(bundle / "encoder.onnx"), "CPU", cfg)
             cp = core.compile_model(str(bundle / "planner.onnx"), "CPU", cfg)
             cache = []
-            variants[name] = (lambda ce=ce, cp=cp, cache=cache: _ring_tick(
-                lambda b: ce([b[None]])[0][0], lambda t: cp([t[None]])[0], cache, frames[next_frame()]))
-            info[name] = {"engine": f"OpenVINO {ov_bare.__version__} compile_model, hint {hint}",
-                          "precision": "bf16" if hint == "bf16" else "int8", "bundle": str(bundle)}
+            variants[name] = lambda ce=ce, cp=cp, cache=cache: _ring_tick(
+                lambda b: ce([b[None]])[0][0], lambda t: cp([t[None]])[0], cache, frames[next_frame()]
+            )
+            info[name] = {
+                "engine": f"OpenVINO {ov_bare.__version__} compile_model, hint {hint}",
+                "precision": "bf16" if hint == "bf16" else "int8",
+                "bundle": str(bundle),
+            }
     except ImportError:
         notes["bare_openvino"] = "the openvino package is not installed (pip install '.[openvino]'): the peer is absent"
     except Exception as exc:  # a model OpenVINO cannot compile is reported, not fatal
@@ -204,8 +226,10 @@ def engine_startup(bundle: Path) -> dict:
             plan = engines.session(b.path("planner"), engine, f"{b.short_hash}/planner")
             built = time.perf_counter() - t0
             enc.run(None, {"bev": bev})
-            plan.run(None, {"tokens": np.zeros((1, b.spec.history.frames, b.spec.tokens.count, b.spec.tokens.dim),
-                                               np.float32)})
+            plan.run(
+                None,
+                {"tokens": np.zeros((1, b.spec.history.frames, b.spec.tokens.count, b.spec.tokens.dim), np.float32)},
+            )
             out[label] = {"sessions_s": built, "first_tick_s": time.perf_counter() - t0 - built}
     finally:
         shutil.rmtree(cache, ignore_errors=True)
@@ -225,8 +249,13 @@ def raster_benchmark(spec: Spec, reps: int) -> dict:
     scenes = [s.scene for s in samples]
     with pinned(1) as core:
         t = interleaved({"raster": lambda: rz.rasterize(scenes[int(time.perf_counter_ns()) % len(scenes)])}, reps)
-    return {"core": core, "agents": len(scenes[0].agents), "map_polygons": len(world.features),
-            "map_draw_once_ms": map_ms, **e2e.percentiles(t["raster"])}
+    return {
+        "core": core,
+        "agents": len(scenes[0].agents),
+        "map_polygons": len(world.features),
+        "map_draw_once_ms": map_ms,
+        **e2e.percentiles(t["raster"]),
+    }
 
 
 def gemm_roofline(reps: int = 20) -> dict:
@@ -239,18 +268,30 @@ def gemm_roofline(reps: int = 20) -> dict:
     out = {}
     tmp = Path(os.environ.get("TMPDIR", "/tmp"))
     # int8: MatMulInteger U8 x S8 -> int32, the op MLAS runs on VNNI/AMX
-    g = helper.make_graph([helper.make_node("MatMulInteger", ["a", "b"], ["y"])], "mm8",
-                          [helper.make_tensor_value_info("a", TensorProto.UINT8, [m, k])],
-                          [helper.make_tensor_value_info("y", TensorProto.INT32, [m, n])],
-                          [helper.make_tensor("b", TensorProto.INT8, [k, n],
-                                              rng.integers(-100, 100, (k, n)).astype(np.int8).tobytes(), raw=True)])
+    g = helper.make_graph(
+        [helper.make_node("MatMulInteger", ["a", "b"], ["y"])],
+        "mm8",
+        [helper.make_tensor_value_info("a", TensorProto.UINT8, [m, k])],
+        [helper.make_tensor_value_info("y", TensorProto.INT32, [m, n])],
+        [
+            helper.make_tensor(
+                "b", TensorProto.INT8, [k, n], rng.integers(-100, 100, (k, n)).astype(np.int8).tobytes(), raw=True
+            )
+        ],
+    )
     p8 = tmp / "tiwm-gemm-int8.onnx"
     onnx.save(helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)]), str(p8))
-    g = helper.make_graph([helper.make_node("MatMul", ["a", "b"], ["y"])], "mm32",
-                          [helper.make_tensor_value_info("a", TensorProto.FLOAT, [m, k])],
-                          [helper.make_tensor_value_info("y", TensorProto.FLOAT, [m, n])],
-                          [helper.make_tensor("b", TensorProto.FLOAT, [k, n],
-                                              rng.standard_normal((k, n)).astype(np.float32).tobytes(), raw=True)])
+    g = helper.make_graph(
+        [helper.make_node("MatMul", ["a", "b"], ["y"])],
+        "mm32",
+        [helper.make_tensor_value_info("a", TensorProto.FLOAT, [m, k])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [m, n])],
+        [
+            helper.make_tensor(
+                "b", TensorProto.FLOAT, [k, n], rng.standard_normal((k, n)).astype(np.float32).tobytes(), raw=True
+            )
+        ],
+    )
     p32 = tmp / "tiwm-gemm-fp32.onnx"
     onnx.save(helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)]), str(p32))
     s8, s32 = _ort(p8), _ort(p32)
@@ -271,8 +312,10 @@ def encoder_macs(fp32_encoder: Path) -> int:
     for inp in model.graph.input:  # batch 1
         inp.type.tensor_type.shape.dim[0].dim_value = 1
     model = shape_inference.infer_shapes(model)
-    shapes = {v.name: [d.dim_value for d in v.type.tensor_type.shape.dim]
-              for v in list(model.graph.value_info) + list(model.graph.input) + list(model.graph.output)}
+    shapes = {
+        v.name: [d.dim_value for d in v.type.tensor_type.shape.dim]
+        for v in list(model.graph.value_info) + list(model.graph.input) + list(model.graph.output)
+    }
     inits = {t.name: numpy_helper.to_array(t).shape for t in model.graph.initializer}
     total = 0
     for node in model.graph.node:
@@ -302,8 +345,10 @@ def run_suite(args) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     for needed in (args.fp32, args.int8):
         if not (needed / "manifest.json").is_file():
-            print(f"tiwm-bench: error: no bundle at {needed}; run tiwm-export --int8 --out {args.int8} first",
-                  file=sys.stderr)
+            print(
+                f"tiwm-bench: error: no bundle at {needed}; run tiwm-export --int8 --out {args.int8} first",
+                file=sys.stderr,
+            )
             return 2
     if args.soak_only:
         return run_soak(args)
@@ -331,13 +376,18 @@ def run_suite(args) -> int:
         roof = gemm_roofline(10 if quick else 40)
         encoders = _encoder_sessions(args)
         bev = frames[:1]
-        et = interleaved({k: (lambda s=s: s.run(None, {"bev": bev})) for k, s in encoders.items()}, 20 if quick else 100)
+        et = interleaved(
+            {k: (lambda s=s: s.run(None, {"bev": bev})) for k, s in encoders.items()}, 20 if quick else 100
+        )
         eff = {"encoder_gmac_per_frame": macs / 1e9, **roof, "encoders": {}}
         for k, t in et.items():
             p50 = float(np.median(t))
             gmacs = macs / (p50 / 1e3) / 1e9
-            eff["encoders"][k] = {"p50_ms": p50, "gmacs": gmacs,
-                                  "efficiency": gmacs / roof["fp32_matmul_gmacs" if "fp32" in k else "int8_matmul_gmacs"]}
+            eff["encoders"][k] = {
+                "p50_ms": p50,
+                "gmacs": gmacs,
+                "efficiency": gmacs / roof["fp32_matmul_gmacs" if "fp32" in k else "int8_matmul_gmacs"],
+            }
         result["efficiency"] = eff
         result["startup"] = engine_startup(args.int8)
         result["raster"] = raster_benchmark(spec, 50 if quick else 500)
@@ -348,29 +398,77 @@ def run_suite(args) -> int:
         engine_args = ("--engine", args.engine)
         runs = [("main", dict(rate_hz=10.0, seconds=seconds, agents=64, map_polygons=300, runtime_args=engine_args))]
         if not quick:  # with real-time scheduling; the CPU EP with and without spinning; as deployed
-            runs += [("main-realtime", dict(rate_hz=10.0, seconds=seconds, agents=64, map_polygons=300,
-                                            runtime_args=(*engine_args, "--realtime", "50")))]
-            runs += [("main-cpu", dict(rate_hz=10.0, seconds=seconds, agents=64, map_polygons=300,
-                                       runtime_args=("--engine", "cpu")))]
-            runs += [("main-cpu-spin", dict(rate_hz=10.0, seconds=seconds, agents=64, map_polygons=300,
-                                            runtime_args=("--engine", "cpu", "--spin")))]
-            runs += [(f"agents-{a}", dict(rate_hz=10.0, seconds=seconds / 2, agents=a, map_polygons=300))
-                     for a in (0, 16, 256)]
-            runs += [(f"map-{m}", dict(rate_hz=10.0, seconds=seconds / 2, agents=64, map_polygons=m))
-                     for m in (50, 1000)]
-            runs += [(f"rate-{r:g}", dict(rate_hz=r, seconds=max(seconds / 2, 8 / r * 4), agents=64,
-                                          map_polygons=300)) for r in (2.0, 20.0)]
-            runs += [("can-outage", dict(rate_hz=10.0, seconds=seconds, agents=64, map_polygons=300,
-                                         can_outage_s=(seconds / 3, 2 * seconds / 3)))]
+            runs += [
+                (
+                    "main-realtime",
+                    dict(
+                        rate_hz=10.0,
+                        seconds=seconds,
+                        agents=64,
+                        map_polygons=300,
+                        runtime_args=(*engine_args, "--realtime", "50"),
+                    ),
+                )
+            ]
+            runs += [
+                (
+                    "main-cpu",
+                    dict(rate_hz=10.0, seconds=seconds, agents=64, map_polygons=300, runtime_args=("--engine", "cpu")),
+                )
+            ]
+            runs += [
+                (
+                    "main-cpu-spin",
+                    dict(
+                        rate_hz=10.0,
+                        seconds=seconds,
+                        agents=64,
+                        map_polygons=300,
+                        runtime_args=("--engine", "cpu", "--spin"),
+                    ),
+                )
+            ]
+            runs += [
+                (f"agents-{a}", dict(rate_hz=10.0, seconds=seconds / 2, agents=a, map_polygons=300))
+                for a in (0, 16, 256)
+            ]
+            runs += [
+                (f"map-{m}", dict(rate_hz=10.0, seconds=seconds / 2, agents=64, map_polygons=m)) for m in (50, 1000)
+            ]
+            runs += [
+                (f"rate-{r:g}", dict(rate_hz=r, seconds=max(seconds / 2, 8 / r * 4), agents=64, map_polygons=300))
+                for r in (2.0, 20.0)
+            ]
+            runs += [
+                (
+                    "can-outage",
+                    dict(
+                        rate_hz=10.0,
+                        seconds=seconds,
+                        agents=64,
+                        map_polygons=300,
+                        can_outage_s=(seconds / 3, 2 * seconds / 3),
+                    ),
+                )
+            ]
             for name, kw in runs[4:]:
                 kw.setdefault("runtime_args", engine_args)
         if args.soak:
-            runs.append(("soak", dict(rate_hz=10.0, seconds=args.soak * 60, agents=64, map_polygons=300,
-                                      runtime_args=engine_args)))
+            runs.append(
+                (
+                    "soak",
+                    dict(rate_hz=10.0, seconds=args.soak * 60, agents=64, map_polygons=300, runtime_args=engine_args),
+                )
+            )
         result["end_to_end"] = {}
         for name, kw in Progress(runs, desc="end to end (runtime process)"):
-            result["end_to_end"][name] = e2e.run_isolated(args.out / f"e2e-{name}.json", timeout=kw["seconds"] + 300,
-                                                           bundle=args.int8.resolve(), budget_ms=args.budget_ms, **kw)
+            result["end_to_end"][name] = e2e.run_isolated(
+                args.out / f"e2e-{name}.json",
+                timeout=kw["seconds"] + 300,
+                bundle=args.int8.resolve(),
+                budget_ms=args.budget_ms,
+                **kw,
+            )
         main_run = result["end_to_end"]["main"]
         scaling = {"agents": {}, "map_polygons": {}, "rate_hz": {}}
         for name, r in result["end_to_end"].items():
@@ -406,8 +504,16 @@ def run_soak(args) -> int:
         return 2
     seconds = args.soak * 60
     print(f"tiwm-bench: soaking the runtime process for {args.soak:g} min at 10 Hz ...", flush=True)
-    soak = e2e.run_isolated(args.out / "e2e-soak.json", timeout=seconds + 600, bundle=args.int8.resolve(),
-                            budget_ms=args.budget_ms, rate_hz=10.0, seconds=seconds, agents=64, map_polygons=300)
+    soak = e2e.run_isolated(
+        args.out / "e2e-soak.json",
+        timeout=seconds + 600,
+        bundle=args.int8.resolve(),
+        budget_ms=args.budget_ms,
+        rate_hz=10.0,
+        seconds=seconds,
+        agents=64,
+        map_polygons=300,
+    )
     soak.pop("e2e_samples_ms", None)
     (args.out / "soak.json").write_text(json.dumps(soak, indent=1, default=str))
     md = "\n".join(["### tiwm-bench --soak-only", *soak_markdown(soak)]) + "\n"
@@ -442,13 +548,20 @@ def goals(result: dict, main_run: dict) -> dict:
     for name, (op, target) in GOALS.items():
         v = values[name]
         met = v is not None and (v <= target if op == "<=" else v >= target)
-        out[name] = {"target": f"{op} {target:g}", "value": v, "met": met,
-                     "distance": None if v is None or met else abs(v - target)}
+        out[name] = {
+            "target": f"{op} {target:g}",
+            "value": v,
+            "met": met,
+            "distance": None if v is None or met else abs(v - target),
+        }
     # the loop's own share: against the engine alone at the same 10 Hz cadence, idle cores and all
     cadence = result["product_at_10hz"].get("p50")
     out["in_loop_inference_vs_alone_p50"].update(
-        in_loop_p50_ms=in_loop, alone_p50_ms=product["p50"], alone_at_10hz_p50_ms=cadence,
-        vs_alone_at_10hz=in_loop / cadence if in_loop and cadence else None)
+        in_loop_p50_ms=in_loop,
+        alone_p50_ms=product["p50"],
+        alone_at_10hz_p50_ms=cadence,
+        vs_alone_at_10hz=in_loop / cadence if in_loop and cadence else None,
+    )
     return out
 
 
@@ -457,8 +570,10 @@ def _encoder_sessions(args) -> dict:
     from tiwm import engine as engines
 
     cpu = engines.reference(CORES)
-    out = {"cpu-fp32-ring": engines.session(args.fp32 / "encoder.onnx", cpu),
-           "cpu-int8-ring": engines.session(args.int8 / "encoder.onnx", cpu)}
+    out = {
+        "cpu-fp32-ring": engines.session(args.fp32 / "encoder.onnx", cpu),
+        "cpu-int8-ring": engines.session(args.int8 / "encoder.onnx", cpu),
+    }
     if engines.openvino_device()[0] is not None:
         ov = engines.resolve(engines.EngineConfig(engine="openvino", threads=CORES))
         out[PRODUCT] = engines.session(args.int8 / "encoder.onnx", ov)
@@ -466,8 +581,11 @@ def _encoder_sessions(args) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="tiwm-bench", description="Latency benchmark on 2 cores: variants side by "
-                                "side, the runtime end to end by stage, efficiency, scaling, soak.")
+    p = argparse.ArgumentParser(
+        prog="tiwm-bench",
+        description="Latency benchmark on 2 cores: variants side by "
+        "side, the runtime end to end by stage, efficiency, scaling, soak.",
+    )
     p.add_argument("--fp32", type=Path, default=Path("build/tiwm-int8/fp32"), help="fp32 bundle")
     p.add_argument("--int8", type=Path, default=Path("build/tiwm-int8"), help="int8 bundle")
     p.add_argument("--out", type=Path, default=Path("build/bench"), help="output folder (JSON, Markdown, PNG)")
@@ -476,10 +594,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=None, help="end-to-end run length at 10 Hz (s)")
     p.add_argument("--soak", type=float, default=0.0, metavar="MIN", help="also soak N minutes at 10 Hz")
     p.add_argument("--soak-only", action="store_true", help="run only the soak (the hour run: --soak 60 --soak-only)")
-    p.add_argument("--budget-ms", type=float, default=None, help="deadline for the runtime's ticks "
-                   "(default: tiwm-runtime's)")
-    p.add_argument("--engine", choices=("auto", "openvino", "cpu"), default="auto",
-                   help="the engine of the end-to-end runs (the variants table measures every engine)")
+    p.add_argument(
+        "--budget-ms", type=float, default=None, help="deadline for the runtime's ticks (default: tiwm-runtime's)"
+    )
+    p.add_argument(
+        "--engine",
+        choices=("auto", "openvino", "cpu"),
+        default="auto",
+        help="the engine of the end-to-end runs (the variants table measures every engine)",
+    )
     return run_suite(p.parse_args(argv))
 
 

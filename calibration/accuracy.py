@@ -1,4 +1,5 @@
 """Accuracy of an int8 bundle against its fp32 reference, on held-out scenes."""
+
 from __future__ import annotations
 
 import math
@@ -34,7 +35,7 @@ def cosine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def encode_all(sess: ort.InferenceSession, rasters: np.ndarray) -> np.ndarray:
-    return np.stack([sess.run(None, {"bev": rasters[i: i + 1]})[0][0] for i in range(len(rasters))])
+    return np.stack([sess.run(None, {"bev": rasters[i : i + 1]})[0][0] for i in range(len(rasters))])
 
 
 def plan_all(sess: ort.InferenceSession, tokens: np.ndarray, windows: np.ndarray) -> np.ndarray:
@@ -45,16 +46,20 @@ def drift(reference: np.ndarray, test: np.ndarray) -> dict:
     """Displacement (m) between trajectories [W, P, 2]: at all points and at the final point."""
     d = np.linalg.norm(reference - test, axis=-1)
     final = d[:, -1]
-    return {"all_points": {"mean": float(d.mean()), "p95": float(np.percentile(d, 95)), "max": float(d.max())},
-            "final_point": {"mean": float(final.mean()), "p95": float(np.percentile(final, 95)),
-                            "max": float(final.max())}}
+    return {
+        "all_points": {"mean": float(d.mean()), "p95": float(np.percentile(d, 95)), "max": float(d.max())},
+        "final_point": {"mean": float(final.mean()), "p95": float(np.percentile(final, 95)), "max": float(final.max())},
+    }
 
 
 def worst_tensors(float_model: Path, qdq_model: Path, reader, top: int = 5) -> list[dict]:
     """Tensors with the lowest SQNR between the float and QDQ models (onnxruntime qdq_loss_debug)."""
-    from onnxruntime.quantization.qdq_loss_debug import (collect_activations, compute_activation_error,
-                                                          create_activation_matching,
-                                                          modify_model_output_intermediate_tensors)
+    from onnxruntime.quantization.qdq_loss_debug import (
+        collect_activations,
+        compute_activation_error,
+        create_activation_matching,
+        modify_model_output_intermediate_tensors,
+    )
 
     with tempfile.TemporaryDirectory() as tmp:
         aug_f, aug_q = Path(tmp) / "float.onnx", Path(tmp) / "qdq.onnx"
@@ -65,13 +70,22 @@ def worst_tensors(float_model: Path, qdq_model: Path, reader, top: int = 5) -> l
         reader.rewind()
         qdq_acts = collect_activations(str(aug_q), reader)
     errors = compute_activation_error(create_activation_matching(qdq_acts, float_acts))
-    rows = [{"tensor": name, "sqnr_db": float(e["xmodel_err"]), "qdq_sqnr_db": float(e["qdq_err"])}
-            for name, e in errors.items() if "xmodel_err" in e and math.isfinite(e["xmodel_err"])]
+    rows = [
+        {"tensor": name, "sqnr_db": float(e["xmodel_err"]), "qdq_sqnr_db": float(e["qdq_err"])}
+        for name, e in errors.items()
+        if "xmodel_err" in e and math.isfinite(e["xmodel_err"])
+    ]
     return sorted(rows, key=lambda r: r["sqnr_db"])[:top]
 
 
-def evaluate(fp32: dict[str, Path], int8: dict[str, Path], ev: FrameSet, threads: int = 2,
-             engine: engines.Resolved | None = None, planner_engine: engines.Resolved | None = None) -> dict:
+def evaluate(
+    fp32: dict[str, Path],
+    int8: dict[str, Path],
+    ev: FrameSet,
+    threads: int = 2,
+    engine: engines.Resolved | None = None,
+    planner_engine: engines.Resolved | None = None,
+) -> dict:
     """The accuracy report: per-graph SQNR, token cosine, trajectory drift, on held-out frames; the
     fp32 graphs on the reference (ONNX Runtime's CPU EP), the others on `engine` (the one that will
     run; the planner on `planner_engine` where its precision differs)."""
@@ -85,13 +99,19 @@ def evaluate(fp32: dict[str, Path], int8: dict[str, Path], ev: FrameSet, threads
     cos = cosine(tok_f, tok_q)
     return {
         "engine": (engine or engines.reference(threads)).describe(),
-        "frames": int(len(ev.rasters)), "windows": int(len(ev.windows)),
-        "sqnr_db": {"encoder_tokens": sqnr_db(tok_f, tok_q), "planner_trajectory": sqnr_db(traj_f, traj_planner_only),
-                    "end_to_end_trajectory": sqnr_db(traj_f, traj_q)},
+        "frames": int(len(ev.rasters)),
+        "windows": int(len(ev.windows)),
+        "sqnr_db": {
+            "encoder_tokens": sqnr_db(tok_f, tok_q),
+            "planner_trajectory": sqnr_db(traj_f, traj_planner_only),
+            "end_to_end_trajectory": sqnr_db(traj_f, traj_q),
+        },
         "token_cosine": {"mean": float(cos.mean()), "min": float(cos.min())},
         "trajectory_drift_m": drift(traj_f, traj_q),
-        "trajectory_scale_m": {"mean_abs": float(np.abs(traj_f).mean()),
-                               "mean_final_distance": float(np.linalg.norm(traj_f[:, -1], axis=-1).mean())},
+        "trajectory_scale_m": {
+            "mean_abs": float(np.abs(traj_f).mean()),
+            "mean_final_distance": float(np.linalg.norm(traj_f[:, -1], axis=-1).mean()),
+        },
     }
 
 

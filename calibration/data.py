@@ -6,6 +6,7 @@ protocol: the encoder is calibrated on rasters, the planner on token windows pro
 the fp32 encoder from consecutive frames. Calibration and evaluation never share a scene:
 synthetic sets use disjoint seed ranges, recordings are split in time.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -14,11 +15,11 @@ from pathlib import Path
 import numpy as np
 from onnxruntime.quantization import CalibrationDataReader
 
-from tiwm.io.sim.dataset import synthetic_sequences
-from tiwm.io.scene.raster import Rasterizer
-from tiwm.io.sim.recording import RecordingError, read_recording
-from tiwm.io.scene.schema import SceneError, decode_map, decode_scene
 from tiwm.io.bundle.spec import Spec
+from tiwm.io.scene.raster import Rasterizer
+from tiwm.io.scene.schema import SceneError, decode_map, decode_scene
+from tiwm.io.sim.dataset import synthetic_sequences
+from tiwm.io.sim.recording import RecordingError, read_recording
 
 CALIBRATION_SEEDS_FROM = 3_000_000
 EVALUATION_SEEDS_FROM = 4_000_000
@@ -33,6 +34,7 @@ class CalibrationError(ValueError):
 @dataclass
 class FrameSet:
     """Rasters [K, C, H, W] and the planner's history windows as indices [W, F] into them."""
+
     rasters: np.ndarray
     windows: np.ndarray
     scenes: list = field(default_factory=list)  # scene ids (seed or recording seq), for the split record
@@ -42,8 +44,14 @@ def _synthetic(spec: Spec, first_seed: int, count: int, progress=None) -> FrameS
     seqs = synthetic_sequences(spec, list(range(first_seed, first_seed + count)), SEQUENCE_FRAMES, progress)
     f = spec.history.frames
     rasters = seqs.frames.reshape(-1, *spec.raster_shape)
-    windows = np.array([[s * SEQUENCE_FRAMES + j - f + 1 + k for k in range(f)]
-                        for s in range(count) for j in range(f - 1, SEQUENCE_FRAMES)], np.int64)
+    windows = np.array(
+        [
+            [s * SEQUENCE_FRAMES + j - f + 1 + k for k in range(f)]
+            for s in range(count)
+            for j in range(f - 1, SEQUENCE_FRAMES)
+        ],
+        np.int64,
+    )
     return FrameSet(rasters, windows, list(seqs.seeds))
 
 
@@ -77,15 +85,17 @@ def _recording(spec: Spec, path: Path) -> tuple[FrameSet, FrameSet, dict]:
     except (RecordingError, SceneError) as exc:
         raise CalibrationError(f"calibration file {path}: {exc}") from None
     if len(scenes) < 2 * spec.history.frames:
-        raise CalibrationError(f"calibration file {path} holds {len(scenes)} scenes; at least "
-                               f"{2 * spec.history.frames} are needed")
+        raise CalibrationError(
+            f"calibration file {path} holds {len(scenes)} scenes; at least {2 * spec.history.frames} are needed"
+        )
     rz = Rasterizer(spec)
     rasters = np.zeros((len(scenes), *spec.raster_shape), np.float32)
     for i, s in enumerate(scenes):
         key = (s.header.map_id, s.header.map_version)
         if key not in maps:
-            raise CalibrationError(f"calibration file {path}: scene {s.header.seq} needs map {key[0]} v{key[1]}, "
-                                   "which the recording lacks")
+            raise CalibrationError(
+                f"calibration file {path}: scene {s.header.seq} needs map {key[0]} v{key[1]}, which the recording lacks"
+            )
         rz.set_map(maps[key])
         rz.rasterize(s, out=rasters[i])
     cut = int(len(scenes) * RECORDING_CALIBRATION_SHARE)
@@ -95,11 +105,16 @@ def _recording(spec: Spec, path: Path) -> tuple[FrameSet, FrameSet, dict]:
         w = _strided_windows(times[lo:hi], spec)
         sets.append(FrameSet(rasters[lo:hi], w, [s.header.seq for s in scenes[lo:hi]]))
     if len(sets[1].windows) == 0 or len(sets[0].windows) == 0:
-        raise CalibrationError(f"calibration file {path}: too short for {spec.history.frames}-frame histories "
-                               f"at {spec.history.stride_s} s on both sides of the split")
-    split = {"source": f"recording {path.name}", "calibration_scenes": f"seq {sets[0].scenes[0]}..{sets[0].scenes[-1]}",
-             "evaluation_scenes": f"seq {sets[1].scenes[0]}..{sets[1].scenes[-1]}",
-             "rule": f"first {RECORDING_CALIBRATION_SHARE:.0%} of the recording calibrates, the rest evaluates"}
+        raise CalibrationError(
+            f"calibration file {path}: too short for {spec.history.frames}-frame histories "
+            f"at {spec.history.stride_s} s on both sides of the split"
+        )
+    split = {
+        "source": f"recording {path.name}",
+        "calibration_scenes": f"seq {sets[0].scenes[0]}..{sets[0].scenes[-1]}",
+        "evaluation_scenes": f"seq {sets[1].scenes[0]}..{sets[1].scenes[-1]}",
+        "rule": f"first {RECORDING_CALIBRATION_SHARE:.0%} of the recording calibrates, the rest evaluates",
+    }
     return sets[0], sets[1], split
 
 
@@ -114,9 +129,13 @@ def load_sets(spec: Spec, source: str, evaluation: int = 12, progress=None) -> t
             raise CalibrationError("--calibration synthetic:N needs N >= 1")
         cal = _synthetic(spec, CALIBRATION_SEEDS_FROM, n, progress)
         ev = _synthetic(spec, EVALUATION_SEEDS_FROM, evaluation, progress)
-        split = {"source": "synthetic scenes", "calibration_scenes": f"seeds {cal.scenes[0]}..{cal.scenes[-1]}",
-                 "evaluation_scenes": f"seeds {ev.scenes[0]}..{ev.scenes[-1]}",
-                 "frames_per_scene": SEQUENCE_FRAMES, "rule": "disjoint seed ranges"}
+        split = {
+            "source": "synthetic scenes",
+            "calibration_scenes": f"seeds {cal.scenes[0]}..{cal.scenes[-1]}",
+            "evaluation_scenes": f"seeds {ev.scenes[0]}..{ev.scenes[-1]}",
+            "frames_per_scene": SEQUENCE_FRAMES,
+            "rule": "disjoint seed ranges",
+        }
         return cal, ev, split
     path = Path(source)
     if not path.is_file():
@@ -136,7 +155,7 @@ class RasterReader(CalibrationDataReader):
         self.i += 1
         if self.progress:
             self.progress(1)
-        return {"bev": self.rasters[self.i - 1: self.i]}
+        return {"bev": self.rasters[self.i - 1 : self.i]}
 
     def rewind(self):
         self.i = 0

@@ -1,11 +1,12 @@
 """Side-by-side timing: variants interleaved A B C A B C ... so that drift on a shared machine
 hits them all alike; a warm-up is discarded. Used by the int8 speed check and the benchmark."""
+
 from __future__ import annotations
 
 import contextlib
 import os
 import time
-from typing import Callable
+from collections.abc import Callable
 
 
 @contextlib.contextmanager
@@ -20,8 +21,9 @@ def pinned(cores: int):
         os.sched_setaffinity(0, before)
 
 
-def interleaved(variants: dict[str, Callable[[], object]], reps: int, warmup: int = 3,
-                progress=None) -> dict[str, list[float]]:
+def interleaved(
+    variants: dict[str, Callable[[], object]], reps: int, warmup: int = 3, progress=None
+) -> dict[str, list[float]]:
     """Milliseconds per call for each variant, measured in rounds that run every variant once."""
     for _ in range(warmup):
         for fn in variants.values():

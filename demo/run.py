@@ -5,6 +5,7 @@ re-runs itself inside a private network namespace (root, `unshare -n`) where onl
 exists. Without one, the runtime's CAN stays in-process (virtual) and the plans are shown
 from the Zenoh plan topic instead, and the demo says so.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -52,8 +53,16 @@ def _run_parts(bundle: Path, duration: float, rate: float, can_cross: bool) -> i
         can_args = CAN if can_cross else []
         if can_cross:
             start(_tool("tiwm-canmon"), *can_args)
-        runtime = start(_tool("tiwm-runtime"), "--zenoh", ENDPOINT, "--model", str(bundle), *can_args,
-                        stdout=subprocess.PIPE, text=True)
+        runtime = start(
+            _tool("tiwm-runtime"),
+            "--zenoh",
+            ENDPOINT,
+            "--model",
+            str(bundle),
+            *can_args,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         warmed = threading.Event()
 
         def pump():  # echo the runtime's lines as they come; note when it has warmed up
@@ -68,8 +77,16 @@ def _run_parts(bundle: Path, duration: float, rate: float, can_cross: bool) -> i
         warmed.wait(120)
         if not can_cross:
             start(sys.executable, "-m", "tiwm.demo.plans", ENDPOINT)
-        scenes = start(_tool("tiwm-scenes"), "--zenoh", ENDPOINT, "--rate", str(rate), "--count",
-                       str(int(duration * rate)), "--quiet")
+        scenes = start(
+            _tool("tiwm-scenes"),
+            "--zenoh",
+            ENDPOINT,
+            "--rate",
+            str(rate),
+            "--count",
+            str(int(duration * rate)),
+            "--quiet",
+        )
         scenes.wait()
         time.sleep(0.5)
         runtime.send_signal(signal.SIGTERM)
@@ -89,8 +106,11 @@ def _run_parts(bundle: Path, duration: float, rate: float, can_cross: bool) -> i
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="tiwm-demo", description="Run the whole chain on the embedded default: "
-                                "tiwm-router, tiwm-scenes, tiwm-runtime and tiwm-canmon.")
+    p = argparse.ArgumentParser(
+        prog="tiwm-demo",
+        description="Run the whole chain on the embedded default: "
+        "tiwm-router, tiwm-scenes, tiwm-runtime and tiwm-canmon.",
+    )
     p.add_argument("--model", type=Path, default=Path("build/tiwm-int8"), help="bundle (exported if missing)")
     p.add_argument("--fp32", action="store_true", help="export/use an fp32 bundle instead of int8")
     p.add_argument("--duration", type=float, default=20.0, help="seconds of scenes (default 20)")
@@ -102,14 +122,28 @@ def main(argv: list[str] | None = None) -> int:
         return _run_parts(args.model, args.duration, args.rate, can_cross=True)
     _ensure_bundle(args.model, not args.fp32)
     if namespace_unavailable() is None:
-        print("tiwm-demo: running inside a private network namespace (CAN on udp_multicast stays on loopback)",
-              flush=True)
-        script = command([sys.executable, "-m", "tiwm.demo.run", "--model", str(args.model), "--duration",
-                          str(args.duration), "--rate", str(args.rate)])
-        return run_in_namespace(script, timeout=None, env=dict(os.environ, **{NS_MARK: "1"}),
-                                capture=False).returncode
-    print("tiwm-demo: no private network namespace here (needs root and unshare): CAN stays in-process "
-          "(virtual) and plans are shown from the Zenoh plan topic", flush=True)
+        print(
+            "tiwm-demo: running inside a private network namespace (CAN on udp_multicast stays on loopback)", flush=True
+        )
+        script = command(
+            [
+                sys.executable,
+                "-m",
+                "tiwm.demo.run",
+                "--model",
+                str(args.model),
+                "--duration",
+                str(args.duration),
+                "--rate",
+                str(args.rate),
+            ]
+        )
+        return run_in_namespace(script, timeout=None, env=dict(os.environ, **{NS_MARK: "1"}), capture=False).returncode
+    print(
+        "tiwm-demo: no private network namespace here (needs root and unshare): CAN stays in-process "
+        "(virtual) and plans are shown from the Zenoh plan topic",
+        flush=True,
+    )
     return _run_parts(args.model, args.duration, args.rate, can_cross=False)
 
 

@@ -11,6 +11,7 @@ Precision stays honest: OpenVINO runs fp32 graphs in bf16 on AMX/AVX512-BF16 CPU
 otherwise, so the hint is f32 unless `--precision bf16` asks for bf16. Int8 (QDQ) graphs keep
 their integer arithmetic either way; the hint covers their float parts.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -55,6 +56,7 @@ class EngineConfig:
 @dataclass(frozen=True)
 class Resolved:
     """The engine that will run, and why."""
+
     name: str  # "openvino" or "cpu"
     reason: str
     precision: str  # "f32" or "bf16": the float arithmetic
@@ -102,8 +104,9 @@ def resolve(config: EngineConfig) -> Resolved:
         return Resolved("cpu", "asked for", "f32", config)
     device, why = openvino_device()
     if device is not None:
-        return Resolved("openvino", "OpenVINO EP on CPU" + (" (auto)" if config.engine == "auto" else ""),
-                        precision, config)
+        return Resolved(
+            "openvino", "OpenVINO EP on CPU" + (" (auto)" if config.engine == "auto" else ""), precision, config
+        )
     if config.engine == "openvino":
         raise EngineError(f"engine openvino is not available: {why}")
     if precision == "bf16":
@@ -127,8 +130,12 @@ def session(path: str | Path, engine: Resolved, cache_key: str | None = None) ->
     device, why = openvino_device()
     if device is None:
         raise EngineError(f"engine openvino is not available: {why}")
-    props = {"PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": "1", "INFERENCE_NUM_THREADS": str(cfg.threads),
-             "INFERENCE_PRECISION_HINT": engine.precision}
+    props = {
+        "PERFORMANCE_HINT": "LATENCY",
+        "NUM_STREAMS": "1",
+        "INFERENCE_NUM_THREADS": str(cfg.threads),
+        "INFERENCE_PRECISION_HINT": engine.precision,
+    }
     if cache_key is not None:
         cache = (cfg.cache_dir or default_cache_dir()) / cache_key / engine.precision
         cache.mkdir(parents=True, exist_ok=True)
@@ -156,20 +163,36 @@ def reference(threads: int = 2) -> Resolved:
 def add_engine_args(parser: argparse.ArgumentParser, tuning: bool = True) -> None:
     """--engine and --precision; with tuning also --threads, --spin and --cache-dir."""
     g = parser.add_argument_group("inference engine")
-    g.add_argument("--engine", choices=ENGINES, default="auto",
-                   help="auto: ONNX Runtime's OpenVINO EP where it registers, else its CPU EP (default auto)")
-    g.add_argument("--precision", choices=PRECISIONS, default="auto",
-                   help="float arithmetic of OpenVINO: auto runs fp32 graphs in f32; bf16 is a measured, "
-                   "faster mode (docs/benchmark.md)")
+    g.add_argument(
+        "--engine",
+        choices=ENGINES,
+        default="auto",
+        help="auto: ONNX Runtime's OpenVINO EP where it registers, else its CPU EP (default auto)",
+    )
+    g.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default="auto",
+        help="float arithmetic of OpenVINO: auto runs fp32 graphs in f32; bf16 is a measured, "
+        "faster mode (docs/benchmark.md)",
+    )
     if not tuning:
         return
     g.add_argument("--threads", type=int, default=2, help="inference threads (default 2)")
     g.add_argument("--spin", action="store_true", help="let ONNX Runtime's CPU EP threads spin between ops")
-    g.add_argument("--cache-dir", type=Path, default=None,
-                   help=f"where OpenVINO keeps compiled graphs, per bundle (default {default_cache_dir()})")
+    g.add_argument(
+        "--cache-dir",
+        type=Path,
+        default=None,
+        help=f"where OpenVINO keeps compiled graphs, per bundle (default {default_cache_dir()})",
+    )
 
 
 def config_from_args(args, threads: int | None = None) -> EngineConfig:
-    return EngineConfig(engine=args.engine, precision=args.precision,
-                        threads=threads if threads is not None else args.threads,
-                        spinning=getattr(args, "spin", False), cache_dir=getattr(args, "cache_dir", None))
+    return EngineConfig(
+        engine=args.engine,
+        precision=args.precision,
+        threads=threads if threads is not None else args.threads,
+        spinning=getattr(args, "spin", False),
+        cache_dir=getattr(args, "cache_dir", None),
+    )

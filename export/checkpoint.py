@@ -2,6 +2,7 @@
 
 Loaded with weights_only=True: a checkpoint can carry tensors and plain data, never code.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -20,17 +21,30 @@ class CheckpointError(ValueError):
 
 
 def save_checkpoint(path: str | Path, model: TIWM, meta: dict | None = None, dtype: torch.dtype | None = None) -> None:
-    state = {k: (v.to(dtype) if dtype is not None and v.is_floating_point() else v).detach().cpu()
-             for k, v in model.state_dict().items()}
-    torch.save({"format": CHECKPOINT_FORMAT, "spec": model.spec.to_dict(), "model_config": model.cfg.to_dict(),
-                "state_dict": state, "meta": meta or {}}, path)
+    state = {
+        k: (v.to(dtype) if dtype is not None and v.is_floating_point() else v).detach().cpu()
+        for k, v in model.state_dict().items()
+    }
+    torch.save(
+        {
+            "format": CHECKPOINT_FORMAT,
+            "spec": model.spec.to_dict(),
+            "model_config": model.cfg.to_dict(),
+            "state_dict": state,
+            "meta": meta or {},
+        },
+        path,
+    )
 
 
 def _describe_mismatch(expected: dict, got: dict, limit: int = 8) -> str:
     missing = sorted(set(expected) - set(got))
     unexpected = sorted(set(got) - set(expected))
-    shapes = [f"{k}: checkpoint {tuple(got[k].shape)} vs model {tuple(expected[k].shape)}"
-              for k in expected if k in got and tuple(got[k].shape) != tuple(expected[k].shape)]
+    shapes = [
+        f"{k}: checkpoint {tuple(got[k].shape)} vs model {tuple(expected[k].shape)}"
+        for k in expected
+        if k in got and tuple(got[k].shape) != tuple(expected[k].shape)
+    ]
     parts = []
     for label, items in (("missing keys", missing), ("unexpected keys", unexpected), ("shape mismatches", shapes)):
         if items:
@@ -47,19 +61,25 @@ def load_checkpoint(path: str | Path, spec: Spec | None = None) -> tuple[TIWM, d
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for a corrupt or unsafe file
-        raise CheckpointError(f"checkpoint {path} cannot be read safely (weights_only=True): "
-                              f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from None
+        raise CheckpointError(
+            f"checkpoint {path} cannot be read safely (weights_only=True): "
+            f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+        ) from None
     if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"checkpoint {path} is not a {CHECKPOINT_FORMAT} file "
-                              f"(format={blob.get('format') if isinstance(blob, dict) else type(blob).__name__})")
+        raise CheckpointError(
+            f"checkpoint {path} is not a {CHECKPOINT_FORMAT} file "
+            f"(format={blob.get('format') if isinstance(blob, dict) else type(blob).__name__})"
+        )
     try:
         ck_spec = Spec.from_dict(blob["spec"])
         cfg = ModelConfig.from_dict(blob.get("model_config", {}))
     except (SpecError, TypeError, KeyError) as exc:
         raise CheckpointError(f"checkpoint {path}: {exc}") from None
     if spec is not None and spec != ck_spec:
-        raise CheckpointError(f"checkpoint {path} was trained for spec preset {ck_spec.preset!r}, "
-                              f"which differs from the requested {spec.preset!r}")
+        raise CheckpointError(
+            f"checkpoint {path} was trained for spec preset {ck_spec.preset!r}, "
+            f"which differs from the requested {spec.preset!r}"
+        )
     model = TIWM(ck_spec, cfg)
     expected, got = model.state_dict(), blob.get("state_dict")
     if not isinstance(got, dict):

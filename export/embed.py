@@ -3,6 +3,7 @@ on, for how long, and its evaluation figures in the metadata (read by tiwm-expor
 
     python -m tiwm.export.embed --checkpoint build/train-demo/last.pt --evaluation eval.json
 """
+
 from __future__ import annotations
 
 import argparse

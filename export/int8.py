@@ -1,4 +1,5 @@
 """tiwm-export --int8: static QDQ int8 encoder, a measured planner choice, an accuracy gate."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -8,16 +9,25 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quant_pre_process, quantize_dynamic
-from onnxruntime.quantization import quantize_static
+from onnxruntime.quantization import (
+    CalibrationMethod,
+    QuantFormat,
+    QuantType,
+    quant_pre_process,
+    quantize_dynamic,
+    quantize_static,
+)
 
 from tiwm.calibration import accuracy
 from tiwm.calibration.data import FrameSet, RasterReader, TokenReader, load_sets
 from tiwm.calibration.timing import interleaved, pinned
 from tiwm.io.bundle.spec import Spec
 
-METHODS = {"minmax": CalibrationMethod.MinMax, "entropy": CalibrationMethod.Entropy,
-           "percentile": CalibrationMethod.Percentile}
+METHODS = {
+    "minmax": CalibrationMethod.MinMax,
+    "entropy": CalibrationMethod.Entropy,
+    "percentile": CalibrationMethod.Percentile,
+}
 DEFAULT_CALIBRATION = "synthetic:24"
 DEFAULT_MAX_DRIFT_M = 0.1
 SPEED_REPS = 30
@@ -33,18 +43,36 @@ def _progress(desc: str, total: int):
 
 
 def _static(src: Path, dst: Path, reader, method: str, op_types=None) -> None:
-    quantize_static(str(src), str(dst), reader, quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8,
-                    weight_type=QuantType.QInt8, per_channel=True, calibrate_method=METHODS[method],
-                    op_types_to_quantize=op_types,
-                    extra_options={"WeightSymmetric": True, "ActivationSymmetric": False})
+    quantize_static(
+        str(src),
+        str(dst),
+        reader,
+        quant_format=QuantFormat.QDQ,
+        activation_type=QuantType.QUInt8,
+        weight_type=QuantType.QInt8,
+        per_channel=True,
+        calibrate_method=METHODS[method],
+        op_types_to_quantize=op_types,
+        extra_options={"WeightSymmetric": True, "ActivationSymmetric": False},
+    )
 
 
 def _median_ms(times: list[float]) -> float:
     return float(statistics.median(times))
 
 
-def quantize(fp32_dir: Path, out: Path, spec: Spec, source: str, method: str, max_drift_m: float, cores: int,
-             stage, eval_scenes: int = 12, engine=None) -> dict:
+def quantize(
+    fp32_dir: Path,
+    out: Path,
+    spec: Spec,
+    source: str,
+    method: str,
+    max_drift_m: float,
+    cores: int,
+    stage,
+    eval_scenes: int = 12,
+    engine=None,
+) -> dict:
     """Write int8 encoder/planner into `out`; returns the manifest's quantization section.
 
     `engine` (tiwm.engine.Resolved; None: ONNX Runtime's CPU EP) is the engine that will run the
@@ -52,8 +80,11 @@ def quantize(fp32_dir: Path, out: Path, spec: Spec, source: str, method: str, ma
     against the fp32 graphs on ONNX Runtime's CPU EP."""
     with _progress("calibration scenes", 0) as bar:
         cal, ev, split = load_sets(spec, source, eval_scenes, progress=bar.update)
-    stage("calibration data", f"{len(cal.rasters)} calibration frames / {len(cal.windows)} windows, "
-          f"{len(ev.rasters)} held-out frames / {len(ev.windows)} windows ({split['rule']})")
+    stage(
+        "calibration data",
+        f"{len(cal.rasters)} calibration frames / {len(cal.windows)} windows, "
+        f"{len(ev.rasters)} held-out frames / {len(ev.windows)} windows ({split['rule']})",
+    )
     tmp = Path(tempfile.mkdtemp(prefix="tiwm-int8-"))
     try:
         return _quantize(fp32_dir, out, tmp, spec, cal, ev, split, method, max_drift_m, cores, stage, engine)
@@ -61,8 +92,7 @@ def quantize(fp32_dir: Path, out: Path, spec: Spec, source: str, method: str, ma
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _quantize(fp32_dir, out, tmp, spec, cal: FrameSet, ev: FrameSet, split, method, max_drift_m, cores, stage,
-              engine):
+def _quantize(fp32_dir, out, tmp, spec, cal: FrameSet, ev: FrameSet, split, method, max_drift_m, cores, stage, engine):
     pre = {}
     for role in ("encoder", "planner"):
         pre[role] = tmp / f"{role}.pre.onnx"
@@ -75,12 +105,25 @@ def _quantize(fp32_dir, out, tmp, spec, cal: FrameSet, ev: FrameSet, split, meth
         _static(pre["encoder"], out / "encoder.onnx", RasterReader(cal.rasters, bar.update), method)
     stage("encoder", f"static QDQ int8 ({method}, U8 activations, S8 per-channel weights)")
     # --- planner: the measurement decides ---------------------------------------------------------
-    candidates = {"fp32": pre["planner"], "dynamic": tmp / "planner.dynamic.onnx", "static": tmp / "planner.static.onnx"}
-    quantize_dynamic(str(pre["planner"]), str(candidates["dynamic"]), op_types_to_quantize=["MatMul", "Gemm"],
-                     weight_type=QuantType.QInt8)
+    candidates = {
+        "fp32": pre["planner"],
+        "dynamic": tmp / "planner.dynamic.onnx",
+        "static": tmp / "planner.static.onnx",
+    }
+    quantize_dynamic(
+        str(pre["planner"]),
+        str(candidates["dynamic"]),
+        op_types_to_quantize=["MatMul", "Gemm"],
+        weight_type=QuantType.QInt8,
+    )
     with _progress("calibrating planner", len(cal.windows)) as bar:
-        _static(pre["planner"], candidates["static"], TokenReader(cal_tokens, cal.windows, bar.update), method,
-                op_types=["MatMul", "Gemm"])
+        _static(
+            pre["planner"],
+            candidates["static"],
+            TokenReader(cal_tokens, cal.windows, bar.update),
+            method,
+            op_types=["MatMul", "Gemm"],
+        )
     ev_tokens = accuracy.encode_all(f32["encoder"], ev.rasters)
     ref = accuracy.plan_all(f32["planner"], ev_tokens, ev.windows)
     feed = {"tokens": ev_tokens[ev.windows[0]][None]}
@@ -93,56 +136,91 @@ def _quantize(fp32_dir, out, tmp, spec, cal: FrameSet, ev: FrameSet, split, meth
     measured = {}
     for name, sess in sessions.items():
         d = accuracy.drift(ref, accuracy.plan_all(sess, ev_tokens, ev.windows))
-        measured[name] = {"p50_ms": _median_ms(times[name]), "drift_mean_m": d["all_points"]["mean"],
-                          "drift_max_m": d["all_points"]["max"]}
+        measured[name] = {
+            "p50_ms": _median_ms(times[name]),
+            "drift_mean_m": d["all_points"]["mean"],
+            "drift_max_m": d["all_points"]["max"],
+        }
     choice, reason = "fp32", "no quantized or bf16 planner was both faster and within its drift share"
     fp32_ms = measured["fp32"]["p50_ms"]
     for name in sorted((n for n in measured if n != "fp32"), key=lambda n: measured[n]["p50_ms"]):
         m = measured[name]
         if fp32_ms / m["p50_ms"] >= PLANNER_MIN_GAIN and m["drift_mean_m"] <= PLANNER_DRIFT_SHARE * max_drift_m:
             choice = name
-            reason = (f"{name}: {fp32_ms / m['p50_ms']:.2f}x faster than fp32, planner-only drift "
-                      f"{m['drift_mean_m']:.4f} m <= {PLANNER_DRIFT_SHARE:.0%} of the {max_drift_m} m budget")
+            reason = (
+                f"{name}: {fp32_ms / m['p50_ms']:.2f}x faster than fp32, planner-only drift "
+                f"{m['drift_mean_m']:.4f} m <= {PLANNER_DRIFT_SHARE:.0%} of the {max_drift_m} m budget"
+            )
             break
     shutil.copyfile(candidates[choice], out / "planner.onnx")
-    stage("planner", f"{choice} ({reason}); measured " + ", ".join(
-        f"{n} {m['p50_ms']:.2f} ms / {m['drift_mean_m']:.4f} m" for n, m in measured.items()))
+    stage(
+        "planner",
+        f"{choice} ({reason}); measured "
+        + ", ".join(f"{n} {m['p50_ms']:.2f} ms / {m['drift_mean_m']:.4f} m" for n, m in measured.items()),
+    )
     # --- accuracy against the fp32 bundle on held-out scenes ------------------------------------
     int8_paths = {"encoder": out / "encoder.onnx", "planner": out / "planner.onnx"}
     planner_engine = dataclasses.replace(engine, precision="bf16") if choice == "bf16" else engine
-    report = accuracy.evaluate({r: fp32_dir / f"{r}.onnx" for r in ("encoder", "planner")}, int8_paths, ev, cores,
-                               engine, planner_engine)
+    report = accuracy.evaluate(
+        {r: fp32_dir / f"{r}.onnx" for r in ("encoder", "planner")}, int8_paths, ev, cores, engine, planner_engine
+    )
     # frames spread over the held-out scenes: a scene's first frames can carry a tenth of the usual
     # token norm, and SQNR over those alone reads ~20 dB lower than over the whole set
     spread = np.linspace(0, len(ev.rasters) - 1, min(WORST_TENSOR_FRAMES, len(ev.rasters))).round().astype(int)
     worst = accuracy.worst_tensors(pre["encoder"], out / "encoder.onnx", RasterReader(ev.rasters[spread]))
     # --- speed, side by side on the user's cores -------------------------------------------------
-    enc = {"fp32": accuracy.session(fp32_dir / "encoder.onnx", cores, engine),
-           "int8": accuracy.session(out / "encoder.onnx", cores, engine)}
+    enc = {
+        "fp32": accuracy.session(fp32_dir / "encoder.onnx", cores, engine),
+        "int8": accuracy.session(out / "encoder.onnx", cores, engine),
+    }
     bev = {"bev": ev.rasters[:1]}
     with pinned(cores) as used:
         enc_times = interleaved({n: (lambda s=s: s.run(None, bev)) for n, s in enc.items()}, SPEED_REPS)
-    speed = {"cores": used, "reps": SPEED_REPS, "engine": report["engine"],
-             "encoder_fp32_p50_ms": _median_ms(enc_times["fp32"]),
-             "encoder_int8_p50_ms": _median_ms(enc_times["int8"]),
-             "planner_fp32_p50_ms": fp32_ms, "planner_chosen_p50_ms": measured[choice]["p50_ms"]}
+    speed = {
+        "cores": used,
+        "reps": SPEED_REPS,
+        "engine": report["engine"],
+        "encoder_fp32_p50_ms": _median_ms(enc_times["fp32"]),
+        "encoder_int8_p50_ms": _median_ms(enc_times["int8"]),
+        "planner_fp32_p50_ms": fp32_ms,
+        "planner_chosen_p50_ms": measured[choice]["p50_ms"],
+    }
     speed["encoder_speedup"] = speed["encoder_fp32_p50_ms"] / speed["encoder_int8_p50_ms"]
     cpu_flags = _cpu_flags()
     speed["cpu_int8_support"] = {"avx512_vnni": "avx512_vnni" in cpu_flags, "amx_int8": "amx_int8" in cpu_flags}
     if speed["encoder_speedup"] < 1.0:
-        speed["note"] = ("int8 is NOT faster than fp32 on this CPU" + ("" if cpu_flags & {"avx512_vnni", "avx_vnni"}
-                         else " (no VNNI: int8 GEMM has no fast path here)"))
+        speed["note"] = "int8 is NOT faster than fp32 on this CPU" + (
+            "" if cpu_flags & {"avx512_vnni", "avx_vnni"} else " (no VNNI: int8 GEMM has no fast path here)"
+        )
     elif speed["encoder_speedup"] < 1.8:
         speed["note"] = f"int8 encoder is {speed['encoder_speedup']:.2f}x faster, short of the 1.8x aim"
-    stage("speed", f"encoder fp32 {speed['encoder_fp32_p50_ms']:.2f} ms vs int8 {speed['encoder_int8_p50_ms']:.2f} ms "
-          f"= {speed['encoder_speedup']:.2f}x on {len(used)} core(s)" + (f" ({speed['note']})" if "note" in speed
-                                                                          else ""))
-    return {"split": split, "calibration": {"source": split["source"], "method": method,
-                                             "frames": int(len(cal.rasters)), "windows": int(len(cal.windows))},
-            "choices": {"encoder": {"format": "QDQ static", "activations": "QUInt8", "weights": "QInt8 per-channel",
-                                    "reason": "the encoder is ~90% of the MACs; int8 conv is the point of --int8"},
-                        "planner": {"choice": choice, "reason": reason, "measured": measured}},
-            "accuracy": report, "worst_tensors": worst, "speed": speed}
+    stage(
+        "speed",
+        f"encoder fp32 {speed['encoder_fp32_p50_ms']:.2f} ms vs int8 {speed['encoder_int8_p50_ms']:.2f} ms "
+        f"= {speed['encoder_speedup']:.2f}x on {len(used)} core(s)"
+        + (f" ({speed['note']})" if "note" in speed else ""),
+    )
+    return {
+        "split": split,
+        "calibration": {
+            "source": split["source"],
+            "method": method,
+            "frames": int(len(cal.rasters)),
+            "windows": int(len(cal.windows)),
+        },
+        "choices": {
+            "encoder": {
+                "format": "QDQ static",
+                "activations": "QUInt8",
+                "weights": "QInt8 per-channel",
+                "reason": "the encoder is ~90% of the MACs; int8 conv is the point of --int8",
+            },
+            "planner": {"choice": choice, "reason": reason, "measured": measured},
+        },
+        "accuracy": report,
+        "worst_tensors": worst,
+        "speed": speed,
+    }
 
 
 def _cpu_flags() -> set[str]:
@@ -160,6 +238,8 @@ def gate(report: dict, max_drift_m: float) -> tuple[bool, str]:
     mean = report["accuracy"]["trajectory_drift_m"]["all_points"]["mean"]
     if mean <= max_drift_m:
         return True, f"drift {mean:.4f} m <= {max_drift_m} m"
-    return False, (f"int8 trajectory drift {mean:.4f} m (mean over all points) exceeds --max-drift-m {max_drift_m}. "
-                   "Hint: try --calib-method entropy or percentile, more calibration scenes "
-                   "(--calibration synthetic:64 or a recording of your own traffic), or --allow-drift to accept it")
+    return False, (
+        f"int8 trajectory drift {mean:.4f} m (mean over all points) exceeds --max-drift-m {max_drift_m}. "
+        "Hint: try --calib-method entropy or percentile, more calibration scenes "
+        "(--calibration synthetic:64 or a recording of your own traffic), or --allow-drift to accept it"
+    )

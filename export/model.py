@@ -3,6 +3,7 @@
 Two modules make the deployment split: FrameEncoder(bev) -> tokens [N, D] runs once per frame,
 IntentPlanner(tokens [F, N, D]) -> trajectory [P, 2] runs once per tick over the token ring.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
@@ -23,6 +24,7 @@ OUTPUT_SCALE_M = 10.0
 @dataclass(frozen=True)
 class ModelConfig:
     """Architecture hyperparameters not fixed by the I/O spec."""
+
     learner_hidden: int = 128
     layers: int = 2
     heads: int = 8
@@ -35,7 +37,7 @@ class ModelConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
+    def from_dict(cls, d: dict) -> ModelConfig:
         return cls(**d)
 
 
@@ -59,6 +61,7 @@ class BasicBlock(nn.Module):
 
 class ResNet18(nn.Module):
     """ResNet-18 trunk (He et al. 2016) without pooling or fc: [B, C, 224, 224] -> [B, 512, 7, 7]."""
+
     out_channels = 512
 
     def __init__(self, in_channels: int):
@@ -91,8 +94,7 @@ class FrameEncoder(nn.Module):
         n, d = spec.tokens.count, spec.tokens.dim
         self.backbone = ResNet18(spec.channels)
         c = ResNet18.out_channels
-        self.phi = nn.Sequential(nn.Conv2d(c, cfg.learner_hidden, 1), nn.ReLU(),
-                                 nn.Conv2d(cfg.learner_hidden, n, 1))
+        self.phi = nn.Sequential(nn.Conv2d(c, cfg.learner_hidden, 1), nn.ReLU(), nn.Conv2d(cfg.learner_hidden, n, 1))
         h = w = spec.raster.height // 32
         ys, xs = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
         self.register_buffer("grid", torch.stack([xs.flatten(), ys.flatten()], dim=1), persistent=False)  # [hw, 2]
@@ -127,8 +129,7 @@ class IntentPlanner(nn.Module):
         self.query = nn.Parameter(torch.randn(n, d) * 0.02)  # Q, the learnable future query
         self.frame_embed = nn.Parameter(torch.randn(f + 1, d) * 0.02)
         self.token_embed = nn.Parameter(torch.randn(n, d) * 0.02)
-        layer = nn.TransformerEncoderLayer(d, cfg.heads, cfg.ff_dim, cfg.dropout, batch_first=True,
-                                           norm_first=True)
+        layer = nn.TransformerEncoderLayer(d, cfg.heads, cfg.ff_dim, cfg.dropout, batch_first=True, norm_first=True)
         self.chain = nn.TransformerEncoder(layer, cfg.layers, enable_nested_tensor=False)
         self.chain_norm = nn.LayerNorm(d)
         self.register_buffer("mask", block_causal_mask(f, n), persistent=False)
@@ -137,8 +138,7 @@ class IntentPlanner(nn.Module):
         self.gate = nn.Linear(d, cfg.primitives)
         self.cross_attn = nn.MultiheadAttention(d, cfg.heads, dropout=cfg.dropout, batch_first=True)
         self.fuse_norm = nn.LayerNorm(d)
-        self.head = nn.Sequential(nn.Linear(d, cfg.head_hidden), nn.GELU(),
-                                  nn.Linear(cfg.head_hidden, self.points * 2))
+        self.head = nn.Sequential(nn.Linear(d, cfg.head_hidden), nn.GELU(), nn.Linear(cfg.head_hidden, self.points * 2))
 
     def forward_all(self, tokens: torch.Tensor) -> dict[str, torch.Tensor]:
         b, f, n, d = tokens.shape

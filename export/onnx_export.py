@@ -1,4 +1,5 @@
 """Trace TIWM to three ONNX graphs (encoder, planner, full) and verify them against torch."""
+
 from __future__ import annotations
 
 import contextlib
@@ -56,9 +57,15 @@ def export_graphs(model: TIWM, out: Path, opset: int = DEFAULT_OPSET) -> dict[st
             name, inputs, outputs = GRAPHS[role]
             path = out / name
             torch.onnx.export(
-                module, (sample,), str(path), input_names=list(inputs), output_names=list(outputs),
+                module,
+                (sample,),
+                str(path),
+                input_names=list(inputs),
+                output_names=list(outputs),
                 dynamic_axes={inputs[0]: {0: "batch"}, outputs[0]: {0: "batch"}},
-                opset_version=opset, do_constant_folding=True, dynamo=False,
+                opset_version=opset,
+                do_constant_folding=True,
+                dynamo=False,
             )
             _pin_output_shape(path, out_shapes[role])
             paths[role] = path
@@ -94,8 +101,13 @@ def graph_io(path: Path) -> tuple[list[dict], list[dict]]:
         out = []
         for v in values:
             dims = [dd.dim_param or dd.dim_value for dd in v.type.tensor_type.shape.dim]
-            out.append({"name": v.name, "shape": dims,
-                        "dtype": onnx.helper.tensor_dtype_to_np_dtype(v.type.tensor_type.elem_type).name})
+            out.append(
+                {
+                    "name": v.name,
+                    "shape": dims,
+                    "dtype": onnx.helper.tensor_dtype_to_np_dtype(v.type.tensor_type.elem_type).name,
+                }
+            )
         return out
 
     return describe(m.graph.input), describe(m.graph.output)
@@ -120,6 +132,9 @@ def parity(model: TIWM, paths: dict[str, Path], rasters: np.ndarray, tolerance: 
             errs["tokens"] = max(errs["tokens"], float(np.abs(tok_o - tok_t.numpy()).max()))
             errs["trajectory"] = max(errs["trajectory"], float(np.abs(traj_o - traj_t.numpy()).max()))
             errs["full_trajectory"] = max(errs["full_trajectory"], float(np.abs(full_o - traj_t.numpy()).max()))
-    return {"samples": int(len(rasters)), "tolerance": tolerance,
-            **{f"{k}_max_abs_err": v for k, v in errs.items()},
-            "passed": all(v <= tolerance for v in errs.values())}
+    return {
+        "samples": int(len(rasters)),
+        "tolerance": tolerance,
+        **{f"{k}_max_abs_err": v for k, v in errs.items()},
+        "passed": all(v <= tolerance for v in errs.values()),
+    }

@@ -1,4 +1,5 @@
 """The embedded demo checkpoint shipped inside the package (see README, 'Demo model')."""
+
 from __future__ import annotations
 
 from pathlib import Path

@@ -1,4 +1,5 @@
 """tiwm-runtime: plan from Zenoh scenes on the CPU and emit trajectory commands on CAN."""
+
 from __future__ import annotations
 
 import argparse
@@ -13,13 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
+from tiwm.engine import add_engine_args
+from tiwm.engine import config_from_args as engine_config
 from tiwm.io.bundle.manifest import BundleError, load_bundle
 from tiwm.io.bundle.signing import verify_signature
 from tiwm.io.can.bus import CanSender, add_can_args, bus_kwargs, open_bus
 from tiwm.io.can.protocol import Protocol
 from tiwm.io.host.process import named, normal_scheduling, realtime, stop_event
-from tiwm.engine import add_engine_args
-from tiwm.engine import config_from_args as engine_config
 from tiwm.io.zenoh.transport import TransportError, add_zenoh_args, config_from_args, open_session
 from tiwm.safety.gate import CommandGate, Resolution
 from tiwm.safety.limits import LimitsError, load_limits
@@ -35,31 +36,63 @@ DEFAULT_REALTIME_PRIORITY = 0  # off: SCHED_FIFO measured worse, the GIL inverts
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="tiwm-runtime", description="Receive scenes over Zenoh, plan with a TIWM "
-                                "bundle on the CPU within a latency budget, and send plans on CAN.")
+    p = argparse.ArgumentParser(
+        prog="tiwm-runtime",
+        description="Receive scenes over Zenoh, plan with a TIWM "
+        "bundle on the CPU within a latency budget, and send plans on CAN.",
+    )
     add_zenoh_args(p)
     add_can_args(p)
     add_engine_args(p)
     p.add_argument("--model", type=Path, default=DEFAULT_BUNDLE, help=f"bundle directory (default {DEFAULT_BUNDLE})")
-    p.add_argument("--trusted-key", type=Path, help="Ed25519 public key (PEM): refuse a bundle whose "
-                   "manifest.json.sig it did not sign (tiwm-sign; needs the 'signing' extra)")
-    p.add_argument("--budget-ms", type=float, default=DEFAULT_BUDGET_MS,
-                   help=f"latency budget from scene arrival to plan ready (default {DEFAULT_BUDGET_MS:g} ms)")
-    p.add_argument("--vehicle-limits", type=Path, metavar="FILE",
-                   help="vehicle limits (.toml or .json) for the plan check and the command gate; "
-                   "default: the packaged conservative passenger-car limits (docs/safety.md)")
-    p.add_argument("--max-plan-age-ms", type=float, default=1000.0,
-                   help="never send a control target from a plan older than this (default 1000 ms)")
+    p.add_argument(
+        "--trusted-key",
+        type=Path,
+        help="Ed25519 public key (PEM): refuse a bundle whose "
+        "manifest.json.sig it did not sign (tiwm-sign; needs the 'signing' extra)",
+    )
+    p.add_argument(
+        "--budget-ms",
+        type=float,
+        default=DEFAULT_BUDGET_MS,
+        help=f"latency budget from scene arrival to plan ready (default {DEFAULT_BUDGET_MS:g} ms)",
+    )
+    p.add_argument(
+        "--vehicle-limits",
+        type=Path,
+        metavar="FILE",
+        help="vehicle limits (.toml or .json) for the plan check and the command gate; "
+        "default: the packaged conservative passenger-car limits (docs/safety.md)",
+    )
+    p.add_argument(
+        "--max-plan-age-ms",
+        type=float,
+        default=1000.0,
+        help="never send a control target from a plan older than this (default 1000 ms)",
+    )
     p.add_argument("--max-rate", type=float, default=20.0, help="highest scene rate the ring is sized for (Hz)")
-    p.add_argument("--max-scene-age-ms", type=float, default=1000.0,
-                   help="reject a scene captured longer ago than this by the wall clock as stale (default 1000 ms; "
-                   "0 disables it, e.g. to replay a recording with its original capture times)")
-    p.add_argument("--realtime", type=int, default=DEFAULT_REALTIME_PRIORITY, metavar="PRIORITY",
-                   help="run the loop, the inference threads and the CAN sender under SCHED_FIFO at this priority "
-                   "(1..99; needs CAP_SYS_NICE, else the default scheduler with a note), as openpilot does; "
-                   "default 0, off: measured, it made the tail worse (docs/benchmark.md)")
-    p.add_argument("--cpus", type=lambda v: [int(c) for c in v.split(",")], metavar="LIST",
-                   help="pin the loop, inference and CAN threads to these CPUs (e.g. 0,1); default: all")
+    p.add_argument(
+        "--max-scene-age-ms",
+        type=float,
+        default=1000.0,
+        help="reject a scene captured longer ago than this by the wall clock as stale (default 1000 ms; "
+        "0 disables it, e.g. to replay a recording with its original capture times)",
+    )
+    p.add_argument(
+        "--realtime",
+        type=int,
+        default=DEFAULT_REALTIME_PRIORITY,
+        metavar="PRIORITY",
+        help="run the loop, the inference threads and the CAN sender under SCHED_FIFO at this priority "
+        "(1..99; needs CAP_SYS_NICE, else the default scheduler with a note), as openpilot does; "
+        "default 0, off: measured, it made the tail worse (docs/benchmark.md)",
+    )
+    p.add_argument(
+        "--cpus",
+        type=lambda v: [int(c) for c in v.split(",")],
+        metavar="LIST",
+        help="pin the loop, inference and CAN threads to these CPUs (e.g. 0,1); default: all",
+    )
     p.add_argument("--duration", type=float, help="stop after S seconds (default: until SIGINT/SIGTERM)")
     p.add_argument("--stats-json", type=Path, help="write every plan's stage timings and the counters at exit")
     p.add_argument("--quiet", action="store_true", help="no state-change lines")
@@ -127,7 +160,9 @@ def _open_first_bus(kw: dict):
 
 def _serve(args, stop: threading.Event, log, parts: Parts) -> None:
     log("tiwm-runtime: state INIT")
-    scheduling = realtime(args.realtime, args.cpus) if args.realtime or args.cpus else None  # before the engine's threads
+    scheduling = (
+        realtime(args.realtime, args.cpus) if args.realtime or args.cpus else None
+    )  # before the engine's threads
     try:
         bundle = load_bundle(args.model)
         if args.trusted_key:
@@ -146,8 +181,11 @@ def _serve(args, stop: threading.Event, log, parts: Parts) -> None:
     kw = bus_kwargs(args)
     bus, why = _open_first_bus(kw)
     if bus is None:
-        print(f"tiwm-runtime: error: CAN: cannot open interface {kw.get('interface', '(configured)')!r} channel "
-              f"{kw.get('channel', '(configured)')!r}: {why}", file=sys.stderr)
+        print(
+            f"tiwm-runtime: error: CAN: cannot open interface {kw.get('interface', '(configured)')!r} channel "
+            f"{kw.get('channel', '(configured)')!r}: {why}",
+            file=sys.stderr,
+        )
         parts.rc = 2
         return
     try:
@@ -162,33 +200,62 @@ def _serve(args, stop: threading.Event, log, parts: Parts) -> None:
         log(f"tiwm-runtime: {realtime(args.realtime, args.cpus)}")  # the loop and what it starts: warm-up, sender
     proto = Protocol(fd=args.fd)
     gate = CommandGate(limits, Resolution(**proto.control_resolution()))
-    parts.sender = sender = CanSender(proto, lambda: open_bus(kw), lambda: runtime.heartbeat(), gate,
-                                      actuator_delay_s=limits.actuator.delay_s,
-                                      max_plan_age_s=args.max_plan_age_ms / 1e3)
+    parts.sender = sender = CanSender(
+        proto,
+        lambda: open_bus(kw),
+        lambda: runtime.heartbeat(),
+        gate,
+        actuator_delay_s=limits.actuator.delay_s,
+        max_plan_age_s=args.max_plan_age_ms / 1e3,
+    )
     max_age = args.max_scene_age_ms / 1e3 if args.max_scene_age_ms > 0 else None
-    parts.runtime = runtime = Runtime(engine, parts.session, sender, proto, RuntimeConfig(
-        vehicle=args.vehicle, budget_ms=args.budget_ms, max_rate_hz=args.max_rate, limits=limits,
-        max_scene_age_s=max_age), log)
+    parts.runtime = runtime = Runtime(
+        engine,
+        parts.session,
+        sender,
+        proto,
+        RuntimeConfig(
+            vehicle=args.vehicle,
+            budget_ms=args.budget_ms,
+            max_rate_hz=args.max_rate,
+            limits=limits,
+            max_scene_age_s=max_age,
+        ),
+        log,
+    )
     sender.start(bus)
     log(f"tiwm-runtime: {engine.describe()}")
-    log(f"tiwm-runtime: bundle {bundle.root} ({bundle.precision}, {bundle.short_hash}"
+    log(
+        f"tiwm-runtime: bundle {bundle.root} ({bundle.precision}, {bundle.short_hash}"
         f"{', signature valid' if args.trusted_key else ''}), "
         f"CAN {kw.get('interface', 'configured')} {'FD' if args.fd else 'classic'}, budget {args.budget_ms:g} ms, "
-        f"vehicle limits {limits.name!r} ({limits.short_hash})")
+        f"vehicle limits {limits.name!r} ({limits.short_hash})"
+    )
     try:
         runtime.run(stop)
     finally:
         parts.close()
     counters = runtime.counter_snapshot()
     print(f"tiwm-runtime: counters {json.dumps(counters)}", flush=True)
-    print("tiwm-runtime: latency summary (scene arrival to plan ready, by stage)\n"
-          + latency_summary(list(runtime.records)), flush=True)
+    print(
+        "tiwm-runtime: latency summary (scene arrival to plan ready, by stage)\n"
+        + latency_summary(list(runtime.records)),
+        flush=True,
+    )
     if args.stats_json:
-        args.stats_json.write_text(json.dumps({"budget_ms": args.budget_ms, "engine": engine.describe(),
-                                               "counters": counters, "rejected": runtime.counters.rejected,
-                                               "unplanned": runtime.counters.unplanned,
-                                               "sender": sender.stats.to_dict(),
-                                               "records": list(runtime.records)}))
+        args.stats_json.write_text(
+            json.dumps(
+                {
+                    "budget_ms": args.budget_ms,
+                    "engine": engine.describe(),
+                    "counters": counters,
+                    "rejected": runtime.counters.rejected,
+                    "unplanned": runtime.counters.unplanned,
+                    "sender": sender.stats.to_dict(),
+                    "records": list(runtime.records),
+                }
+            )
+        )
     parts.rc = 0
 
 
@@ -199,8 +266,9 @@ def main(argv: list[str] | None = None) -> int:
     stop = stop_event()
     log = (lambda *a: None) if args.quiet else (lambda msg: print(msg, flush=True))
     parts = Parts()
-    worker = threading.Thread(target=named(_serve, "tiwm-loop"), args=(args, stop, log, parts), name="tiwm-loop",
-                              daemon=True)
+    worker = threading.Thread(
+        target=named(_serve, "tiwm-loop"), args=(args, stop, log, parts), name="tiwm-loop", daemon=True
+    )
     worker.start()
     ends = time.monotonic() + args.duration if args.duration else None
     while worker.is_alive() and not stop.wait(0.05):
@@ -210,8 +278,11 @@ def main(argv: list[str] | None = None) -> int:
     if worker.is_alive() and parts.closing.is_set():  # closing by itself: each step is bounded
         worker.join(STOP_DEADLINE_S - SERVE_JOIN_S - 0.1)
     if worker.is_alive():  # stuck in a long call (inference, a close): end from here, within the deadline
-        print(f"tiwm-runtime: the serving thread did not stop within {SERVE_JOIN_S:g} s; closing from the main "
-              "thread", file=sys.stderr, flush=True)
+        print(
+            f"tiwm-runtime: the serving thread did not stop within {SERVE_JOIN_S:g} s; closing from the main thread",
+            file=sys.stderr,
+            flush=True,
+        )
         parts.close()
         _exit_now(0)
     if any(t.is_alive() and not t.daemon for t in threading.enumerate() if t is not threading.main_thread()):

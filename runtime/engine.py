@@ -1,4 +1,5 @@
 """A bundle's encoder and planner on the chosen engine (tiwm.engine), checked against its spec."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -29,13 +30,17 @@ def check_servable(spec: Spec) -> None:
                 raise BundleError(f"spec.raster.channels[{i}].layers: map layer {lv.layer!r} is not served")
 
 
-def _expect_shape(session: ort.InferenceSession, role: str, side: str, expected: tuple, fields: tuple[str, ...]) -> None:
+def _expect_shape(
+    session: ort.InferenceSession, role: str, side: str, expected: tuple, fields: tuple[str, ...]
+) -> None:
     info = (session.get_inputs() if side == "input" else session.get_outputs())[0]
     got = tuple(info.shape[1:])
     for g, e, field in zip(got, expected, fields):
         if isinstance(g, int) and g != e:
-            raise BundleError(f"{GRAPHS[role][0]} {side} {info.name!r} has shape {list(info.shape)}, but the manifest's "
-                              f"{field} says {e}: the bundle's spec does not match its graphs")
+            raise BundleError(
+                f"{GRAPHS[role][0]} {side} {info.name!r} has shape {list(info.shape)}, but the manifest's "
+                f"{field} says {e}: the bundle's spec does not match its graphs"
+            )
 
 
 class Engine:
@@ -52,14 +57,34 @@ class Engine:
         for role in ("encoder", "planner"):
             self.sessions[role], self.compile_s[role], self.cache_warm[role] = self._session(role)
         s = self.spec
-        _expect_shape(self.sessions["encoder"], "encoder", "input", s.raster_shape,
-                      ("spec.raster.channels (count)", "spec.raster.height", "spec.raster.width"))
-        _expect_shape(self.sessions["encoder"], "encoder", "output", (s.tokens.count, s.tokens.dim),
-                      ("spec.tokens.count", "spec.tokens.dim"))
-        _expect_shape(self.sessions["planner"], "planner", "input", (s.history.frames, s.tokens.count, s.tokens.dim),
-                      ("spec.history.frames", "spec.tokens.count", "spec.tokens.dim"))
-        _expect_shape(self.sessions["planner"], "planner", "output", (s.trajectory.points, 2),
-                      ("spec.trajectory.points", "trajectory axes"))
+        _expect_shape(
+            self.sessions["encoder"],
+            "encoder",
+            "input",
+            s.raster_shape,
+            ("spec.raster.channels (count)", "spec.raster.height", "spec.raster.width"),
+        )
+        _expect_shape(
+            self.sessions["encoder"],
+            "encoder",
+            "output",
+            (s.tokens.count, s.tokens.dim),
+            ("spec.tokens.count", "spec.tokens.dim"),
+        )
+        _expect_shape(
+            self.sessions["planner"],
+            "planner",
+            "input",
+            (s.history.frames, s.tokens.count, s.tokens.dim),
+            ("spec.history.frames", "spec.tokens.count", "spec.tokens.dim"),
+        )
+        _expect_shape(
+            self.sessions["planner"],
+            "planner",
+            "output",
+            (s.trajectory.points, 2),
+            ("spec.trajectory.points", "trajectory axes"),
+        )
         self._enc_in = np.zeros((1, *s.raster_shape), np.float32)  # reused: no allocation per tick
         self._plan_in = np.zeros((1, s.history.frames, s.tokens.count, s.tokens.dim), np.float32)
 
@@ -78,14 +103,21 @@ class Engine:
         return "BF16" if self.resolved.precision == "bf16" else "FP32"
 
     def describe(self) -> str:
-        compile_s = ", ".join(f"{r} {self.compile_s[r]:.2f} s ({'cache warm' if self.cache_warm[r] else 'cold'})"
-                              for r in self.sessions) if self.name == "openvino" else \
-            ", ".join(f"{r} {self.compile_s[r]:.2f} s" for r in self.sessions)
+        compile_s = (
+            ", ".join(
+                f"{r} {self.compile_s[r]:.2f} s ({'cache warm' if self.cache_warm[r] else 'cold'})"
+                for r in self.sessions
+            )
+            if self.name == "openvino"
+            else ", ".join(f"{r} {self.compile_s[r]:.2f} s" for r in self.sessions)
+        )
         planner = self._role_precision("planner")
         if planner == "bf16" and self.name != "openvino":
             planner = "bf16 graph run in fp32 (the CPU EP has no bf16 mode)"
-        return (f"engine {self.resolved.describe()}, encoder {self.precision}, planner {planner}; "
-                f"sessions built: {compile_s}")
+        return (
+            f"engine {self.resolved.describe()}, encoder {self.precision}, planner {planner}; "
+            f"sessions built: {compile_s}"
+        )
 
     def _session(self, role: str):
         engine = self.resolved

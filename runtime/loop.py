@@ -6,6 +6,7 @@ States: INIT -> WARMING -> ACTIVE, with DEGRADED, STALE and FAULT (README, "Stat
 Every received scene ends in exactly one bucket:
     received = dropped (queue overflow) + rejected (by reason) + unplanned (by reason) + planned
 """
+
 from __future__ import annotations
 
 import collections
@@ -16,10 +17,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tiwm.io.zenoh import messages as plan_msg
 from tiwm.io.can.protocol import Plan
 from tiwm.io.scene.raster import Rasterizer
 from tiwm.io.scene.schema import SceneError, decode_scene, points_to_bytes
+from tiwm.io.zenoh import messages as plan_msg
 from tiwm.io.zenoh.transport import BoundedSubscriber, Keys
 from tiwm.safety.limits import VehicleLimits, load_limits
 from tiwm.safety.plan_check import DEVIATION_BASE_S, PlanPose, check_plan
@@ -118,34 +119,65 @@ class Runtime:
 
     def heartbeat(self) -> dict:
         """What the CAN heartbeat carries (called from the sender thread)."""
-        return {"state": self.state, "received": self.sub.received,
-                "rejected": sum(self.counters.rejected.values()), "deadline_misses": self.counters.late,
-                "bundle_hash": self.bundle_hash, "precision": self.precision,
-                "gate_clamps": self.sender.gate.commands_clamped, "limits_hash": self.cfg.limits.short_hash,
-                "source_conflict": bool(self.stream.conflicts(time.monotonic())), "engine": self.engine.name.upper()}
+        return {
+            "state": self.state,
+            "received": self.sub.received,
+            "rejected": sum(self.counters.rejected.values()),
+            "deadline_misses": self.counters.late,
+            "bundle_hash": self.bundle_hash,
+            "precision": self.precision,
+            "gate_clamps": self.sender.gate.commands_clamped,
+            "limits_hash": self.cfg.limits.short_hash,
+            "source_conflict": bool(self.stream.conflicts(time.monotonic())),
+            "engine": self.engine.name.upper(),
+        }
 
     def counter_snapshot(self) -> dict[str, int]:
         c = self.counters
-        return {"received": self.sub.received, "dropped": self.sub.dropped, "pending": self.sub.pending(),
-                "rejected": sum(c.rejected.values()), "unplanned": sum(c.unplanned.values()), "planned": c.planned,
-                "late": c.late, "plans_sent": self.sender.stats.plans_sent,
-                "plans_failed": self.sender.stats.plans_failed, "plans_superseded": self.sender.stats.plans_superseded,
-                "plans_expired": self.sender.stats.plans_expired, "plans_invalid": c.invalid,
-                "controls_sent": self.sender.stats.controls_sent,
-                "controls_clamped": self.sender.gate.commands_clamped, "resets": c.resets, "faults": c.faults,
-                **{f"{k}s": v for k, v in self.stream.counts.items()},
-                "can_frames_failed": self.sender.stats.frames_failed, "can_reopens": self.sender.stats.reopens,
-                **{f"unplanned_{k}": v for k, v in c.unplanned.items()}}
+        return {
+            "received": self.sub.received,
+            "dropped": self.sub.dropped,
+            "pending": self.sub.pending(),
+            "rejected": sum(c.rejected.values()),
+            "unplanned": sum(c.unplanned.values()),
+            "planned": c.planned,
+            "late": c.late,
+            "plans_sent": self.sender.stats.plans_sent,
+            "plans_failed": self.sender.stats.plans_failed,
+            "plans_superseded": self.sender.stats.plans_superseded,
+            "plans_expired": self.sender.stats.plans_expired,
+            "plans_invalid": c.invalid,
+            "controls_sent": self.sender.stats.controls_sent,
+            "controls_clamped": self.sender.gate.commands_clamped,
+            "resets": c.resets,
+            "faults": c.faults,
+            **{f"{k}s": v for k, v in self.stream.counts.items()},
+            "can_frames_failed": self.sender.stats.frames_failed,
+            "can_reopens": self.sender.stats.reopens,
+            **{f"unplanned_{k}": v for k, v in c.unplanned.items()},
+        }
 
     def publish_status(self) -> None:
         msg = plan_msg.StatusMessage(
-            version=plan_msg.PLAN_VERSION, state=self.state, time_ns=time.time_ns(), counters=self.counter_snapshot(),
-            rejected=dict(self.counters.rejected), drop_ratio=self.drop_ratio, bundle_hash=self.bundle_hash,
-            precision=self.precision, last_plan_seq=self._plan_seq - 1, uptime_s=time.monotonic() - self._started,
-            plan_check=dict(self.counters.plan_check), gate_clamps=dict(self.sender.gate.clamps),
-            limits=self.cfg.limits.to_dict(), limits_hash=self.cfg.limits.short_hash,
-            source=self.stream.source or "", source_conflicts=self.stream.conflicts(time.monotonic()),
-            engine=self.engine.name, engine_detail=self.engine.describe())
+            version=plan_msg.PLAN_VERSION,
+            state=self.state,
+            time_ns=time.time_ns(),
+            counters=self.counter_snapshot(),
+            rejected=dict(self.counters.rejected),
+            drop_ratio=self.drop_ratio,
+            bundle_hash=self.bundle_hash,
+            precision=self.precision,
+            last_plan_seq=self._plan_seq - 1,
+            uptime_s=time.monotonic() - self._started,
+            plan_check=dict(self.counters.plan_check),
+            gate_clamps=dict(self.sender.gate.clamps),
+            limits=self.cfg.limits.to_dict(),
+            limits_hash=self.cfg.limits.short_hash,
+            source=self.stream.source or "",
+            source_conflicts=self.stream.conflicts(time.monotonic()),
+            engine=self.engine.name,
+            engine_detail=self.engine.describe(),
+        )
         try:
             self.status_pub.put(plan_msg.encode(msg))
         except Exception:  # a closing session must not take the loop down
@@ -175,15 +207,15 @@ class Runtime:
         try:
             scene = decode_scene(payload)
             if scene.header.vehicle_id != self.cfg.vehicle:
-                raise SceneError("vehicle", f"vehicle {scene.header.vehicle_id!r} is not {self.cfg.vehicle!r}",
-                                 "$.header.vehicle_id")
+                raise SceneError(
+                    "vehicle", f"vehicle {scene.header.vehicle_id!r} is not {self.cfg.vehicle!r}", "$.header.vehicle_id"
+                )
             key = (scene.header.map_id, scene.header.map_version)
             if self.rasterizer.map_key != key:
                 # wait for the fetch only while no plans are being served
                 map_data = self.maps.get(key, wait=self.state in ("INIT", "WARMING", "STALE"))
                 if map_data is None:
-                    raise SceneError("map_unavailable", f"map {key[0]} v{key[1]} is not available",
-                                     "$.header.map_id")
+                    raise SceneError("map_unavailable", f"map {key[0]} v{key[1]} is not available", "$.header.map_id")
                 self.rasterizer.set_map(map_data)
             timeline = self.stream.admit(scene.header, source, arrival_s, arrival_wall_ns, period)
         except SceneError as exc:
@@ -198,8 +230,10 @@ class Runtime:
             self._periods.clear()
             self._last_capture_ns = None
             self._last_valid = None
-        if self._last_capture_ns is not None and \
-                0 < h.capture_time_ns - self._last_capture_ns < RATE_LIMIT_SHARE * 1e9 / self.cfg.max_rate_hz:
+        if (
+            self._last_capture_ns is not None
+            and 0 < h.capture_time_ns - self._last_capture_ns < RATE_LIMIT_SHARE * 1e9 / self.cfg.max_rate_hz
+        ):
             c.skip("rate_limited")  # faster than the ring is sized for: decimate, keep CPU bounded
             return
         # --- the stream's timing: period, drops, gaps -------------------------------------------
@@ -275,11 +309,21 @@ class Runtime:
         self._set_state("DEGRADED" if degraded else "ACTIVE")
         frame_age_ms = (time.time_ns() - h.capture_time_ns) / 1e6
         msg = plan_msg.PlanMessage(
-            version=plan_msg.PLAN_VERSION, plan_seq=self._plan_seq, scene_seq=h.seq, capture_time_ns=h.capture_time_ns,
-            status=status, points=points_to_bytes(points), headings=np.asarray(headings, "<f4").tobytes(),
-            point_dt=self.spec.trajectory.dt_s, latency_ms=latency_ms, frame_age_ms=frame_age_ms,
-            stages_ms={k: round(v, 4) for k, v in sw.ms.items()}, outliers_replaced=replaced,
-            bundle_hash=self.bundle_hash, failed_checks=[str(v) for v in failed])
+            version=plan_msg.PLAN_VERSION,
+            plan_seq=self._plan_seq,
+            scene_seq=h.seq,
+            capture_time_ns=h.capture_time_ns,
+            status=status,
+            points=points_to_bytes(points),
+            headings=np.asarray(headings, "<f4").tobytes(),
+            point_dt=self.spec.trajectory.dt_s,
+            latency_ms=latency_ms,
+            frame_age_ms=frame_age_ms,
+            stages_ms={k: round(v, 4) for k, v in sw.ms.items()},
+            outliers_replaced=replaced,
+            bundle_hash=self.bundle_hash,
+            failed_checks=[str(v) for v in failed],
+        )
         try:
             self.plan_pub.put(plan_msg.encode(msg))
         except Exception:

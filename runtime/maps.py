@@ -5,6 +5,7 @@ bounded Zenoh get on the map key) runs on a background thread, one at a time and
 per MAP_RETRY_S per key, and the scene is rejected as map_unavailable meanwhile. Only while no
 plans are being served (INIT, WARMING, STALE) does the loop wait for it.
 """
+
 from __future__ import annotations
 
 import threading
@@ -42,9 +43,9 @@ class MapCache:
                     self._last_try.pop(next(iter(self._last_try)))
                 self._last_try[key] = time.monotonic()
                 self.fetches += 1
-                self._thread = threading.Thread(target=named(self._fetch, "tiwm-map-fetch"), args=(key,),
-                                                name="tiwm-map-fetch",
-                                                daemon=True)
+                self._thread = threading.Thread(
+                    target=named(self._fetch, "tiwm-map-fetch"), args=(key,), name="tiwm-map-fetch", daemon=True
+                )
                 self._thread.start()
             thread = self._thread
         if wait and thread is not None:

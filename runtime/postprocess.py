@@ -1,6 +1,7 @@
 """Post-processing of a planned trajectory: outlier filtering and heading by a median method
 (the paper keeps post-processing to these two for a downstream LQR). A non-finite output is
 refused here; the plan's physics are judged afterwards by tiwm.safety.plan_check."""
+
 from __future__ import annotations
 
 import numpy as np

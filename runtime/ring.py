@@ -5,6 +5,7 @@ t, t - stride, ..., t - (F-1)*stride from the ring, each within the spec's toler
 At 2 Hz the ring holds exactly F frames; faster streams keep enough frames to span the
 history (plus one period of slack).
 """
+
 from __future__ import annotations
 
 import math

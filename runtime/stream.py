@@ -16,6 +16,7 @@ The rule (docs/architecture.md, "One stream, one source"):
   and arriving no faster than that.
 - A scene older than `max_age_s` against the wall clock is `stale`, whatever its source.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -75,8 +76,11 @@ class LiveStream:
         """'continue' or the kind of new timeline it starts (NEW_TIMELINE); raises SceneError to reject."""
         t, seq = header.capture_time_ns, header.seq
         if self.max_age_s is not None and (wall_ns - t) / 1e9 > self.max_age_s:
-            raise SceneError("stale", f"captured {(wall_ns - t) / 1e9:.3f} s ago (limit {self.max_age_s:g} s)",
-                             "$.header.capture_time_ns")
+            raise SceneError(
+                "stale",
+                f"captured {(wall_ns - t) / 1e9:.3f} s ago (limit {self.max_age_s:g} s)",
+                "$.header.capture_time_ns",
+            )
         key = self.key(source)
         if self.source is None:
             return self._adopt("bind", key, seq, t, arrival_s)
@@ -90,8 +94,11 @@ class LiveStream:
         if key != self.source:
             raise SceneError("foreign_source", f"source {key} is not the bound {self.source}", "$")
         if t <= self.last_time_ns:
-            raise SceneError("replay", f"capture time {t} is not after the newest accepted {self.last_time_ns}",
-                             "$.header.capture_time_ns")
+            raise SceneError(
+                "replay",
+                f"capture time {t} is not after the newest accepted {self.last_time_ns}",
+                "$.header.capture_time_ns",
+            )
         raise SceneError("sequence", f"seq {seq} is not after the newest accepted {self.last_seq}", "$.header.seq")
 
     def _agrees(self, key: str, seq: int, t: int, arrival_s: float) -> bool:
@@ -100,9 +107,12 @@ class LiveStream:
             last = run[-1]
             spacing_ns = t - last.time_ns
             ref_ns = run[1].time_ns - run[0].time_ns if len(run) > 1 else spacing_ns
-            if not (seq == last.seq + 1 and 0 < spacing_ns <= MAX_PERIOD_S * 1e9
-                    and abs(spacing_ns - ref_ns) <= PERIOD_TOLERANCE * ref_ns
-                    and arrival_s - last.arrival_s >= ARRIVAL_MIN_SHARE * spacing_ns / 1e9):
+            if not (
+                seq == last.seq + 1
+                and 0 < spacing_ns <= MAX_PERIOD_S * 1e9
+                and abs(spacing_ns - ref_ns) <= PERIOD_TOLERANCE * ref_ns
+                and arrival_s - last.arrival_s >= ARRIVAL_MIN_SHARE * spacing_ns / 1e9
+            ):
                 run.clear()
         run.append(_Candidate(seq, t, arrival_s))
         del run[:-CONFIRM_SCENES]

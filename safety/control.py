@@ -5,6 +5,7 @@ as metres per second squared. So speed and acceleration come from a quadratic fi
 window (a Savitzky-Golay derivative), and curvature from quadratics fitted over an arc-length
 window, which keeps its meaning at walking pace.
 """
+
 from __future__ import annotations
 
 import math

@@ -11,6 +11,7 @@ After more than RESET_CYCLES without a target (a withdrawn or expired plan) the 
 predecessor and is only clamped. The gate only bounds what a plan asks for: with no plan it
 gives nothing, so it never invents motion.
 """
+
 from __future__ import annotations
 
 import math
@@ -26,6 +27,7 @@ BISECT_STEPS = 30
 @dataclass(frozen=True)
 class Resolution:
     """The wire's step for each control signal (the DBC's scale)."""
+
     speed: float = 0.0
     accel: float = 0.0
     curvature: float = 0.0
@@ -57,8 +59,9 @@ def _grid(lo: float, hi: float, step: float) -> tuple[float, float] | None:
     return (q_lo * step, q_hi * step) if q_lo <= q_hi else None
 
 
-def _bounded(value: float, absolute: tuple[float, float], rate: tuple[float, float] | None,
-             step: float) -> tuple[float, bool]:
+def _bounded(
+    value: float, absolute: tuple[float, float], rate: tuple[float, float] | None, step: float
+) -> tuple[float, bool]:
     """`value` on the wire's grid inside the absolute bounds and, where they meet them, the rate bounds.
 
     Returns (value, rate bounds held). Where the two do not meet, the absolute bounds win.
@@ -116,8 +119,11 @@ class CommandGate:
         k_max, r = lim.curvature_max(v), lim.curvature_rate_max(v) * dt
         rate = (last.curvature - r, last.curvature + r) if last is not None else None
         k, ok_k = _bounded(wanted["curvature"], (-k_max, k_max), rate, res.curvature)
-        for name, got, step, ok in (("speed", v, res.speed, ok_v), ("accel", a, res.accel, ok_a),
-                                    ("curvature", k, res.curvature, ok_k)):
+        for name, got, step, ok in (
+            ("speed", v, res.speed, ok_v),
+            ("accel", a, res.accel, ok_a),
+            ("curvature", k, res.curvature, ok_k),
+        ):
             if abs(got - wanted[name]) > step / 2 + 1e-12:
                 clamped.append(name)
             if not ok:
@@ -146,8 +152,14 @@ class CommandGate:
         return lo
 
 
-def violations(previous: ControlCommand | None, current: ControlCommand, limits: VehicleLimits,
-               cycle_s: float, gap_s: float | None, eps: float = 1e-9) -> list[str]:
+def violations(
+    previous: ControlCommand | None,
+    current: ControlCommand,
+    limits: VehicleLimits,
+    cycle_s: float,
+    gap_s: float | None,
+    eps: float = 1e-9,
+) -> list[str]:
     """An independent check of one decoded control target against the limits (a receiver's view).
 
     `previous` is the target before it and `gap_s` the time between them; rates are checked when
@@ -176,6 +188,7 @@ def violations(previous: ControlCommand | None, current: ControlCommand, limits:
 @dataclass
 class ControlChecker:
     """Checks a stream of received control targets against the limits, as panda checks every frame."""
+
     limits: VehicleLimits
     cycle_s: float = 0.1
     checked: int = 0

@@ -3,6 +3,7 @@
 The defaults (`vehicle_limits.toml` beside this module) are conservative passenger-car values;
 their sources are named in the file and in docs/safety.md.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -46,8 +47,11 @@ class Longitudinal(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     def at(self, speed: float) -> tuple[float, float, float]:
         """(acceleration, deceleration, jerk) limits at `speed`, interpolated between anchors."""
         s = self.speed_mps
-        return (float(np.interp(speed, s, self.accel_max_mps2)), float(np.interp(speed, s, self.decel_max_mps2)),
-                float(np.interp(speed, s, self.jerk_max_mps3)))
+        return (
+            float(np.interp(speed, s, self.accel_max_mps2)),
+            float(np.interp(speed, s, self.decel_max_mps2)),
+            float(np.interp(speed, s, self.jerk_max_mps3)),
+        )
 
 
 class Lateral(msgspec.Struct, frozen=True, forbid_unknown_fields=True):

@@ -4,6 +4,7 @@ Kinematics are taken over `window_s` (0.5 s: ISO 11270 averages jerk over half a
 keeps a point's centimetre of noise from reading as a jerk of tens of m/s^3. A plan that fails
 any check is never sent as OK: the runtime sends it flagged INVALID (docs/safety.md).
 """
+
 from __future__ import annotations
 
 import math
@@ -30,6 +31,7 @@ class Violation:
 @dataclass(frozen=True)
 class PlanPose:
     """Where a plan starts: its scene's capture time and the ego's world pose then."""
+
     capture_time_ns: int
     x: float
     y: float
@@ -67,8 +69,9 @@ def _to_frame(points: np.ndarray, src: PlanPose, dst: PlanPose) -> np.ndarray:
     return (world - [dst.x, dst.y]) @ np.array([[c, -s], [s, c]])
 
 
-def deviation(points: np.ndarray, pose: PlanPose, previous: np.ndarray, previous_pose: PlanPose, dt: float,
-              horizon_s: float) -> float:
+def deviation(
+    points: np.ndarray, pose: PlanPose, previous: np.ndarray, previous_pose: PlanPose, dt: float, horizon_s: float
+) -> float:
     """Largest distance between this plan and the previous one at the same times, over `horizon_s`."""
     offset_s = (pose.capture_time_ns - previous_pose.capture_time_ns) / 1e9
     if offset_s <= 0:
@@ -83,8 +86,13 @@ def deviation(points: np.ndarray, pose: PlanPose, previous: np.ndarray, previous
     return float(np.hypot(points[use, 0] - px, points[use, 1] - py).max())
 
 
-def check_plan(points: np.ndarray, dt: float, limits: PlanCheck,
-               pose: PlanPose | None = None, previous: tuple[np.ndarray, PlanPose] | None = None) -> list[Violation]:
+def check_plan(
+    points: np.ndarray,
+    dt: float,
+    limits: PlanCheck,
+    pose: PlanPose | None = None,
+    previous: tuple[np.ndarray, PlanPose] | None = None,
+) -> list[Violation]:
     """Every check the plan fails (empty: the plan is physically plausible)."""
     out: list[Violation] = []
     pts = np.asarray(points, np.float64)
@@ -92,12 +100,14 @@ def check_plan(points: np.ndarray, dt: float, limits: PlanCheck,
     if extent > MAX_ABS_M:
         out.append(Violation("range", extent, MAX_ABS_M))
     k = kinematics(pts, dt, limits.window_s, limits.heading_min_speed_mps)
-    for check, values, limit in (("speed", k["speed"], limits.speed_max_mps),
-                                 ("accel", k["accel"], limits.accel_max_mps2),
-                                 ("decel", -k["accel"], limits.decel_max_mps2),
-                                 ("jerk", np.abs(k["jerk"]), limits.jerk_max_mps3),
-                                 ("lateral_accel", np.abs(k["lateral_accel"]), limits.lateral_accel_max_mps2),
-                                 ("heading_jump", k["heading_jump"], limits.heading_jump_max_rad)):
+    for check, values, limit in (
+        ("speed", k["speed"], limits.speed_max_mps),
+        ("accel", k["accel"], limits.accel_max_mps2),
+        ("decel", -k["accel"], limits.decel_max_mps2),
+        ("jerk", np.abs(k["jerk"]), limits.jerk_max_mps3),
+        ("lateral_accel", np.abs(k["lateral_accel"]), limits.lateral_accel_max_mps2),
+        ("heading_jump", k["heading_jump"], limits.heading_jump_max_rad),
+    ):
         worst = float(values.max()) if len(values) else 0.0
         if worst > limit:
             out.append(Violation(check, worst, limit))

@@ -1,8 +1,8 @@
 """Shared fixtures. Bundles are exported once per session (exporting costs seconds)."""
+
 from __future__ import annotations
 
 import pytest
-
 from helpers import INT8_CALIBRATION, INT8_EVAL_SCENES
 
 
@@ -39,8 +39,24 @@ def int8_bundle(tmp_path_factory):
     import sys
 
     out = tmp_path_factory.mktemp("int8") / "b"
-    res = subprocess.run([sys.executable, "-m", "tiwm.export.cli", "--int8", "--out", str(out),
-                          "--calibration", INT8_CALIBRATION, "--eval-scenes", str(INT8_EVAL_SCENES),
-                          "--max-drift-m", "1.0"], capture_output=True, text=True, timeout=900)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "tiwm.export.cli",
+            "--int8",
+            "--out",
+            str(out),
+            "--calibration",
+            INT8_CALIBRATION,
+            "--eval-scenes",
+            str(INT8_EVAL_SCENES),
+            "--max-drift-m",
+            "1.0",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     return out, res.stdout

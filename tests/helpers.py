@@ -1,4 +1,5 @@
 """Test helpers: free ports, CLI processes, small scenes."""
+
 from __future__ import annotations
 
 import copy
@@ -31,8 +32,14 @@ def endpoint() -> str:
 
 
 def spawn(tool: str, *args: str, **kw) -> subprocess.Popen:
-    return subprocess.Popen([str(BIN / tool), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"), **kw)
+    return subprocess.Popen(
+        [str(BIN / tool), *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        **kw,
+    )
 
 
 def finish(proc: subprocess.Popen, timeout: float = 15.0) -> tuple[int, str, str]:

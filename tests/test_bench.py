@@ -1,4 +1,5 @@
 """tiwm-bench: --quick writes valid JSON with every variant; the harness's clocks are honest."""
+
 from __future__ import annotations
 
 import json
@@ -16,8 +17,23 @@ VARIANTS = {"torch-full", "torch-ring", "cpu-fp32-full", "cpu-fp32-ring", "cpu-i
 
 def test_quick_run_writes_valid_json_with_every_variant(int8_bundle, tmp_path):
     bundle, _ = int8_bundle
-    res = subprocess.run([sys.executable, "-m", "tiwm.bench.run", "--quick", "--fp32", str(bundle / "fp32"),
-                          "--int8", str(bundle), "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "tiwm.bench.run",
+            "--quick",
+            "--fp32",
+            str(bundle / "fp32"),
+            "--int8",
+            str(bundle),
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     r = json.loads((tmp_path / "bench.json").read_text())
     from tiwm.engine import openvino_device
@@ -25,8 +41,11 @@ def test_quick_run_writes_valid_json_with_every_variant(int8_bundle, tmp_path):
     have_ov = openvino_device()[0] is not None
     assert VARIANTS <= set(r["variants"])
     if have_ov:  # the product, on the engine auto picks, and the peer a user would assemble
-        assert r["product"] == "openvino-int8-ring" and {"openvino-fp32-ring", "openvino-bf16-ring",
-                                                         "bare-openvino-int8-ring"} <= set(r["variants"])
+        assert r["product"] == "openvino-int8-ring" and {
+            "openvino-fp32-ring",
+            "openvino-bf16-ring",
+            "bare-openvino-int8-ring",
+        } <= set(r["variants"])
     for name, v in r["variants"].items():
         assert v["n"] >= 10 and 0 < v["p50"] <= v["p90"] <= v["p99"] <= v["p99.9"] <= v["max"], name
         assert v["engine"] and v["precision"] in ("fp32", "int8", "bf16"), name
@@ -38,11 +57,25 @@ def test_quick_run_writes_valid_json_with_every_variant(int8_bundle, tmp_path):
     if "end_to_end" in r:
         main = r["end_to_end"]["main"]
         assert main["plans_received"] > 0 and main["end_to_end_ms"]["p50"] > 0
-        assert set(main["stages_ms"]) == {"decode", "raster", "encode", "plan", "post", "check", "pack", "send",
-                                          "control"}
+        assert set(main["stages_ms"]) == {
+            "decode",
+            "raster",
+            "encode",
+            "plan",
+            "post",
+            "check",
+            "pack",
+            "send",
+            "control",
+        }
         assert main["can_errors"] == {} and (tmp_path / "stages.png").is_file()
-        assert set(r["goals"]) == {"end_to_end_p99_ms", "end_to_end_p50_ms", "speedup_vs_torch_full_p50",
-                                   "in_loop_inference_vs_alone_p50", "encoder_share_of_int8_matmul"}
+        assert set(r["goals"]) == {
+            "end_to_end_p99_ms",
+            "end_to_end_p50_ms",
+            "speedup_vs_torch_full_p50",
+            "in_loop_inference_vs_alone_p50",
+            "encoder_share_of_int8_matmul",
+        }
         for g in r["goals"].values():  # each measured, met or missed by a stated distance
             assert g["value"] is not None and (g["met"] or g["distance"] > 0)
         assert main["engine"].startswith("engine openvino" if have_ov else "engine cpu")

@@ -1,4 +1,5 @@
 """The CAN protocol: DBC round trips, E2E vectors, corruption and loss, the sender, and two processes."""
+
 from __future__ import annotations
 
 import json
@@ -13,9 +14,18 @@ import cantools
 import numpy as np
 import pytest
 
-from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
 from tiwm.io.can.bus import CanSender, bus_kwargs, open_bus
-from tiwm.io.can.protocol import COUNTER_MODULO, MESSAGE_SETS, Plan, PlanReceiver, Protocol, bus_load, dbc_path, plan_crc
+from tiwm.io.can.protocol import (
+    COUNTER_MODULO,
+    MESSAGE_SETS,
+    Plan,
+    PlanReceiver,
+    Protocol,
+    bus_load,
+    dbc_path,
+    plan_crc,
+)
+from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
 from tiwm.safety.gate import CommandGate, Resolution
 from tiwm.safety.limits import load_limits
 
@@ -40,7 +50,7 @@ def test_dbc_loads_strictly_and_round_trips_every_message():
     names = {m.name for m in db.messages}
     for fd, roles in MESSAGE_SETS.items():
         for v in roles.values():
-            for name in (v if isinstance(v, tuple) else (v,)):
+            for name in v if isinstance(v, tuple) else (v,):
                 if name:
                     assert name in names and db.get_message_by_name(name).is_fd == fd
     rnd = random.Random(1)
@@ -48,8 +58,11 @@ def test_dbc_loads_strictly_and_round_trips_every_message():
         for _ in range(20):
             values = {}
             for s in msg.signals:
-                raw = rnd.randint(0, 2 ** s.length - 1) if not s.is_signed else rnd.randint(
-                    -(2 ** (s.length - 1)), 2 ** (s.length - 1) - 1)
+                raw = (
+                    rnd.randint(0, 2**s.length - 1)
+                    if not s.is_signed
+                    else rnd.randint(-(2 ** (s.length - 1)), 2 ** (s.length - 1) - 1)
+                )
                 values[s.name] = raw * s.scale + s.offset
                 if s.maximum is not None:
                     values[s.name] = min(max(values[s.name], s.minimum), s.maximum)
@@ -207,8 +220,14 @@ def _gate(proto: Protocol) -> CommandGate:
 
 
 def _status():
-    return {"state": "ACTIVE", "received": 1, "rejected": 0, "deadline_misses": 0, "bundle_hash": "01234567",
-            "precision": "FP32"}
+    return {
+        "state": "ACTIVE",
+        "received": 1,
+        "rejected": 0,
+        "deadline_misses": 0,
+        "bundle_hash": "01234567",
+        "precision": "FP32",
+    }
 
 
 def test_sender_facing_a_bus_that_raises_keeps_going_and_counts():
@@ -298,11 +317,16 @@ def test_canmon_replays_a_recorded_log(tmp_path):
     bad[4] ^= 1
     frames[90].data = bytes(bad)
     for i, f in enumerate(frames):
-        writer.on_message_received(can.Message(timestamp=i * 0.001, arbitration_id=f.arbitration_id, data=f.data,
-                                               is_extended_id=False))
+        writer.on_message_received(
+            can.Message(timestamp=i * 0.001, arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False)
+        )
     writer.stop()
-    res = subprocess.run([sys.executable, "-m", "tiwm.io.can.monitor", "--replay", str(log), "--json"],
-                         capture_output=True, text=True, timeout=60)
+    res = subprocess.run(
+        [sys.executable, "-m", "tiwm.io.can.monitor", "--replay", str(log), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert res.returncode == 0, res.stderr
     lines = [json.loads(x) for x in res.stdout.splitlines()]
     summary = lines[-1]
@@ -319,9 +343,11 @@ def test_cross_process_plans_over_udp_multicast_in_a_private_namespace(fd, tmp_p
     py = sys.executable
     mon_out = tmp_path / "mon.json"
     fd_flag = "--fd" if fd else ""
-    script = (f"{py} -m tiwm.io.can.monitor -i udp_multicast -c 239.74.163.2 {fd_flag} --json --duration 4 "
-              f"--log {tmp_path}/bus.blf > {mon_out} & MON=$!; sleep 0.5; "
-              f"{py} {HERE}/drivers/can_sender_proc.py udp_multicast 239.74.163.2 {'fd' if fd else 'classic'} 10; wait $MON")
+    script = (
+        f"{py} -m tiwm.io.can.monitor -i udp_multicast -c 239.74.163.2 {fd_flag} --json --duration 4 "
+        f"--log {tmp_path}/bus.blf > {mon_out} & MON=$!; sleep 0.5; "
+        f"{py} {HERE}/drivers/can_sender_proc.py udp_multicast 239.74.163.2 {'fd' if fd else 'classic'} 10; wait $MON"
+    )
     res = run_in_namespace(script)
     assert res.returncode == 0, res.stderr[-3000:]
     sent = json.loads(res.stdout.strip().splitlines()[-1])
@@ -333,8 +359,12 @@ def test_cross_process_plans_over_udp_multicast_in_a_private_namespace(fd, tmp_p
     for got, want in zip(plans, sent["plans"]):
         assert np.allclose(got["points"], want, atol=1e-6)
     # the recorded log decodes offline to the same plans
-    res = subprocess.run([py, "-m", "tiwm.io.can.monitor", "--replay", str(tmp_path / "bus.blf"), "--json"]
-                         + (["--fd"] if fd else []), capture_output=True, text=True, timeout=60)
+    res = subprocess.run(
+        [py, "-m", "tiwm.io.can.monitor", "--replay", str(tmp_path / "bus.blf"), "--json"] + (["--fd"] if fd else []),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     replayed = [json.loads(x) for x in res.stdout.splitlines()]
     assert [e["plan_seq"] for e in replayed if e["event"] == "plan"] == list(range(10))
 
@@ -355,19 +385,34 @@ def _cantools_frames(proto: Protocol, plan: Plan, counters: dict) -> list[bytes]
         e2e_p11_protect(data, proto.data_id[name], increment_counter=False)
         out.append(bytes(data))
 
-    header = {"STATUS": STATUS.index(plan.status), "N_POINTS": n, "POINT_DT": plan.point_dt,
-              "LATENCY": float(plan.latency_ms)}
+    header = {
+        "STATUS": STATUS.index(plan.status),
+        "N_POINTS": n,
+        "POINT_DT": plan.point_dt,
+        "LATENCY": float(plan.latency_ms),
+    }
     if not proto.fd:
         enc(r["header"], proto._clipped(r["header"], {**header, "PLAN_SEQ": plan.plan_seq & 0xFFFF}))
-        enc(r["source"], {"SCENE_SEQ": plan.scene_seq & 0xFFFFF,
-                          "CAPTURE_TIME_US": (plan.capture_time_ns // 1000) & 0xFFFFFFFF})
+        enc(
+            r["source"],
+            {"SCENE_SEQ": plan.scene_seq & 0xFFFFF, "CAPTURE_TIME_US": (plan.capture_time_ns // 1000) & 0xFFFFFFFF},
+        )
         for i, (x, y) in enumerate(pts):
             enc(r["points"], {"POINT_INDEX": i, "PLAN_SEQ": plan.plan_seq & 0xFF, "X": float(x), "Y": float(y)})
         commit = {"PLAN_SEQ": plan.plan_seq & 0xFFFF}
     else:
-        enc(r["header"], proto._clipped(r["header"], {
-            **header, "PLAN_SEQ": plan.plan_seq & 0xFFFFFFFF, "SCENE_SEQ": plan.scene_seq & 0xFFFFFFFF,
-            "CAPTURE_TIME_US": plan.capture_time_ns // 1000}))
+        enc(
+            r["header"],
+            proto._clipped(
+                r["header"],
+                {
+                    **header,
+                    "PLAN_SEQ": plan.plan_seq & 0xFFFFFFFF,
+                    "SCENE_SEQ": plan.scene_seq & 0xFFFFFFFF,
+                    "CAPTURE_TIME_US": plan.capture_time_ns // 1000,
+                },
+            ),
+        )
         k = proto.points_per_frame
         for chunk in range(-(-n // k)):
             values = {"CHUNK_INDEX": chunk, "PLAN_SEQ": plan.plan_seq & 0xFFFF}
@@ -391,19 +436,41 @@ def test_compiled_packing_is_byte_identical_with_cantools(fd):
     for i in range(300):
         pts = rng.normal(0, [1.0, 5.0, 50.0, 400.0][i % 4], (80, 2))
         pts[rng.integers(80)] = rng.integers(-5000, 5000, 2) * 0.005  # exact halves of the 0.01 m step
-        plan = Plan(int(rng.integers(0, 2**40)), int(rng.integers(0, 2**40)), int(rng.integers(1, 2**62)),
-                    ["OK", "LATE", "DEGRADED", "INVALID"][i % 4], pts, 0.1, float(rng.uniform(0, 3000)))
+        plan = Plan(
+            int(rng.integers(0, 2**40)),
+            int(rng.integers(0, 2**40)),
+            int(rng.integers(1, 2**62)),
+            ["OK", "LATE", "DEGRADED", "INVALID"][i % 4],
+            pts,
+            0.1,
+            float(rng.uniform(0, 3000)),
+        )
         assert [f.data for f in proto.pack_plan(plan)] == _cantools_frames(proto, plan, counters), i
     for i in range(100):  # the periodic frames too
-        args = (int(rng.integers(0, 2**40)), "OK", float(rng.uniform(0, 60)), float(rng.uniform(-25, 25)),
-                float(rng.uniform(-2, 2)), 200.0)
+        args = (
+            int(rng.integers(0, 2**40)),
+            "OK",
+            float(rng.uniform(0, 60)),
+            float(rng.uniform(-25, 25)),
+            float(rng.uniform(-2, 2)),
+            200.0,
+        )
         f = proto.pack_control(*args, clamped=bool(i % 2))
         name = proto.roles["control"]
         c = counters.get(name, 0)
         counters[name] = (c + 1) % COUNTER_MODULO
-        values = proto._clipped(name, {"STATUS": 0, "PLAN_SEQ": args[0] & (0xFFFFFFFF if fd else 0xFF),
-                                       "TARGET_SPEED": args[2], "TARGET_ACCEL": args[3], "TARGET_CURVATURE": args[4],
-                                       "CLAMPED": i % 2, **({"ACTUATOR_DELAY": 200.0} if fd else {})})
+        values = proto._clipped(
+            name,
+            {
+                "STATUS": 0,
+                "PLAN_SEQ": args[0] & (0xFFFFFFFF if fd else 0xFF),
+                "TARGET_SPEED": args[2],
+                "TARGET_ACCEL": args[3],
+                "TARGET_CURVATURE": args[4],
+                "CLAMPED": i % 2,
+                **({"ACTUATOR_DELAY": 200.0} if fd else {}),
+            },
+        )
         ref = bytearray(proto.msgs[name].encode({**values, "CRC": 0, "COUNTER": c}, strict=False))
         from e2e.p11 import e2e_p11_protect
 

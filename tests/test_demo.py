@@ -1,4 +1,5 @@
 """The Quick start's main job: tiwm-demo runs router, scenes, runtime and CAN monitor end to end."""
+
 from __future__ import annotations
 
 import json
@@ -15,8 +16,11 @@ def test_demo_plans_every_scene_after_warm_up_and_the_monitor_decodes_them(fp32_
         pytest.skip(why)
     rc, out, err = finish(spawn("tiwm-demo", "--model", str(fp32_bundle), "--fp32", "--duration", "8"), 240)
     assert rc == 0 and "Traceback" not in err, err[-3000:]
-    lines = {line.split(" {", 1)[0]: json.loads("{" + line.split(" {", 1)[1])
-             for line in out.splitlines() if line.startswith(("tiwm-runtime: counters", "tiwm-canmon: summary"))}
+    lines = {
+        line.split(" {", 1)[0]: json.loads("{" + line.split(" {", 1)[1])
+        for line in out.splitlines()
+        if line.startswith(("tiwm-runtime: counters", "tiwm-canmon: summary"))
+    }
     counters, monitor = lines["tiwm-runtime: counters"], lines["tiwm-canmon: summary"]
     assert counters["received"] == 80 and counters["planned"] == 80 - 15 and counters["rejected"] == 0
     assert monitor["plans"] == counters["plans_sent"] == 65 and monitor["errors"] == {}

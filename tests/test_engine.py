@@ -1,4 +1,5 @@
 """Engine selection, fallback and parity: the OpenVINO EP and ONNX Runtime's CPU EP on real rasters."""
+
 from __future__ import annotations
 
 import json
@@ -29,14 +30,17 @@ def test_auto_takes_openvino_where_it_registers_and_says_why():
 
 def test_without_the_plugin_auto_falls_back_and_openvino_is_a_clear_error(tmp_path):
     """The plugin made unimportable in a fresh interpreter, as on a machine it has no wheel for."""
-    code = ("import sys, json; sys.modules['onnxruntime_ep_openvino'] = None\n"
-            "from tiwm import engine as e\n"
-            "r = e.resolve(e.EngineConfig())\n"
-            "try:\n    e.resolve(e.EngineConfig(engine='openvino')); err = None\n"
-            "except e.EngineError as exc:\n    err = str(exc)\n"
-            "print(json.dumps({'name': r.name, 'reason': r.reason, 'error': err}))")
-    out = json.loads(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
-                                    check=True).stdout)
+    code = (
+        "import sys, json; sys.modules['onnxruntime_ep_openvino'] = None\n"
+        "from tiwm import engine as e\n"
+        "r = e.resolve(e.EngineConfig())\n"
+        "try:\n    e.resolve(e.EngineConfig(engine='openvino')); err = None\n"
+        "except e.EngineError as exc:\n    err = str(exc)\n"
+        "print(json.dumps({'name': r.name, 'reason': r.reason, 'error': err}))"
+    )
+    out = json.loads(
+        subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True).stdout
+    )
     assert out["name"] == "cpu" and "not installed" in out["reason"]
     assert out["error"].startswith("engine openvino is not available: the onnxruntime-ep-openvino plugin")
 
@@ -53,18 +57,22 @@ def _plans(bundle_dir, engine, rasters) -> tuple[np.ndarray, np.ndarray]:
     b = load_bundle(bundle_dir)
     enc, plan = engines.session(b.path("encoder"), engine), engines.session(b.path("planner"), engine)
     tokens = np.stack([enc.run(None, {"bev": r[None]})[0][0] for r in rasters])
-    windows = [tokens[i - 3: i + 1] for i in range(3, len(tokens)) if i % 8 >= 3]  # within one scene
+    windows = [tokens[i - 3 : i + 1] for i in range(3, len(tokens)) if i % 8 >= 3]  # within one scene
     return tokens, np.stack([plan.run(None, {"tokens": w[None]})[0][0] for w in windows])
 
 
 @needs_openvino
-@pytest.mark.parametrize("bundle_kind, precision, min_token_sqnr, max_drift_m", [
-    ("int8", "auto", 25.0, 0.25),  # the product: int8 QDQ on the OpenVINO EP
-    ("fp32", "auto", 60.0, 0.01),  # fp32 graphs stay f32 unless asked: near-identical to ORT
-    ("fp32", "bf16", 35.0, 0.25),  # the measured bf16 mode
-])
-def test_openvino_matches_the_ort_fp32_reference(int8_bundle, rasters, bundle_kind, precision, min_token_sqnr,
-                                                  max_drift_m):
+@pytest.mark.parametrize(
+    "bundle_kind, precision, min_token_sqnr, max_drift_m",
+    [
+        ("int8", "auto", 25.0, 0.25),  # the product: int8 QDQ on the OpenVINO EP
+        ("fp32", "auto", 60.0, 0.01),  # fp32 graphs stay f32 unless asked: near-identical to ORT
+        ("fp32", "bf16", 35.0, 0.25),  # the measured bf16 mode
+    ],
+)
+def test_openvino_matches_the_ort_fp32_reference(
+    int8_bundle, rasters, bundle_kind, precision, min_token_sqnr, max_drift_m
+):
     bundle, _ = int8_bundle
     ref_tokens, ref_plans = _plans(bundle / "fp32", engines.reference(), rasters)
     ov = engines.resolve(engines.EngineConfig(engine="openvino", precision=precision))
@@ -99,7 +107,16 @@ def test_compiled_graphs_are_cached_by_bundle_hash(int8_bundle, tmp_path):
 def test_the_runtime_refuses_an_engine_it_cannot_run(random_fp32_bundle):
     from helpers import endpoint, spawn
 
-    proc = spawn("tiwm-runtime", "--zenoh", endpoint(), "--model", str(random_fp32_bundle), "--engine", "cpu",
-                 "--precision", "bf16")
+    proc = spawn(
+        "tiwm-runtime",
+        "--zenoh",
+        endpoint(),
+        "--model",
+        str(random_fp32_bundle),
+        "--engine",
+        "cpu",
+        "--precision",
+        "bf16",
+    )
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 2 and err.strip().count("\n") == 0 and "bf16 needs the openvino engine" in err, err

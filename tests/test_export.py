@@ -1,4 +1,5 @@
 """tiwm-export: a verified fp32 bundle whose three graphs run in ONNX Runtime within parity."""
+
 from __future__ import annotations
 
 import json
@@ -33,8 +34,12 @@ def test_manifest(random_fp32_bundle):
     for key in ("torch", "onnx", "onnxruntime"):
         assert m["versions"][key]
     # weights inline: nothing but the graphs and the manifest
-    assert sorted(p.name for p in random_fp32_bundle.iterdir()) == ["encoder.onnx", "full.onnx", "manifest.json",
-                                                              "planner.onnx"]
+    assert sorted(p.name for p in random_fp32_bundle.iterdir()) == [
+        "encoder.onnx",
+        "full.onnx",
+        "manifest.json",
+        "planner.onnx",
+    ]
 
 
 def test_graphs_match_torch_independently(random_fp32_bundle):
@@ -45,8 +50,10 @@ def test_graphs_match_torch_independently(random_fp32_bundle):
     torch.manual_seed(0)
     model = TIWM(preset("tiwm")).eval()
     bundle = load_bundle(random_fp32_bundle, roles=("encoder", "planner", "full"))
-    sess = {r: ort.InferenceSession(str(bundle.path(r)), providers=["CPUExecutionProvider"])
-            for r in ("encoder", "planner", "full")}
+    sess = {
+        r: ort.InferenceSession(str(bundle.path(r)), providers=["CPUExecutionProvider"])
+        for r in ("encoder", "planner", "full")
+    }
     bev = synthetic_sequences(bundle.spec, [11], 4).frames  # [1, 4, C, H, W]
     with torch.no_grad():
         tokens = model.encoder(torch.from_numpy(bev[0])).numpy()
@@ -79,8 +86,7 @@ def test_tampered_bundle_is_refused(random_fp32_bundle, tmp_path):
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "tiwm.export.cli", *args], capture_output=True, text=True,
-                          timeout=300)
+    return subprocess.run([sys.executable, "-m", "tiwm.export.cli", *args], capture_output=True, text=True, timeout=300)
 
 
 def test_cli_int8_not_yet_and_bad_checkpoint(tmp_path):

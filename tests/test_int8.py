@@ -1,4 +1,5 @@
 """tiwm-export --int8: same I/O contract, an honest report, a gate that can fail, disjoint data."""
+
 from __future__ import annotations
 
 import json
@@ -11,17 +12,34 @@ import pytest
 
 pytest.importorskip("torch")
 
+from helpers import INT8_CALIBRATION as CAL  # noqa: E402
+from helpers import INT8_EVAL_SCENES as EVAL
+
 from tiwm.calibration.data import CalibrationError, load_sets  # noqa: E402
 from tiwm.io.bundle.manifest import load_bundle  # noqa: E402
 from tiwm.io.bundle.spec import preset  # noqa: E402
 
-from helpers import INT8_CALIBRATION as CAL, INT8_EVAL_SCENES as EVAL  # noqa: E402
-
 
 def _export(out, *extra):
-    return subprocess.run([sys.executable, "-m", "tiwm.export.cli", "--random-init", "--int8", "--out", str(out),
-                           "--calibration", CAL, "--eval-scenes", str(EVAL), *extra],
-                          capture_output=True, text=True, timeout=900)
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "tiwm.export.cli",
+            "--random-init",
+            "--int8",
+            "--out",
+            str(out),
+            "--calibration",
+            CAL,
+            "--eval-scenes",
+            str(EVAL),
+            *extra,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
 
 
 def test_int8_bundle_has_the_fp32_io_contract(int8_bundle):
@@ -54,8 +72,9 @@ def test_report_recomputed_independently(int8_bundle):
     from tiwm import engine as engines
 
     engine = engines.resolve(engines.EngineConfig())
-    planner_engine = dataclasses.replace(engine, precision="bf16") if \
-        m["files"]["planner.onnx"]["precision"] == "bf16" else engine
+    planner_engine = (
+        dataclasses.replace(engine, precision="bf16") if m["files"]["planner.onnx"]["precision"] == "bf16" else engine
+    )
     sessions = {}
 
     def run(path, feed, on=engines.reference()):
@@ -63,12 +82,14 @@ def test_report_recomputed_independently(int8_bundle):
             sessions[path] = engines.session(path, on)
         return sessions[path].run(None, feed)[0]
 
-    enc_f = np.concatenate([run(out / "fp32/encoder.onnx", {"bev": ev.rasters[i: i + 1]}) for i in range(len(ev.rasters))])
-    enc_q = np.concatenate([run(out / "encoder.onnx", {"bev": ev.rasters[i: i + 1]}, engine)
-                            for i in range(len(ev.rasters))])
+    enc_f = np.concatenate(
+        [run(out / "fp32/encoder.onnx", {"bev": ev.rasters[i : i + 1]}) for i in range(len(ev.rasters))]
+    )
+    enc_q = np.concatenate(
+        [run(out / "encoder.onnx", {"bev": ev.rasters[i : i + 1]}, engine) for i in range(len(ev.rasters))]
+    )
     traj_f = np.concatenate([run(out / "fp32/planner.onnx", {"tokens": enc_f[w][None]}) for w in ev.windows])
-    traj_q = np.concatenate([run(out / "planner.onnx", {"tokens": enc_q[w][None]}, planner_engine)
-                             for w in ev.windows])
+    traj_q = np.concatenate([run(out / "planner.onnx", {"tokens": enc_q[w][None]}, planner_engine) for w in ev.windows])
     d = np.linalg.norm(traj_f - traj_q, axis=-1)
     drift = q["accuracy"]["trajectory_drift_m"]
     assert drift["all_points"]["mean"] == pytest.approx(d.mean(), rel=1e-4, abs=1e-7)
@@ -78,7 +99,9 @@ def test_report_recomputed_independently(int8_bundle):
     assert q["accuracy"]["sqnr_db"]["encoder_tokens"] == pytest.approx(sqnr, abs=1e-3)
     cos = (enc_f * enc_q).sum(-1) / (np.linalg.norm(enc_f, axis=-1) * np.linalg.norm(enc_q, axis=-1))
     assert q["accuracy"]["token_cosine"]["min"] == pytest.approx(cos.min(), abs=1e-6)
-    assert q["choices"]["planner"]["choice"] in ("fp32", "dynamic", "static", "bf16") and q["choices"]["planner"]["reason"]
+    assert (
+        q["choices"]["planner"]["choice"] in ("fp32", "dynamic", "static", "bf16") and q["choices"]["planner"]["reason"]
+    )
     expected = {"fp32", "dynamic", "static"} | ({"bf16"} if engine.name == "openvino" else set())
     assert set(q["choices"]["planner"]["measured"]) == expected  # bf16 is an OpenVINO mode
     assert q["accuracy"]["engine"] == engine.describe()
@@ -105,8 +128,8 @@ def test_calibration_and_evaluation_are_disjoint(int8_bundle):
 
 
 def test_recording_split_is_disjoint_in_time(tmp_path):
-    from tiwm.io.sim.recording import RecordingWriter
     from tiwm.io.scene.schema import encode
+    from tiwm.io.sim.recording import RecordingWriter
     from tiwm.io.sim.world import generate
 
     world, samples = generate(seed=8, count=60, rate_hz=10)
@@ -130,6 +153,20 @@ def test_malformed_calibration_file_is_a_clear_error(tmp_path):
         load_sets(preset("tiwm"), str(bad))
     with pytest.raises(CalibrationError, match="synthetic:N"):
         load_sets(preset("tiwm"), "synthetic:many")
-    res = subprocess.run([sys.executable, "-m", "tiwm.export.cli", "--random-init", "--int8", "--out",
-                          str(tmp_path / "o"), "--calibration", str(bad)], capture_output=True, text=True, timeout=600)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "tiwm.export.cli",
+            "--random-init",
+            "--int8",
+            "--out",
+            str(tmp_path / "o"),
+            "--calibration",
+            str(bad),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert res.returncode == 2 and "not a tiwm recording" in res.stderr and "Traceback" not in res.stderr

@@ -1,4 +1,5 @@
 """Configuration errors fail fast, and a stop always stops: SIGTERM in every state of the runtime."""
+
 from __future__ import annotations
 
 import json
@@ -9,7 +10,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from helpers import endpoint, spawn, spawn_router, stop
 
 from tiwm.io.bundle.manifest import GRAPHS, sha256_file
@@ -27,16 +27,21 @@ def _refused_at_start(*can_args: str, bundle: Path) -> tuple[int, str, float]:
     return proc.returncode, err, time.monotonic() - t0
 
 
-@pytest.mark.parametrize("can_args, reason", [
-    (("-i", "nosuchbus", "-c", "x"), "Unknown interface type \"nosuchbus\""),
-    (("-i", "udp_multicast", "-c", "notanaddress"), "Name or service not known"),
-])
+@pytest.mark.parametrize(
+    "can_args, reason",
+    [
+        (("-i", "nosuchbus", "-c", "x"), 'Unknown interface type "nosuchbus"'),
+        (("-i", "udp_multicast", "-c", "notanaddress"), "Name or service not known"),
+    ],
+)
 def test_a_bad_can_configuration_is_one_line_and_exit_code_2(random_fp32_bundle, can_args, reason):
     rc, err, _ = _refused_at_start(*can_args, bundle=random_fp32_bundle)
     lines = [x for x in err.splitlines() if x.strip()]
     assert rc == 2 and len(lines) == 1, err
-    assert lines[0].startswith(f"tiwm-runtime: error: CAN: cannot open interface '{can_args[1]}' channel "
-                               f"'{can_args[3]}'") and reason in lines[0]
+    assert (
+        lines[0].startswith(f"tiwm-runtime: error: CAN: cannot open interface '{can_args[1]}' channel '{can_args[3]}'")
+        and reason in lines[0]
+    )
     assert "Traceback" not in err and "not properly shut down" not in err
 
 
@@ -59,11 +64,17 @@ def stuck_bundle(random_fp32_bundle, tmp_path_factory):
     w = numpy_helper.from_array(np.full((256, 256), 1e-3, np.float32), "w")
     body = helper.make_graph(
         [helper.make_node("MatMul", ["s_in", "w"], ["s_out"]), helper.make_node("Identity", ["cond_in"], ["cond_out"])],
-        "spin", [helper.make_tensor_value_info("i", TensorProto.INT64, []),
-                 helper.make_tensor_value_info("cond_in", TensorProto.BOOL, []),
-                 helper.make_tensor_value_info("s_in", TensorProto.FLOAT, [256, 256])],
-        [helper.make_tensor_value_info("cond_out", TensorProto.BOOL, []),
-         helper.make_tensor_value_info("s_out", TensorProto.FLOAT, [256, 256])])
+        "spin",
+        [
+            helper.make_tensor_value_info("i", TensorProto.INT64, []),
+            helper.make_tensor_value_info("cond_in", TensorProto.BOOL, []),
+            helper.make_tensor_value_info("s_in", TensorProto.FLOAT, [256, 256]),
+        ],
+        [
+            helper.make_tensor_value_info("cond_out", TensorProto.BOOL, []),
+            helper.make_tensor_value_info("s_out", TensorProto.FLOAT, [256, 256]),
+        ],
+    )
     nodes = [
         helper.make_node("ReduceMean", ["bev"], ["m"], keepdims=0),  # the loop depends on the input: not folded
         helper.make_node("Add", ["w", "m"], ["s0"]),
@@ -75,15 +86,22 @@ def stuck_bundle(random_fp32_bundle, tmp_path_factory):
         helper.make_node("Reshape", ["head", "shape"], ["reshaped"]),
         helper.make_node("Add", ["reshaped", "nothing"], ["tokens"]),
     ]
-    inits = [w, numpy_helper.from_array(np.array(10**7, np.int64), "trips"),
-             numpy_helper.from_array(np.array(0.0, np.float32), "zero"),
-             numpy_helper.from_array(np.array([0], np.int64), "starts"),
-             numpy_helper.from_array(np.array([16 * 256], np.int64), "ends"),
-             numpy_helper.from_array(np.array([1], np.int64), "axes"),
-             numpy_helper.from_array(np.array([-1, 16, 256], np.int64), "shape")]
-    graph = helper.make_graph(nodes, "stuck-encoder",
-                              [helper.make_tensor_value_info("bev", TensorProto.FLOAT, ["batch", 7, 224, 224])],
-                              [helper.make_tensor_value_info("tokens", TensorProto.FLOAT, ["batch", 16, 256])], inits)
+    inits = [
+        w,
+        numpy_helper.from_array(np.array(10**7, np.int64), "trips"),
+        numpy_helper.from_array(np.array(0.0, np.float32), "zero"),
+        numpy_helper.from_array(np.array([0], np.int64), "starts"),
+        numpy_helper.from_array(np.array([16 * 256], np.int64), "ends"),
+        numpy_helper.from_array(np.array([1], np.int64), "axes"),
+        numpy_helper.from_array(np.array([-1, 16, 256], np.int64), "shape"),
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "stuck-encoder",
+        [helper.make_tensor_value_info("bev", TensorProto.FLOAT, ["batch", 7, 224, 224])],
+        [helper.make_tensor_value_info("tokens", TensorProto.FLOAT, ["batch", 16, 256])],
+        inits,
+    )
     name = GRAPHS["encoder"][0]
     onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(out / name))
     manifest = json.loads((out / "manifest.json").read_text())

@@ -1,4 +1,5 @@
 """Packaging: the namespace layout, and a runtime that never imports torch."""
+
 from __future__ import annotations
 
 import os
@@ -18,8 +19,10 @@ def _run(code: str, cwd: Path, env: dict | None = None) -> str:
 
 
 def test_runtime_and_io_import_without_torch(tmp_path):
-    code = ("import sys, tiwm.runtime, tiwm.io, tiwm.io.scene.schema, tiwm.io.scene.raster, tiwm.io.bundle.manifest, tiwm.io.sim.world; "
-            "print('torch' in sys.modules)")
+    code = (
+        "import sys, tiwm.runtime, tiwm.io, tiwm.io.scene.schema, tiwm.io.scene.raster, tiwm.io.bundle.manifest, tiwm.io.sim.world; "
+        "print('torch' in sys.modules)"
+    )
     assert _run(code, tmp_path) == "False"
 
 
@@ -33,8 +36,23 @@ def test_io_is_never_a_top_level_name(tmp_path):
 def test_plain_install_layout(tmp_path):
     """`pip install .` (non-editable) puts the four packages under tiwm/."""
     target = tmp_path / "site"
-    res = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
-                          "--target", str(target), str(ROOT)], capture_output=True, text=True, timeout=300)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "-q",
+            "--no-deps",
+            "--no-build-isolation",
+            "--target",
+            str(target),
+            str(ROOT),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     if res.returncode != 0:
         pytest.fail(res.stderr[-2000:])
     for pkg in ("export", "runtime", "io", "calibration"):

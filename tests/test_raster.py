@@ -1,4 +1,5 @@
 """Raster conventions against nuPlan's pixel positions, for both presets."""
+
 from __future__ import annotations
 
 import math
@@ -6,16 +7,20 @@ import math
 import numpy as np
 import pytest
 
+from tiwm.io.bundle.spec import preset
 from tiwm.io.scene.raster import Rasterizer, ego_to_pixel
 from tiwm.io.scene.schema import Agent, Header, MapData, MapFeature, Pose, Scene, points_to_bytes
-from tiwm.io.bundle.spec import preset
 
 PRESETS = ["tiwm", "nuplan"]
 
 
 def _scene(pose=(0.0, 0.0, 0.0), agents=(), route=()) -> Scene:
-    return Scene(Header(1, "ego", 1, 10**18, "m", 1), Pose(*pose), list(agents),
-                 points_to_bytes(np.array(route, "<f4").reshape(-1, 2)))
+    return Scene(
+        Header(1, "ego", 1, 10**18, "m", 1),
+        Pose(*pose),
+        list(agents),
+        points_to_bytes(np.array(route, "<f4").reshape(-1, 2)),
+    )
 
 
 def _world(pose, x, y):

@@ -2,6 +2,7 @@
 
 Long variants: TIWM_LONG=1 (hypothesis 100k cases, a 5-minute soak).
 """
+
 from __future__ import annotations
 
 import copy
@@ -19,10 +20,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
 from tiwm.io.bundle.manifest import load_bundle
 from tiwm.io.can.bus import CanSender, open_bus
 from tiwm.io.can.protocol import PlanReceiver, Protocol
+from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
 from tiwm.io.scene.schema import SceneError, decode_scene, encode
 from tiwm.io.sim.world import iter_scenes
 from tiwm.io.zenoh.transport import MapServer, make_config, open_session
@@ -42,9 +43,22 @@ def test_coverage_guided_fuzzing_finds_no_crash(target, tmp_path):
     pytest.importorskip("atheris")
     out = tmp_path / "fuzz.json"
     runs = 100_000
-    res = subprocess.run([sys.executable, str(HERE / "fuzz" / "fuzz_decoders.py"), target, str(runs), str(out),
-                          "-rss_limit_mb=2048", "-timeout=10", f"-max_len={65536 if target == 'scene' else 65}"],
-                         capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    res = subprocess.run(
+        [
+            sys.executable,
+            str(HERE / "fuzz" / "fuzz_decoders.py"),
+            target,
+            str(runs),
+            str(out),
+            "-rss_limit_mb=2048",
+            "-timeout=10",
+            f"-max_len={65536 if target == 'scene' else 65}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=tmp_path,
+    )
     errors = [line for line in res.stderr.splitlines() if "ERROR" in line or "SUMMARY" in line]
     assert res.returncode == 0, "\n".join(errors) + res.stderr[-3000:]  # non-zero on a crash, hang or OOM
     report = json.loads(out.read_text())
@@ -65,8 +79,12 @@ VALID = _valid_payloads()
 
 
 @settings(max_examples=100_000 if LONG else 3000, deadline=None, suppress_health_check=list(HealthCheck))
-@given(st.sampled_from(VALID), st.lists(st.tuples(st.integers(0, 10_000), st.integers(0, 255)), max_size=8),
-       st.integers(0, 10_000), st.binary(max_size=64))
+@given(
+    st.sampled_from(VALID),
+    st.lists(st.tuples(st.integers(0, 10_000), st.integers(0, 255)), max_size=8),
+    st.integers(0, 10_000),
+    st.binary(max_size=64),
+)
 def test_mutated_scenes_are_rejected_with_a_reason_or_valid(base, flips, cut, insert):
     data = bytearray(base)
     for pos, value in flips:
@@ -111,10 +129,15 @@ class Rig:
         kw = {"interface": "virtual", "channel": channel}
         gate = CommandGate(load_limits(), Resolution(**self.proto.control_resolution()))
         self.sender = CanSender(self.proto, lambda: open_bus(kw), lambda: self.runtime.heartbeat(), gate, cycle_s=0.05)
-        self.runtime = Runtime(Engine(load_bundle(bundle_dir)), self.session, self.sender, self.proto,
-                               # scenes from 2001: the timeline rules here, the wall-clock bound has tests of its own
-                               RuntimeConfig(vehicle="ego", budget_ms=budget_ms, freeze_gc=False, max_scene_age_s=None),
-                               log=lambda m: None)
+        self.runtime = Runtime(
+            Engine(load_bundle(bundle_dir)),
+            self.session,
+            self.sender,
+            self.proto,
+            # scenes from 2001: the timeline rules here, the wall-clock bound has tests of its own
+            RuntimeConfig(vehicle="ego", budget_ms=budget_ms, freeze_gc=False, max_scene_age_s=None),
+            log=lambda m: None,
+        )
         self.runtime.warm_up()
         self.sender.start()
         self.ticks = 0
@@ -345,8 +368,9 @@ def test_one_stream_one_source_plans_the_live_stream(case, fp32_bundle, tmp_path
     """A second publisher, a restart or a clock step: at least 90 % of the live stream's plannable
     scenes are planned and arrive on CAN in a separate receiver; the counters say why the rest were not."""
     _namespace_or_skip()
-    res = run_in_namespace(f"{sys.executable} {HERE}/drivers/source_driver.py {case} {fp32_bundle} {tmp_path}",
-                           timeout=300)
+    res = run_in_namespace(
+        f"{sys.executable} {HERE}/drivers/source_driver.py {case} {fp32_bundle} {tmp_path}", timeout=300
+    )
     assert res.returncode == 0, res.stderr[-4000:]
     r = json.loads((tmp_path / f"{case}.json").read_text())
     assert r["warmed_up"] and r["live_rc"] == 0 and r["second"]["rc"] == 0 and r["runtime_rc"] == 0, r
@@ -374,8 +398,16 @@ def test_can_bus_refusing_frames_never_stalls_planning(int8_bundle, tmp_path):
     from tiwm.bench import e2e
 
     bundle, _ = int8_bundle
-    r = e2e.run_isolated(tmp_path / "outage.json", timeout=300, bundle=bundle, rate_hz=10.0, seconds=24.0,
-                         agents=32, map_polygons=100, can_outage_s=(8.0, 16.0))
+    r = e2e.run_isolated(
+        tmp_path / "outage.json",
+        timeout=300,
+        bundle=bundle,
+        rate_hz=10.0,
+        seconds=24.0,
+        agents=32,
+        map_polygons=100,
+        can_outage_s=(8.0, 16.0),
+    )
     c, ph = r["counters"], r["can_outage_phases"]
     assert c["received"] == r["scenes"] == 240 and c["dropped"] == 0 and c["rejected"] == 0
     assert c["planned"] == 240 - 15  # the loop planned every scene, outage or not
@@ -400,13 +432,20 @@ def test_soak_at_10hz(int8_bundle, tmp_path):
 
     bundle, _ = int8_bundle
     seconds = 300 if LONG else 60
-    r = e2e.run_isolated(tmp_path / "soak.json", timeout=seconds + 300, bundle=bundle, rate_hz=10.0,
-                         seconds=seconds, agents=64, map_polygons=300)
+    r = e2e.run_isolated(
+        tmp_path / "soak.json",
+        timeout=seconds + 300,
+        bundle=bundle,
+        rate_hz=10.0,
+        seconds=seconds,
+        agents=64,
+        map_polygons=300,
+    )
     c = r["counters"]
     assert r["plans_received"] == c["planned"] == r["scenes"] - 15  # no plan lost
     assert c["received"] == r["scenes"] and c["rejected"] == 0 and c["dropped"] == 0
     assert r["can_errors"] == {} and r["can_lost_frames"] == 0
     rss = [v for _, v in r["rss_mb_over_time"]]
-    growth = max(rss[len(rss) // 4:]) - rss[len(rss) // 4]  # after warm-up allocations settle
+    growth = max(rss[len(rss) // 4 :]) - rss[len(rss) // 4]  # after warm-up allocations settle
     assert growth < 10.0, r["rss_mb_over_time"]
     (tmp_path / "soak-summary.json").write_text(json.dumps({k: r[k] for k in ("end_to_end_ms", "per_minute")}))

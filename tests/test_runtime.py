@@ -1,4 +1,5 @@
 """tiwm-runtime: bundle refusal, late router, and the loop's parts (ring, post-processing)."""
+
 from __future__ import annotations
 
 import json
@@ -7,8 +8,8 @@ import subprocess
 
 import numpy as np
 import pytest
-
 from helpers import endpoint, spawn, spawn_router, stop, wait_for, zenoh_session
+
 from tiwm.io.zenoh import messages as plan_msg
 from tiwm.io.zenoh.transport import Keys
 from tiwm.runtime.postprocess import InvalidPlan, headings, postprocess
@@ -70,8 +71,9 @@ def test_router_that_starts_after_the_runtime_is_reached(fp32_bundle):
         try:
             plans = []
             with zenoh_session(ep) as s:
-                sub = s.declare_subscriber(Keys("ego").plan, lambda smp: plans.append(
-                    plan_msg.decode_plan(smp.payload.to_bytes())))
+                sub = s.declare_subscriber(
+                    Keys("ego").plan, lambda smp: plans.append(plan_msg.decode_plan(smp.payload.to_bytes()))
+                )
                 pub = spawn("tiwm-scenes", "--zenoh", ep, "--rate", "10", "--count", "25", "--quiet")
                 assert wait_for(lambda: len(plans) >= 5, 30), "no plans reached the late router"
                 stop(pub, 20)
@@ -129,6 +131,13 @@ def test_plan_records_keep_the_newest_in_constant_memory():
         rec.append(i, 100 + i, 10.0 + i, i % 3 == 0, [i, i - 5, i - 10, i - 15], {"decode": 0.5, "encode": 7.0})
     rows = list(rec)
     assert len(rec) == 5 and [r["plan_seq"] for r in rows] == [7, 8, 9, 10, 11]
-    assert rows[-1] == {"plan_seq": 11, "scene_seq": 111, "latency_ms": 21.0, "late": False,
-                        "history_seqs": [11, 6, 1, -4], "decode": 0.5, "encode": 7.0}
+    assert rows[-1] == {
+        "plan_seq": 11,
+        "scene_seq": 111,
+        "latency_ms": 21.0,
+        "late": False,
+        "history_seqs": [11, 6, 1, -4],
+        "decode": 0.5,
+        "encode": 7.0,
+    }
     assert rec._rows.nbytes == size

@@ -1,5 +1,6 @@
 """tiwm-runtime end to end, each part its own process, CAN read by tiwm-canmon across processes
 inside a private network namespace."""
+
 from __future__ import annotations
 
 import json
@@ -10,9 +11,9 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
 from tiwm.io.bundle.manifest import load_bundle
 from tiwm.io.can.protocol import Protocol
+from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
 from tiwm.io.scene.raster import Rasterizer
 from tiwm.io.scene.schema import decode_scene
 from tiwm.io.sim.world import iter_scenes

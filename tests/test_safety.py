@@ -1,4 +1,5 @@
 """The command gate: vehicle limits, the plan check, and the gate proven on every decoded frame."""
+
 from __future__ import annotations
 
 import json
@@ -44,15 +45,18 @@ def test_docs_table_states_the_defaults_and_their_sources():
         assert source in doc and source in DEFAULTS_TOML
 
 
-@pytest.mark.parametrize("edit, message", [
-    (("decel_max_mps2 = [5.0, 5.0, 3.5]", "decel_max_mps2 = [5.0, -1.0, 3.5]"), "$.longitudinal.decel_max_mps2[1]"),
-    (("jerk_max_mps3 = [5.0, 5.0, 2.5]", "jerk_max_mps3 = [5.0, 2.5]"), "jerk_max_mps3 has 2 values for 3"),
-    (("speed_mps = [0.0, 5.0, 20.0]", "speed_mps = [0.0, 20.0, 5.0]"), "strictly increasing"),
-    (("version = 1", "version = 2"), "this build reads version 1"),
-    (("[speed]\n", "[speed]\nmin_mps = 1.0\n"), "unknown field `min_mps`"),
-    (("max_mps = 36.1", "max_mps = \"fast\""), "$.speed.max_mps"),
-    (("[lateral]", "[lateral"), "not valid TOML"),
-])
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (("decel_max_mps2 = [5.0, 5.0, 3.5]", "decel_max_mps2 = [5.0, -1.0, 3.5]"), "$.longitudinal.decel_max_mps2[1]"),
+        (("jerk_max_mps3 = [5.0, 5.0, 2.5]", "jerk_max_mps3 = [5.0, 2.5]"), "jerk_max_mps3 has 2 values for 3"),
+        (("speed_mps = [0.0, 5.0, 20.0]", "speed_mps = [0.0, 20.0, 5.0]"), "strictly increasing"),
+        (("version = 1", "version = 2"), "this build reads version 1"),
+        (("[speed]\n", "[speed]\nmin_mps = 1.0\n"), "unknown field `min_mps`"),
+        (("max_mps = 36.1", 'max_mps = "fast"'), "$.speed.max_mps"),
+        (("[lateral]", "[lateral"), "not valid TOML"),
+    ],
+)
 def test_a_bad_limits_file_names_the_field(tmp_path, edit, message):
     path = tmp_path / "limits.toml"
     assert edit[0] in DEFAULTS_TOML
@@ -118,13 +122,15 @@ def test_the_plan_check_compares_with_the_previous_plan_at_the_same_times():
 
 # --- the gate, frame by frame ------------------------------------------------------------------------
 def _gates():
-    return {fd: (Protocol(fd), CommandGate(LIMITS, Resolution(**Protocol(fd).control_resolution())))
-            for fd in (False, True)}
+    return {
+        fd: (Protocol(fd), CommandGate(LIMITS, Resolution(**Protocol(fd).control_resolution()))) for fd in (False, True)
+    }
 
 
 _value = st.one_of(st.floats(-1e4, 1e4), st.sampled_from([0.0, -75.0, 75.0, 1e9, -1e9, math.nan, math.inf]))
-_target = st.tuples(_value, _value, st.one_of(st.floats(-5, 5), st.sampled_from([0.0, 1e3, -1e3, math.nan])),
-                    st.floats(0.0, 0.35))
+_target = st.tuples(
+    _value, _value, st.one_of(st.floats(-5, 5), st.sampled_from([0.0, 1e3, -1e3, math.nan])), st.floats(0.0, 0.35)
+)
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -138,7 +144,7 @@ def test_every_decoded_control_target_respects_the_limits_and_rates(targets):
             now += dt
             cmd = gate.command(speed, accel, curvature, now)
             frame = proto.pack_control(1, "OK", cmd.speed, cmd.accel, cmd.curvature, 200.0, clamped=bool(cmd.clamped))
-            (kind, got), = rx.feed(frame.arbitration_id, frame.data)
+            ((kind, got),) = rx.feed(frame.arbitration_id, frame.data)
             assert kind == "control"
             assert got["TARGET_SPEED"] == pytest.approx(cmd.speed, abs=1e-9)
             assert got["TARGET_CURVATURE"] == pytest.approx(cmd.curvature, abs=1e-9)
@@ -203,8 +209,9 @@ def test_random_init_runtime_never_puts_a_target_beyond_the_limits_on_can(random
     why = namespace_unavailable()
     if why:
         pytest.skip(why)
-    res = run_in_namespace(f"{sys.executable} {HERE}/drivers/gate_driver.py {random_fp32_bundle} {tmp_path} 60 "
-                           "--engine cpu", timeout=300)
+    res = run_in_namespace(
+        f"{sys.executable} {HERE}/drivers/gate_driver.py {random_fp32_bundle} {tmp_path} 60 --engine cpu", timeout=300
+    )
     assert res.returncode == 0, res.stderr[-4000:]
     out = json.loads((tmp_path / "gate.json").read_text())
     events = out["canmon"]["events"]

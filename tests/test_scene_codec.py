@@ -1,4 +1,5 @@
 """Scene schema v1: round trips (hypothesis) and every class of malformed payload rejected with a reason."""
+
 from __future__ import annotations
 
 import math
@@ -9,26 +10,64 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tiwm.io.scene.schema import (MAX_AGENTS, MAX_SCENE_BYTES, Agent, Header, MapData, MapFeature, Pose, Scene, SceneError,
-                           decode_map, decode_scene, encode, points_to_bytes)
+from tiwm.io.scene.schema import (
+    MAX_AGENTS,
+    MAX_SCENE_BYTES,
+    Agent,
+    Header,
+    MapData,
+    MapFeature,
+    Pose,
+    Scene,
+    SceneError,
+    decode_map,
+    decode_scene,
+    encode,
+    points_to_bytes,
+)
 
 finite = st.floats(-1e5, 1e5, allow_nan=False, allow_infinity=False, width=32)
 angle = st.floats(-6.0, 6.0, allow_nan=False, width=32)
-agent = st.builds(Agent, id=st.integers(0, 2**40), type=st.sampled_from(["vehicle", "pedestrian", "cyclist", "other"]),
-                  x=finite, y=finite, yaw=angle, length=st.floats(0.125, 30, width=32),
-                  width=st.floats(0.125, 9, width=32), vx=st.floats(-90, 90, width=32), vy=st.floats(-90, 90, width=32))
-points = st.lists(st.tuples(finite, finite), max_size=50).map(lambda p: points_to_bytes(np.array(p, "<f4").reshape(-1, 2)))
-header = st.builds(Header, schema_version=st.just(1), vehicle_id=st.text("abcdefgh-_0123", min_size=1, max_size=20),
-                   seq=st.integers(0, 2**62), capture_time_ns=st.integers(1, 2**62),
-                   map_id=st.text("abcdef0123", min_size=1, max_size=20), map_version=st.integers(0, 1000))
-scene = st.builds(Scene, header=header, ego=st.builds(Pose, x=finite, y=finite, yaw=angle),
-                  agents=st.lists(agent, max_size=20), route=points)
+agent = st.builds(
+    Agent,
+    id=st.integers(0, 2**40),
+    type=st.sampled_from(["vehicle", "pedestrian", "cyclist", "other"]),
+    x=finite,
+    y=finite,
+    yaw=angle,
+    length=st.floats(0.125, 30, width=32),
+    width=st.floats(0.125, 9, width=32),
+    vx=st.floats(-90, 90, width=32),
+    vy=st.floats(-90, 90, width=32),
+)
+points = st.lists(st.tuples(finite, finite), max_size=50).map(
+    lambda p: points_to_bytes(np.array(p, "<f4").reshape(-1, 2))
+)
+header = st.builds(
+    Header,
+    schema_version=st.just(1),
+    vehicle_id=st.text("abcdefgh-_0123", min_size=1, max_size=20),
+    seq=st.integers(0, 2**62),
+    capture_time_ns=st.integers(1, 2**62),
+    map_id=st.text("abcdef0123", min_size=1, max_size=20),
+    map_version=st.integers(0, 1000),
+)
+scene = st.builds(
+    Scene,
+    header=header,
+    ego=st.builds(Pose, x=finite, y=finite, yaw=angle),
+    agents=st.lists(agent, max_size=20),
+    route=points,
+)
 
 
 def good_scene(**over) -> Scene:
-    s = Scene(header=Header(1, "ego", 1, 10**18, "m", 1), ego=Pose(1.0, 2.0, 0.3),
-              agents=[Agent(1, "vehicle", 5.0, 1.0, 0.0, 4.5, 2.0, 3.0, 0.0)],
-              route=points_to_bytes(np.array([[0, 0], [10, 0]], "<f4")))
+    s = Scene(
+        header=Header(1, "ego", 1, 10**18, "m", 1),
+        ego=Pose(1.0, 2.0, 0.3),
+        agents=[Agent(1, "vehicle", 5.0, 1.0, 0.0, 4.5, 2.0, 3.0, 0.0)],
+        route=points_to_bytes(np.array([[0, 0], [10, 0]], "<f4")),
+    )
     for k, v in over.items():
         setattr(s, k, v)
     return s
@@ -41,10 +80,20 @@ def test_scene_round_trip(s):
 
 
 @settings(max_examples=50, deadline=None)
-@given(st.lists(st.builds(MapFeature, id=st.integers(0, 10**6), layer=st.sampled_from(
-    ["LANE", "INTERSECTION", "STOP_LINE", "CROSSWALK"]), kind=st.just("polygon"),
-    points=st.lists(st.tuples(finite, finite), min_size=3, max_size=20).map(
-        lambda p: points_to_bytes(np.array(p, "<f4")))), max_size=10))
+@given(
+    st.lists(
+        st.builds(
+            MapFeature,
+            id=st.integers(0, 10**6),
+            layer=st.sampled_from(["LANE", "INTERSECTION", "STOP_LINE", "CROSSWALK"]),
+            kind=st.just("polygon"),
+            points=st.lists(st.tuples(finite, finite), min_size=3, max_size=20).map(
+                lambda p: points_to_bytes(np.array(p, "<f4"))
+            ),
+        ),
+        max_size=10,
+    )
+)
 def test_map_round_trip(features):
     m = MapData(1, "town", 3, features)
     assert decode_map(encode(m)) == m

@@ -1,4 +1,5 @@
 """Security: mutual TLS and access control on the Zenoh link, with the ready configs in deploy/zenoh."""
+
 from __future__ import annotations
 
 import shutil
@@ -11,6 +12,7 @@ pytest.importorskip("cryptography")
 
 from certs import make_ca, make_leaf  # noqa: E402
 from helpers import finish, free_port, spawn, stop, wait_for  # noqa: E402
+
 from tiwm.io.zenoh.transport import TransportError, make_config, open_session  # noqa: E402
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
@@ -52,8 +54,9 @@ def test_mutual_tls_refuses_clients_without_a_valid_certificate(secured):
     (root / "nocert.json5").write_text('{transport: {link: {tls: {root_ca_certificate: "certs/ca.pem"}}}}')
     with pytest.raises(TransportError):
         open_session(make_config([ep], "client", Path("nocert.json5")))
-    (root / "rogue.json5").write_text((root / "perception.json5").read_text().replace("certs/perception",
-                                                                                      "rogue/perception"))
+    (root / "rogue.json5").write_text(
+        (root / "perception.json5").read_text().replace("certs/perception", "rogue/perception")
+    )
     with pytest.raises(TransportError):
         open_session(make_config([ep], "client", Path("rogue.json5")))
     with pytest.raises(TransportError):  # plain TCP to a TLS listener
@@ -62,8 +65,10 @@ def test_mutual_tls_refuses_clients_without_a_valid_certificate(secured):
 
 def test_access_control_lets_only_perception_put_scenes_and_only_the_runtime_put_plans(secured):
     ep, _ = secured
-    sessions = {who: open_session(make_config([ep], "client", Path(f"{who}.json5")))
-                for who in ("perception", "runtime", "observer")}
+    sessions = {
+        who: open_session(make_config([ep], "client", Path(f"{who}.json5")))
+        for who in ("perception", "runtime", "observer")
+    }
     got: dict[str, list[bytes]] = {"scene": [], "plan": []}
     try:
         runtime, observer = sessions["runtime"], sessions["observer"]

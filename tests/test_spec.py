@@ -19,11 +19,22 @@ def test_presets_round_trip_json(name):
 
 def test_preset_channel_tables():
     assert [c.name for c in preset("tiwm").raster.channels] == [
-        "ego", "agents", "lane", "intersection", "stop_line", "crosswalk", "baseline"]
+        "ego",
+        "agents",
+        "lane",
+        "intersection",
+        "stop_line",
+        "crosswalk",
+        "baseline",
+    ]
     nuplan = preset("nuplan").raster.channels
     assert [c.name for c in nuplan] == ["ego", "agents", "roadmap", "baseline"]
     assert {lv.layer: lv.value for lv in nuplan[2].layers} == {
-        "LANE": 1.0, "INTERSECTION": 1.0, "STOP_LINE": 0.5, "CROSSWALK": 0.5}
+        "LANE": 1.0,
+        "INTERSECTION": 1.0,
+        "STOP_LINE": 0.5,
+        "CROSSWALK": 0.5,
+    }
 
 
 def test_spec_is_immutable():
@@ -31,13 +42,16 @@ def test_spec_is_immutable():
         preset("tiwm").tokens.count = 8
 
 
-@pytest.mark.parametrize("mutate, field", [
-    (lambda d: d["raster"].update(height="big"), "raster.height"),
-    (lambda d: d["raster"]["channels"][0].update(source="lidar"), "channels[0].source"),
-    (lambda d: d["tokens"].pop("dim"), "dim"),
-    (lambda d: d.update(version=99), "spec.version"),
-    (lambda d: d["history"].update(tolerance_s=1.0), "tolerance_s"),
-])
+@pytest.mark.parametrize(
+    "mutate, field",
+    [
+        (lambda d: d["raster"].update(height="big"), "raster.height"),
+        (lambda d: d["raster"]["channels"][0].update(source="lidar"), "channels[0].source"),
+        (lambda d: d["tokens"].pop("dim"), "dim"),
+        (lambda d: d.update(version=99), "spec.version"),
+        (lambda d: d["history"].update(tolerance_s=1.0), "tolerance_s"),
+    ],
+)
 def test_bad_spec_names_the_field(mutate, field):
     d = json.loads(preset("tiwm").to_json())
     mutate(d)

@@ -1,4 +1,5 @@
 """One stream, one source: the binding and timeline rules of tiwm.runtime.stream, unit by unit."""
+
 from __future__ import annotations
 
 import pytest
@@ -57,8 +58,12 @@ def test_a_stepped_back_clock_is_followed_once_the_old_timeline_is_silent_and_fi
     for i in range(10):
         admit(s, i, 10.0 + i * P, arrival_s=i * P)
     # the publisher's clock steps back by 3 s; its scenes keep their period and arrive at it
-    got = [admit(s, 10 + i, 7.0 + i * P, arrival_s=1.0 + i * P) if i == CONFIRM_SCENES - 1
-           else reason(s, 10 + i, 7.0 + i * P, arrival_s=1.0 + i * P) for i in range(CONFIRM_SCENES)]
+    got = [
+        admit(s, 10 + i, 7.0 + i * P, arrival_s=1.0 + i * P)
+        if i == CONFIRM_SCENES - 1
+        else reason(s, 10 + i, 7.0 + i * P, arrival_s=1.0 + i * P)
+        for i in range(CONFIRM_SCENES)
+    ]
     assert got == ["replay"] * (CONFIRM_SCENES - 1) + ["resync"] and s.counts["resync"] == 1
 
 
@@ -85,8 +90,10 @@ def test_a_restarted_counter_is_followed_as_a_restart():
     s = LiveStream()
     for i in range(5):
         admit(s, 500 + i, i * P)
-    out = [admit(s, i, 1.0 + i * P) if i == CONFIRM_SCENES - 1 else reason(s, i, 1.0 + i * P)
-           for i in range(CONFIRM_SCENES)]
+    out = [
+        admit(s, i, 1.0 + i * P) if i == CONFIRM_SCENES - 1 else reason(s, i, 1.0 + i * P)
+        for i in range(CONFIRM_SCENES)
+    ]
     assert out[:-1] == ["sequence"] * (CONFIRM_SCENES - 1) and out[-1] == "restart"
 
 

@@ -1,4 +1,5 @@
 """The synthetic world: deterministic, lane-following, car-following, stopping at stop lines."""
+
 from __future__ import annotations
 
 import math

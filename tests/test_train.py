@@ -1,4 +1,5 @@
 """tiwm-train, tiwm-eval and tiwm-viz on tiny data: resumable, seeded, data-parallel."""
+
 from __future__ import annotations
 
 import json
@@ -13,8 +14,12 @@ TINY = ["--train-scenes", "3", "--val-scenes", "1", "--val-every", "2", "--batch
 
 
 def _train(out, cache, *extra, timeout=600):
-    return subprocess.run([sys.executable, "-m", "tiwm.train.train", "--out", str(out), "--cache", str(cache),
-                           *TINY, *extra], capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "tiwm.train.train", "--out", str(out), "--cache", str(cache), *TINY, *extra],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def test_seeded_runs_reproduce_and_resume(tmp_path):
@@ -45,14 +50,21 @@ def test_stop_line_sequences_join_the_training_data(tmp_path):
     data = torch.load(tmp_path / "s" / "last.pt", weights_only=True)["meta"]["training"]["data"]
     assert "seeds 5000000..5000000 with the ego spawned 15..45 m before its stop line" in data
     assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == [
-        "stopline-tiwm-5000000-1x16.npz", "train-tiwm-0-3x16.npz", "val-tiwm-1000000-1x16.npz"]
+        "stopline-tiwm-5000000-1x16.npz",
+        "train-tiwm-0-3x16.npz",
+        "val-tiwm-1000000-1x16.npz",
+    ]
 
 
 def test_eval_and_viz(tmp_path, int8_bundle):
     bundle, _ = int8_bundle
     out = tmp_path / "eval.json"
-    res = subprocess.run([sys.executable, "-m", "tiwm.train.evaluate", "--bundle", str(bundle), "--scenes", "1",
-                          "--json", str(out)], capture_output=True, text=True, timeout=300)
+    res = subprocess.run(
+        [sys.executable, "-m", "tiwm.train.evaluate", "--bundle", str(bundle), "--scenes", "1", "--json", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert res.returncode == 0, res.stderr
     r = json.loads(out.read_text())
     assert r["windows"] == 13 and r["ade_m"] > 0 and r["fde_m"] > 0 and r["stand_still_ade_m"] > 0
@@ -66,8 +78,22 @@ def test_eval_and_viz(tmp_path, int8_bundle):
     ck = tmp_path / "ck.pt"
     save_checkpoint(ck, TIWM(preset("tiwm")), {})
     for name, frames in (("v.png", 1), ("v.gif", 2)):
-        res = subprocess.run([sys.executable, "-m", "tiwm.train.viz", "--checkpoint", str(ck), "--frames",
-                              str(frames), "--out", str(tmp_path / name)], capture_output=True, text=True, timeout=300)
+        res = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "tiwm.train.viz",
+                "--checkpoint",
+                str(ck),
+                "--frames",
+                str(frames),
+                "--out",
+                str(tmp_path / name),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert res.returncode == 0, res.stderr
         assert (tmp_path / name).stat().st_size > 20_000
 
@@ -80,11 +106,13 @@ def test_eval_situations_and_scene_bootstrap():
     t = np.arange(1, 81)[:, None] * 0.1
     standing = np.zeros((80, 2))
     driving = np.hstack([8.0 * t, np.zeros_like(t)])
-    stopping = np.hstack([np.minimum(8.0 * t - 2.0 * t ** 2, 8.0), np.zeros_like(t)])  # 8 m/s, halts at 2 s
+    stopping = np.hstack([np.minimum(8.0 * t - 2.0 * t**2, 8.0), np.zeros_like(t)])  # 8 m/s, halts at 2 s
     kinds = situations(np.stack([standing, stopping, driving]), dt_s=0.1)
-    assert {k: m.tolist() for k, m in kinds.items()} == {"standing": [True, False, False],
-                                                         "stopping": [False, True, False],
-                                                         "driving": [False, False, True]}
+    assert {k: m.tolist() for k, m in kinds.items()} == {
+        "standing": [True, False, False],
+        "stopping": [False, True, False],
+        "driving": [False, False, True],
+    }
     gt = np.zeros((4, 80, 2))
     pred = gt + np.array([1.0, 1.0, 3.0, 3.0])[:, None, None] * [1.0, 0.0]  # scene 0: 1 m off, scene 1: 3 m
     lo, hi = ade_ci95(pred, gt, scene=np.array([0, 0, 1, 1]))

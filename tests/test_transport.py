@@ -1,16 +1,24 @@
 """Real Zenoh sessions over tcp loopback: router, clients, map by query, streams, record/replay."""
+
 from __future__ import annotations
 
 import time
 
 import pytest
-
 from helpers import endpoint, finish, spawn, spawn_router, stop, wait_for, zenoh_session
-from tiwm.io.sim.recording import RecordingError, read_recording
+
 from tiwm.io.scene.schema import decode_map, decode_scene, encode
+from tiwm.io.sim.recording import RecordingError, read_recording
 from tiwm.io.sim.world import iter_scenes
-from tiwm.io.zenoh.transport import (BoundedSubscriber, Keys, MapServer, TransportError, fetch_maps, make_config,
-                               open_session)
+from tiwm.io.zenoh.transport import (
+    BoundedSubscriber,
+    Keys,
+    MapServer,
+    TransportError,
+    fetch_maps,
+    make_config,
+    open_session,
+)
 
 KEYS = Keys("ego")
 

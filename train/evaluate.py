@@ -1,4 +1,5 @@
 """tiwm-eval: ADE and FDE over 8 s on held-out synthetic scenes, for a checkpoint or a bundle."""
+
 from __future__ import annotations
 
 import argparse
@@ -8,9 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-from tiwm.io.sim.dataset import synthetic_sequences
-from tiwm.io.host.progress import Progress
 from tiwm.io.bundle.spec import Spec
+from tiwm.io.host.progress import Progress
+from tiwm.io.sim.dataset import synthetic_sequences
 
 EVAL_SEEDS_FROM = 2_000_000  # disjoint from training (0..), validation (1e6..) and int8 (3e6.., 4e6..)
 EVAL_FRAMES = 16
@@ -21,9 +22,13 @@ HALTED_MPS = 0.3  # ... and below which it has come to a halt
 
 def _metrics(pred: np.ndarray, gt: np.ndarray) -> dict:
     d = np.linalg.norm(pred - gt, axis=-1)  # [W, P]
-    return {"ade_m": float(d.mean()), "fde_m": float(d[:, -1].mean()),
-            "ade_p95_m": float(np.percentile(d.mean(axis=1), 95)), "fde_p95_m": float(np.percentile(d[:, -1], 95)),
-            "windows": int(len(d))}
+    return {
+        "ade_m": float(d.mean()),
+        "fde_m": float(d[:, -1].mean()),
+        "ade_p95_m": float(np.percentile(d.mean(axis=1), 95)),
+        "fde_p95_m": float(np.percentile(d[:, -1], 95)),
+        "windows": int(len(d)),
+    }
 
 
 def ade_ci95(pred: np.ndarray, gt: np.ndarray, scene: np.ndarray) -> tuple[float, float]:
@@ -55,10 +60,13 @@ def _bundle_predictions(bundle_dir: Path, bev: np.ndarray, engine=None) -> np.nd
     plan = engines.session(b.path("planner"), run_on, f"{b.short_hash}/planner")
     out = []
     for seq in Progress(bev, desc="predicting"):  # [T, C, H, W]: encode each frame once, plan every window
-        tokens = np.stack([enc.run(None, {"bev": seq[i: i + 1]})[0][0] for i in range(len(seq))])
+        tokens = np.stack([enc.run(None, {"bev": seq[i : i + 1]})[0][0] for i in range(len(seq))])
         f = b.spec.history.frames
-        out.append(np.stack([plan.run(None, {"tokens": tokens[k - f + 1: k + 1][None]})[0][0]
-                             for k in range(f - 1, len(seq))]))
+        out.append(
+            np.stack(
+                [plan.run(None, {"tokens": tokens[k - f + 1 : k + 1][None]})[0][0] for k in range(f - 1, len(seq))]
+            )
+        )
     return np.stack(out)
 
 
@@ -77,8 +85,12 @@ def _checkpoint_predictions(path: Path, bev: np.ndarray) -> np.ndarray:
 
     model, _ = load_checkpoint(path)
     with torch.no_grad():
-        return np.stack([windows_forward(model, torch.from_numpy(s[None]), model.spec.history.frames)[0].numpy()
-                         for s in Progress(bev, desc="predicting")])
+        return np.stack(
+            [
+                windows_forward(model, torch.from_numpy(s[None]), model.spec.history.frames)[0].numpy()
+                for s in Progress(bev, desc="predicting")
+            ]
+        )
 
 
 def evaluate(spec: Spec, predict, scenes: int, seeds_from: int = EVAL_SEEDS_FROM, limits=None, reference=None) -> dict:
@@ -88,18 +100,24 @@ def evaluate(spec: Spec, predict, scenes: int, seeds_from: int = EVAL_SEEDS_FROM
         seqs = synthetic_sequences(spec, list(range(seeds_from, seeds_from + scenes)), EVAL_FRAMES, progress=bar.update)
     f = spec.history.frames
     pred = predict(seqs.frames)  # [S, W, P, 2]
-    gate = _gate_report(pred, seqs.poses[:, f - 1:], spec.trajectory.dt_s, limits)
+    gate = _gate_report(pred, seqs.poses[:, f - 1 :], spec.trajectory.dt_s, limits)
     drift = None
     if reference is not None:
         d = np.linalg.norm(pred - reference(seqs.frames), axis=-1)
-        drift = {"mean_m": float(d.mean()), "p95_m": float(np.percentile(d, 95)), "max_m": float(d.max()),
-                 "final_mean_m": float(d[..., -1].mean())}
-    gt, valid = seqs.futures[:, f - 1:], seqs.valid[:, f - 1:]
+        drift = {
+            "mean_m": float(d.mean()),
+            "p95_m": float(np.percentile(d, 95)),
+            "max_m": float(d.max()),
+            "final_mean_m": float(d[..., -1].mean()),
+        }
+    gt, valid = seqs.futures[:, f - 1 :], seqs.valid[:, f - 1 :]
     pred, gt, scene = pred[valid], gt[valid], np.nonzero(valid)[0]
     result = _metrics(pred, gt)
     result["ade_ci95_m"] = ade_ci95(pred, gt, scene)
-    result["by_situation"] = {name: _metrics(pred[m], gt[m]) if m.any() else {"windows": 0}
-                              for name, m in situations(gt, spec.trajectory.dt_s).items()}
+    result["by_situation"] = {
+        name: _metrics(pred[m], gt[m]) if m.any() else {"windows": 0}
+        for name, m in situations(gt, spec.trajectory.dt_s).items()
+    }
     # the trivial baseline a planner must beat: stand still
     result["stand_still_ade_m"] = _metrics(np.zeros_like(gt), gt)["ade_m"]
     result["scenes"] = f"synthetic seeds {seeds_from}..{seeds_from + scenes - 1}, {EVAL_FRAMES} frames at 2 Hz"
@@ -116,8 +134,9 @@ def _gate_report(plans: np.ndarray, poses: np.ndarray, dt: float, limits) -> dic
     from tiwm.safety.limits import load_limits
     from tiwm.safety.report import gate_report
 
-    return gate_report(plans.astype(np.float64), poses, dt, limits or load_limits(),
-                       Resolution(**Protocol(False).control_resolution()))
+    return gate_report(
+        plans.astype(np.float64), poses, dt, limits or load_limits(), Resolution(**Protocol(False).control_resolution())
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -125,11 +144,19 @@ def main(argv: list[str] | None = None) -> int:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", type=Path, help="a tiwm checkpoint (needs the export extra)")
     src.add_argument("--bundle", type=Path, help="a bundle directory (fp32 or int8)")
-    p.add_argument("--scenes", type=int, default=200,
-                   help="held-out scene sequences (default 200: with 24 the 95 %% interval spans 0.7 m)")
+    p.add_argument(
+        "--scenes",
+        type=int,
+        default=200,
+        help="held-out scene sequences (default 200: with 24 the 95 %% interval spans 0.7 m)",
+    )
     p.add_argument("--json", type=Path, help="also write the figures to this JSON file")
-    p.add_argument("--vehicle-limits", type=Path, metavar="FILE", help="limits for the plan check and the "
-                   "command gate report (default: the packaged defaults)")
+    p.add_argument(
+        "--vehicle-limits",
+        type=Path,
+        metavar="FILE",
+        help="limits for the plan check and the command gate report (default: the packaged defaults)",
+    )
     from tiwm.engine import add_engine_args
 
     add_engine_args(p)  # --bundle runs on the engine the runtime would use; the drift is against ORT fp32
@@ -145,39 +172,56 @@ def main(argv: list[str] | None = None) -> int:
             spec = load_bundle(args.bundle).spec
             engine = resolve(config_from_args(args))
             ref = reference_bundle(args.bundle)
-            result = evaluate(spec, lambda bev: _bundle_predictions(args.bundle, bev, engine), args.scenes,
-                              limits=limits, reference=lambda bev: _bundle_predictions(ref, bev))
+            result = evaluate(
+                spec,
+                lambda bev: _bundle_predictions(args.bundle, bev, engine),
+                args.scenes,
+                limits=limits,
+                reference=lambda bev: _bundle_predictions(ref, bev),
+            )
             result["model"] = f"bundle {args.bundle}"
             result["engine"] = engine.describe()
         else:
             from tiwm.export.checkpoint import load_checkpoint
 
             spec = load_checkpoint(args.checkpoint)[0].spec
-            result = evaluate(spec, lambda bev: _checkpoint_predictions(args.checkpoint, bev), args.scenes,
-                              limits=limits)
+            result = evaluate(
+                spec, lambda bev: _checkpoint_predictions(args.checkpoint, bev), args.scenes, limits=limits
+            )
             result["model"] = f"checkpoint {args.checkpoint}"
     except ValueError as exc:  # BundleError, CheckpointError, SpecError, LimitsError, EngineError
         print(f"tiwm-eval: error: {exc}", file=sys.stderr)
         return 2
-    print(f"{'model':<10}{result['model']}" + (f" on {result['engine']}" if "engine" in result else "")
-          + f"\n{'scenes':<10}{result['scenes']} ({result['windows']} windows)")
+    print(
+        f"{'model':<10}{result['model']}"
+        + (f" on {result['engine']}" if "engine" in result else "")
+        + f"\n{'scenes':<10}{result['scenes']} ({result['windows']} windows)"
+    )
     lo, hi = result["ade_ci95_m"]
-    print(f"{'ADE':<10}{result['ade_m']:.3f} m (p95 {result['ade_p95_m']:.3f}; 95 % interval over scenes "
-          f"{lo:.3f}..{hi:.3f})\n"
-          f"{'FDE':<10}{result['fde_m']:.3f} m (p95 {result['fde_p95_m']:.3f})\n"
-          f"{'baseline':<10}standing still: ADE {result['stand_still_ade_m']:.3f} m")
+    print(
+        f"{'ADE':<10}{result['ade_m']:.3f} m (p95 {result['ade_p95_m']:.3f}; 95 % interval over scenes "
+        f"{lo:.3f}..{hi:.3f})\n"
+        f"{'FDE':<10}{result['fde_m']:.3f} m (p95 {result['fde_p95_m']:.3f})\n"
+        f"{'baseline':<10}standing still: ADE {result['stand_still_ade_m']:.3f} m"
+    )
     for name, m in result["by_situation"].items():  # where the error comes from
         line = f"ADE {m['ade_m']:.3f} m, FDE {m['fde_m']:.3f} m" if m["windows"] else "none"
         print(f"{name:<10}{line} ({m['windows']} windows)")
     if "drift_vs_ort_fp32" in result:
         d = result["drift_vs_ort_fp32"]
-        print(f"{'drift':<10}{d['mean_m']:.3f} m mean over all points from ONNX Runtime fp32 (p95 {d['p95_m']:.3f}, "
-              f"final point {d['final_mean_m']:.3f})")
+        print(
+            f"{'drift':<10}{d['mean_m']:.3f} m mean over all points from ONNX Runtime fp32 (p95 {d['p95_m']:.3f}, "
+            f"final point {d['final_mean_m']:.3f})"
+        )
     g = result["gate"]
-    print(f"{'check':<10}{g['plans_invalid']} of {g['plans']} plans fail the plan check "
-          f"({100 * g['invalid_share']:.1f} %){': ' + json.dumps(g['failed_checks']) if g['failed_checks'] else ''}")
-    print(f"{'gate':<10}{g['control_targets_clamped']} of {g['control_targets']} control targets clamped "
-          f"({100 * g['clamped_share']:.1f} %){': ' + json.dumps(g['clamps']) if g['clamps'] else ''}")
+    print(
+        f"{'check':<10}{g['plans_invalid']} of {g['plans']} plans fail the plan check "
+        f"({100 * g['invalid_share']:.1f} %){': ' + json.dumps(g['failed_checks']) if g['failed_checks'] else ''}"
+    )
+    print(
+        f"{'gate':<10}{g['control_targets_clamped']} of {g['control_targets']} control targets clamped "
+        f"({100 * g['clamped_share']:.1f} %){': ' + json.dumps(g['clamps']) if g['clamps'] else ''}"
+    )
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))
     return 0

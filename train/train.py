@@ -4,6 +4,7 @@ Efficiency on 2 CPU cores: a batch is a few consecutive-frame sequences; every f
 encoded once and the 4-frame windows are built from the shared token tensor (consecutive
 windows share 3 of their 4 frames). bf16 autocast where the CPU has AMX (or on a GPU).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -18,11 +19,10 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from tiwm.io.sim.dataset import RasterSequences, synthetic_sequences
-from tiwm.io.bundle.spec import DEFAULT_PRESET, PRESETS, preset
-
 from tiwm.export.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from tiwm.export.model import TIWM, ModelConfig, intent_alignment_loss, trajectory_loss
+from tiwm.io.bundle.spec import DEFAULT_PRESET, PRESETS, preset
+from tiwm.io.sim.dataset import RasterSequences, synthetic_sequences
 
 TRAIN_SEEDS_FROM = 0  # scene seeds [0, N) train; validation and evaluation use disjoint ranges
 VAL_SEEDS_FROM = 1_000_000  # tiwm-eval uses 2_000_000.. (export/evaluate.py)
@@ -66,7 +66,7 @@ def windows_forward(model: TIWM, bev: torch.Tensor, frames: int, return_all: boo
     """bev [B, T, C, H, W] -> trajectories of every window [B, T-F+1, P, 2] (each frame encoded once)."""
     b, t = bev.shape[:2]
     tokens = model.encoder(bev.flatten(0, 1)).view(b, t, model.spec.tokens.count, model.spec.tokens.dim)
-    wins = torch.stack([tokens[:, k - frames + 1: k + 1] for k in range(frames - 1, t)], dim=1)  # [B, W, F, N, D]
+    wins = torch.stack([tokens[:, k - frames + 1 : k + 1] for k in range(frames - 1, t)], dim=1)  # [B, W, F, N, D]
     out = model.planner.forward_all(wins.flatten(0, 1))
     traj = out["trajectory"].view(b, t - frames + 1, -1, 2)
     if return_all:
@@ -85,10 +85,10 @@ def evaluate_model(model: TIWM, seqs: RasterSequences, device, autocast: bool, b
     f = model.spec.history.frames
     preds, gts = [], []
     for i in range(0, len(seqs.frames), batch):
-        bev = as_float(seqs.frames[i: i + batch]).to(device)
+        bev = as_float(seqs.frames[i : i + batch]).to(device)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
             traj = windows_forward(model, bev, f).float().cpu().numpy()
-        fut, val = seqs.futures[i: i + batch, f - 1:], seqs.valid[i: i + batch, f - 1:]
+        fut, val = seqs.futures[i : i + batch, f - 1 :], seqs.valid[i : i + batch, f - 1 :]
         preds.append(traj[val])
         gts.append(fut[val])
     pred, gt = np.concatenate(preds), np.concatenate(gts)
@@ -114,8 +114,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed for weights, batches and augmentation")
     p.add_argument("--train-scenes", type=int, default=400, help="training scene sequences (seeds 0..N-1)")
     p.add_argument("--val-scenes", type=int, default=24, help="validation sequences (disjoint seeds)")
-    p.add_argument("--stop-line-scenes", type=int, default=0,
-                   help="extra training sequences whose ego starts near its stop line (stop, wait, pull away)")
+    p.add_argument(
+        "--stop-line-scenes",
+        type=int,
+        default=0,
+        help="extra training sequences whose ego starts near its stop line (stop, wait, pull away)",
+    )
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--batch", type=int, default=2, help="sequences per step (each gives 13 windows)")
     p.add_argument("--lr", type=float, default=5e-4)
@@ -160,9 +164,11 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
         init_model, init_meta = load_checkpoint(args.init, spec)
         model.load_state_dict(init_model.state_dict())
         hist = init_meta.get("history", [])
-        args.init_training = {**(init_meta.get("training") or {}),  # the manifest keeps the whole recipe
-                              "minutes": round(hist[-1]["minutes"], 1) if hist else None,
-                              "validation_ade_m_by_step": {h["step"]: round(h["val_ade_m"], 3) for h in hist}}
+        args.init_training = {
+            **(init_meta.get("training") or {}),  # the manifest keeps the whole recipe
+            "minutes": round(hist[-1]["minutes"], 1) if hist else None,
+            "validation_ade_m_by_step": {h["step"]: round(h["val_ade_m"], 3) for h in hist},
+        }
     if args.resume and last.is_file():
         state = torch.load(last, map_location="cpu", weights_only=True)
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state["state_dict"].items()})
@@ -172,15 +178,26 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
     seeds = list(range(TRAIN_SEEDS_FROM, TRAIN_SEEDS_FROM + args.train_scenes))
     data = load_or_make(spec, seeds, SEQ_LEN, args.cache, "train")
     if args.stop_line_scenes:
-        extra = load_or_make(spec, list(range(STOP_LINE_SEEDS_FROM, STOP_LINE_SEEDS_FROM + args.stop_line_scenes)),
-                             SEQ_LEN, args.cache, "stopline", ego_before_stop_m=STOP_LINE_START_M)
-        data = RasterSequences(np.concatenate([data.frames, extra.frames]), np.concatenate([data.futures, extra.futures]),
-                               np.concatenate([data.valid, extra.valid]), data.seeds + extra.seeds)
+        extra = load_or_make(
+            spec,
+            list(range(STOP_LINE_SEEDS_FROM, STOP_LINE_SEEDS_FROM + args.stop_line_scenes)),
+            SEQ_LEN,
+            args.cache,
+            "stopline",
+            ego_before_stop_m=STOP_LINE_START_M,
+        )
+        data = RasterSequences(
+            np.concatenate([data.frames, extra.frames]),
+            np.concatenate([data.futures, extra.futures]),
+            np.concatenate([data.valid, extra.valid]),
+            data.seeds + extra.seeds,
+        )
     val = load_or_make(spec, list(range(VAL_SEEDS_FROM, VAL_SEEDS_FROM + args.val_scenes)), SEQ_LEN, args.cache, "val")
     f = spec.history.frames
     shard = np.arange(rank, len(data.frames), world)
     gen = torch.Generator().manual_seed(args.seed * 1000 + rank + step)
     rng = np.random.default_rng(args.seed * 1000 + rank + step)
+
     def sched(s: int) -> float:
         # A warm start re-enters with fresh AdamW moments: ramp up before the cosine decay.
         warm = min(1.0, (s + 1) / args.warmup) if args.warmup else 1.0
@@ -192,8 +209,8 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
     while step < args.steps:
         idx = rng.choice(shard, size=args.batch, replace=False)
         bev = as_float(data.frames[idx])
-        fut = torch.from_numpy(data.futures[idx, f - 1:])
-        valid = torch.from_numpy(data.valid[idx, f - 1:])
+        fut = torch.from_numpy(data.futures[idx, f - 1 :])
+        valid = torch.from_numpy(data.valid[idx, f - 1 :])
         if args.augment:
             bev, fut = _augment_mirror(bev, fut, gen)
         bev, fut, valid = bev.to(device), fut.to(device), valid.to(device)
@@ -213,8 +230,9 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
         step += 1
         if rank == 0 and (step % args.val_every == 0 or step == args.steps):
             val_ade = evaluate_model(model, val, device, autocast)["ade_m"]
-            history.append({"step": step, "loss": float(loss), "val_ade_m": val_ade,
-                            "minutes": (time.monotonic() - t0) / 60})
+            history.append(
+                {"step": step, "loss": float(loss), "val_ade_m": val_ade, "minutes": (time.monotonic() - t0) / 60}
+            )
             _save(last, model, opt, step, history, args, autocast)
         bar.set_postfix(loss=f"{float(loss):.3f}", val_ade=f"{val_ade:.2f}")
         bar.update(1)
@@ -235,21 +253,38 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
 
 
 def _data_description(args) -> str:
-    text = (f"synthetic scenes, seeds {TRAIN_SEEDS_FROM}..{TRAIN_SEEDS_FROM + args.train_scenes - 1}, "
-            f"{SEQ_LEN} frames at 2 Hz each")
+    text = (
+        f"synthetic scenes, seeds {TRAIN_SEEDS_FROM}..{TRAIN_SEEDS_FROM + args.train_scenes - 1}, "
+        f"{SEQ_LEN} frames at 2 Hz each"
+    )
     if args.stop_line_scenes:
         lo, hi = STOP_LINE_START_M
-        text += (f"; and seeds {STOP_LINE_SEEDS_FROM}..{STOP_LINE_SEEDS_FROM + args.stop_line_scenes - 1} "
-                 f"with the ego spawned {lo:g}..{hi:g} m before its stop line")
+        text += (
+            f"; and seeds {STOP_LINE_SEEDS_FROM}..{STOP_LINE_SEEDS_FROM + args.stop_line_scenes - 1} "
+            f"with the ego spawned {lo:g}..{hi:g} m before its stop line"
+        )
     return text
 
 
 def _save(path: Path, model: TIWM, opt, step: int, history: list, args, autocast: bool) -> None:
-    meta = {"step": step, "history": history, "optimizer": opt.state_dict(),
-            "training": {"data": _data_description(args), "steps": step, "batch_sequences": args.batch,
-                         "lr": args.lr, "warmup": args.warmup, "seed": args.seed, "augment": args.augment, "intent_loss": args.intent_loss,
-                         "bf16": autocast, "processes": args.ddp,
-                         "init": args.init_training}}
+    meta = {
+        "step": step,
+        "history": history,
+        "optimizer": opt.state_dict(),
+        "training": {
+            "data": _data_description(args),
+            "steps": step,
+            "batch_sequences": args.batch,
+            "lr": args.lr,
+            "warmup": args.warmup,
+            "seed": args.seed,
+            "augment": args.augment,
+            "intent_loss": args.intent_loss,
+            "bf16": autocast,
+            "processes": args.ddp,
+            "init": args.init_training,
+        },
+    }
     tmp = path.with_suffix(".tmp")
     save_checkpoint(tmp, model, meta)
     tmp.replace(path)
@@ -274,8 +309,10 @@ def main(argv: list[str] | None = None) -> int:
     except CheckpointError as exc:
         print(f"tiwm-train: error: {exc}", file=sys.stderr)
         return 2
-    print(f"tiwm-train: step {result['step']}, validation ADE {result['ade_m']:.3f} m, FDE {result['fde_m']:.3f} m "
-          f"over {result['windows']} windows; checkpoint {args.out / 'last.pt'}")
+    print(
+        f"tiwm-train: step {result['step']}, validation ADE {result['ade_m']:.3f} m, FDE {result['fde_m']:.3f} m "
+        f"over {result['windows']} windows; checkpoint {args.out / 'last.pt'}"
+    )
     return 0
 
 

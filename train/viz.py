@@ -1,5 +1,6 @@
 """tiwm-viz: a scene's raster layers with the planned and ground-truth trajectories and the 16
 tokens' spatial attention maps (the paper's attention study), to PNG or an animated GIF."""
+
 from __future__ import annotations
 
 import argparse
@@ -8,12 +9,19 @@ from pathlib import Path
 
 import numpy as np
 
-from tiwm.io.sim.dataset import synthetic_sequences
 from tiwm.io.scene.raster import ego_to_pixel
+from tiwm.io.sim.dataset import synthetic_sequences
 
-LAYER_COLOURS = {"ego": (1.0, 0.25, 0.25), "agents": (0.2, 0.6, 1.0), "lane": (0.35, 0.35, 0.35),
-                 "roadmap": (0.35, 0.35, 0.35), "intersection": (0.5, 0.45, 0.25), "stop_line": (1.0, 0.9, 0.1),
-                 "crosswalk": (0.8, 0.8, 0.8), "baseline": (0.2, 0.9, 0.3)}
+LAYER_COLOURS = {
+    "ego": (1.0, 0.25, 0.25),
+    "agents": (0.2, 0.6, 1.0),
+    "lane": (0.35, 0.35, 0.35),
+    "roadmap": (0.35, 0.35, 0.35),
+    "intersection": (0.5, 0.45, 0.25),
+    "stop_line": (1.0, 0.9, 0.1),
+    "crosswalk": (0.8, 0.8, 0.8),
+    "baseline": (0.2, 0.9, 0.3),
+}
 
 
 PAINT_ORDER = {"map": 0, "route": 1, "agents": 2, "ego": 3}  # the map below, the ego on top
@@ -52,8 +60,10 @@ def _draw(fig, spec, raster, planned, truth, attention, title):
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="tiwm-viz", description="Render raster layers, plan, ground truth and token "
-                                "attention maps for synthetic scenes.")
+    p = argparse.ArgumentParser(
+        prog="tiwm-viz",
+        description="Render raster layers, plan, ground truth and token attention maps for synthetic scenes.",
+    )
     p.add_argument("--checkpoint", type=Path, help="default: the embedded demo model")
     p.add_argument("--seed", type=int, default=2_000_000, help="scene seed (default: the first held-out seed)")
     p.add_argument("--frame", type=int, default=6, help="frame index of the scene (>= 3)")
@@ -86,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
         tokens, attn = model.encoder.forward_with_attention(bev)
         frames = []
         for k in range(first, first + args.frames):
-            plan = model.planner(tokens[k - spec.history.frames + 1: k + 1][None])[0].numpy()
+            plan = model.planner(tokens[k - spec.history.frames + 1 : k + 1][None])[0].numpy()
             frames.append((seqs.frames[0, k], plan, seqs.futures[0, k], attn[k].numpy(), k))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     name = Path(ck).name

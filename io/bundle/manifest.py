@@ -3,6 +3,7 @@
 Both export (which writes bundles) and the runtime (which serves them) use this module,
 so the bundle format has one definition.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -74,8 +75,10 @@ def load_bundle(root: str | Path, roles: tuple[str, ...] = ("encoder", "planner"
     if not isinstance(manifest, dict) or manifest.get("format") != BUNDLE_FORMAT:
         raise BundleError(f"{mpath}: format is not {BUNDLE_FORMAT!r}")
     if manifest.get("format_version") != BUNDLE_FORMAT_VERSION:
-        raise BundleError(f"{mpath}: format_version {manifest.get('format_version')!r} is not "
-                          f"{BUNDLE_FORMAT_VERSION} (re-export the bundle with this tiwm-export)")
+        raise BundleError(
+            f"{mpath}: format_version {manifest.get('format_version')!r} is not "
+            f"{BUNDLE_FORMAT_VERSION} (re-export the bundle with this tiwm-export)"
+        )
     try:
         spec = Spec.from_dict(manifest.get("spec"))
     except SpecError as exc:
@@ -94,6 +97,8 @@ def load_bundle(root: str | Path, roles: tuple[str, ...] = ("encoder", "planner"
                 raise BundleError(f"{root}: {name} is listed in the manifest but missing")
             digest = sha256_file(fpath)
             if digest != entry.get("sha256"):
-                raise BundleError(f"{root}: {name} sha256 {digest[:12]}… does not match the manifest's "
-                                  f"{str(entry.get('sha256'))[:12]}… (file modified or corrupted)")
+                raise BundleError(
+                    f"{root}: {name} sha256 {digest[:12]}… does not match the manifest's "
+                    f"{str(entry.get('sha256'))[:12]}… (file modified or corrupted)"
+                )
     return Bundle(root=root, manifest=manifest, spec=spec)

@@ -12,6 +12,7 @@ SubjectPublicKeyInfo public), so OpenSSL can make and read them as well:
     tiwm-sign verify --pubkey signing.pub build/tiwm-int8
     tiwm-runtime --trusted-key signing.pub ...  (refuses a bundle without a valid signature)
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,7 +30,9 @@ def _crypto():
         from cryptography.hazmat.primitives import serialization
         from cryptography.hazmat.primitives.asymmetric import ed25519
     except ImportError:
-        raise BundleError("bundle signatures need the 'cryptography' package: pip install 'tiwm-edge[signing]'") from None
+        raise BundleError(
+            "bundle signatures need the 'cryptography' package: pip install 'tiwm-edge[signing]'"
+        ) from None
     return serialization, ed25519, InvalidSignature
 
 
@@ -39,11 +42,13 @@ def generate_key(key_path: Path) -> Path:
     key = ed25519.Ed25519PrivateKey.generate()
     key_path = Path(key_path)
     key_path.touch(mode=0o600, exist_ok=False)
-    key_path.write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                                           serialization.NoEncryption()))
+    key_path.write_bytes(
+        key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
+    )
     pub = key_path.with_suffix(".pub")
-    pub.write_bytes(key.public_key().public_bytes(serialization.Encoding.PEM,
-                                                  serialization.PublicFormat.SubjectPublicKeyInfo))
+    pub.write_bytes(
+        key.public_key().public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
+    )
     return pub
 
 
@@ -51,8 +56,11 @@ def _load(path: Path, private: bool):
     serialization, ed25519, _ = _crypto()
     try:
         data = Path(path).read_bytes()
-        key = (serialization.load_pem_private_key(data, password=None) if private
-               else serialization.load_pem_public_key(data))
+        key = (
+            serialization.load_pem_private_key(data, password=None)
+            if private
+            else serialization.load_pem_public_key(data)
+        )
     except (OSError, ValueError, TypeError) as exc:
         raise BundleError(f"{path}: not a readable PEM {'private' if private else 'public'} key ({exc})") from None
     expected = ed25519.Ed25519PrivateKey if private else ed25519.Ed25519PublicKey
@@ -82,15 +90,18 @@ def verify_signature(root: Path, pubkey_path: Path) -> None:
     try:
         key.verify(sig.read_bytes(), (root / MANIFEST).read_bytes())
     except invalid:
-        raise BundleError(f"{root}: the signature does not match {MANIFEST} under {pubkey_path} "
-                          "(manifest modified, or signed by another key)") from None
+        raise BundleError(
+            f"{root}: the signature does not match {MANIFEST} under {pubkey_path} "
+            "(manifest modified, or signed by another key)"
+        ) from None
     except OSError as exc:
         raise BundleError(f"{root}: {exc}") from None
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="tiwm-sign", description="Sign model bundles and verify their signatures "
-                                "(Ed25519 over manifest.json).")
+    p = argparse.ArgumentParser(
+        prog="tiwm-sign", description="Sign model bundles and verify their signatures (Ed25519 over manifest.json)."
+    )
     sub = p.add_subparsers(dest="cmd", required=True)
     k = sub.add_parser("keygen", help="make a private key and its .pub")
     k.add_argument("--key", type=Path, required=True)

@@ -4,6 +4,7 @@ It is written into every bundle's manifest.json. The runtime rasterizes by the b
 spec, never by its own defaults. Raster conventions follow nuPlan's RasterFeatureBuilder
 (see docs in io/SPEC.md).
 """
+
 from __future__ import annotations
 
 import json
@@ -99,7 +100,7 @@ class Spec(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         return json.dumps(self.to_dict(), indent=2, sort_keys=False)
 
     @classmethod
-    def from_dict(cls, data: object) -> "Spec":
+    def from_dict(cls, data: object) -> Spec:
         try:
             spec = msgspec.convert(data, cls)
         except msgspec.ValidationError as exc:
@@ -138,8 +139,14 @@ class Spec(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
 def _base_raster(channels: tuple[Channel, ...]) -> RasterSpec:
     return RasterSpec(
-        height=224, width=224, metres_per_pixel=0.5, ego_row=112, ego_col=112,
-        orientation="nuplan-heading-up", dtype="float32", value_range=(0.0, 1.0),
+        height=224,
+        width=224,
+        metres_per_pixel=0.5,
+        ego_row=112,
+        ego_col=112,
+        orientation="nuplan-heading-up",
+        dtype="float32",
+        value_range=(0.0, 1.0),
         channels=channels,
     )
 
@@ -151,8 +158,7 @@ def _make(preset: str, channels: tuple[Channel, ...]) -> Spec:
         raster=_base_raster(channels),
         history=HistorySpec(frames=4, stride_s=0.5, tolerance_s=0.05),
         tokens=TokenSpec(count=16, dim=256),
-        trajectory=TrajectorySpec(points=80, dt_s=0.1, frame="ego-newest",
-                                  axes=("x_forward", "y_left"), units="m"),
+        trajectory=TrajectorySpec(points=80, dt_s=0.1, frame="ego-newest", axes=("x_forward", "y_left"), units="m"),
     )
 
 
@@ -162,22 +168,28 @@ def _map(name: str, *layers: tuple[str, float]) -> Channel:
 
 PRESETS: dict[str, Spec] = {
     # TIWM's layer list: separate map channels.
-    "tiwm": _make("tiwm", (
-        Channel("ego", "ego"),
-        Channel("agents", "agents"),
-        _map("lane", ("LANE", 1.0)),
-        _map("intersection", ("INTERSECTION", 1.0)),
-        _map("stop_line", ("STOP_LINE", 1.0)),
-        _map("crosswalk", ("CROSSWALK", 1.0)),
-        Channel("baseline", "route"),
-    )),
+    "tiwm": _make(
+        "tiwm",
+        (
+            Channel("ego", "ego"),
+            Channel("agents", "agents"),
+            _map("lane", ("LANE", 1.0)),
+            _map("intersection", ("INTERSECTION", 1.0)),
+            _map("stop_line", ("STOP_LINE", 1.0)),
+            _map("crosswalk", ("CROSSWALK", 1.0)),
+            Channel("baseline", "route"),
+        ),
+    ),
     # nuPlan's RasterFeatureBuilder preset: [ego, agents, roadmap, baseline].
-    "nuplan": _make("nuplan", (
-        Channel("ego", "ego"),
-        Channel("agents", "agents"),
-        _map("roadmap", ("LANE", 1.0), ("INTERSECTION", 1.0), ("STOP_LINE", 0.5), ("CROSSWALK", 0.5)),
-        Channel("baseline", "route"),
-    )),
+    "nuplan": _make(
+        "nuplan",
+        (
+            Channel("ego", "ego"),
+            Channel("agents", "agents"),
+            _map("roadmap", ("LANE", 1.0), ("INTERSECTION", 1.0), ("STOP_LINE", 0.5), ("CROSSWALK", 0.5)),
+            Channel("baseline", "route"),
+        ),
+    ),
 }
 DEFAULT_PRESET = "tiwm"
 

@@ -11,6 +11,7 @@ control targets on a fixed cycle with fresh counters and CRCs, counts every bus 
 and reopens the bus with backoff. Every control target passes the command gate it is given
 (tiwm.safety.gate) between sampling the plan and packing the frame.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,8 +33,12 @@ MULTICAST_GROUP = "239.74.163.2"  # for udp_multicast, only inside a private net
 
 def add_can_args(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("CAN (python-can)")
-    g.add_argument("-i", "--interface", help="python-can interface (socketcan, udp_multicast, virtual, ...); "
-                   "default: python-can's config/environment, else virtual")
+    g.add_argument(
+        "-i",
+        "--interface",
+        help="python-can interface (socketcan, udp_multicast, virtual, ...); "
+        "default: python-can's config/environment, else virtual",
+    )
     g.add_argument("-c", "--channel", help="channel (can0, vcan0, 239.74.163.2, ...)")
     g.add_argument("--bitrate", type=int, help="nominal bitrate in bit/s (e.g. 500000)")
     g.add_argument("--fd", action="store_true", help="CAN FD: use the 64-byte message set")
@@ -70,8 +75,9 @@ def open_bus(kwargs: dict) -> can.BusABC:
 
 
 def to_message(frame: Frame, fd: bool) -> can.Message:
-    return can.Message(arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False, is_fd=fd,
-                       bitrate_switch=fd)
+    return can.Message(
+        arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False, is_fd=fd, bitrate_switch=fd
+    )
 
 
 @dataclass
@@ -108,10 +114,19 @@ class CanSender:
     and clamped: it bounds every control target before it is packed.
     """
 
-    def __init__(self, protocol: Protocol, bus_factory, status, gate, cycle_s: float = 0.1,
-                 send_timeout_s: float = 0.005,
-                 max_plan_age_s: float = 1.0, actuator_delay_s: float = 0.2, reopen_after: int = 3,
-                 backoff_s: tuple[float, float] = (0.1, 2.0)):
+    def __init__(
+        self,
+        protocol: Protocol,
+        bus_factory,
+        status,
+        gate,
+        cycle_s: float = 0.1,
+        send_timeout_s: float = 0.005,
+        max_plan_age_s: float = 1.0,
+        actuator_delay_s: float = 0.2,
+        reopen_after: int = 3,
+        backoff_s: tuple[float, float] = (0.1, 2.0),
+    ):
         self.proto = protocol
         self._bus_factory = bus_factory
         self._status = status  # callable -> dict for heartbeats
@@ -249,8 +264,15 @@ class CanSender:
         t0 = time.perf_counter()
         target = control_target(p.plan.points, p.plan.point_dt, since_capture + self.actuator_delay_s)
         cmd = self.gate.command(*target, time.monotonic())
-        frame = self.proto.pack_control(p.plan.plan_seq, p.plan.status, cmd.speed, cmd.accel, cmd.curvature,
-                                        self.actuator_delay_s * 1e3, clamped=bool(cmd.clamped))
+        frame = self.proto.pack_control(
+            p.plan.plan_seq,
+            p.plan.status,
+            cmd.speed,
+            cmd.accel,
+            cmd.curvature,
+            self.actuator_delay_s * 1e3,
+            clamped=bool(cmd.clamped),
+        )
         self.stats.control_ms.append((time.perf_counter() - t0) * 1e3)
         self._send(frame)
         self.stats.controls_sent += 1

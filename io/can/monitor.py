@@ -6,6 +6,7 @@ also checks every control target against the limits and their rates, independent
 runtime's command gate, and counts each violation. It can record with python-can's log writers
 (.blf, .asc, ...) and decode such a log offline with --replay.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,8 +32,14 @@ def _checker(path: Path | None):
 
 
 def _summary(rx: PlanReceiver, heartbeats: int, controls: int, checker) -> dict:
-    out = {"frames_ok": rx.frames_ok, "plans": rx.plans, "heartbeats": heartbeats, "controls": controls,
-           "lost_frames": rx.lost_frames, "errors": dict(sorted(rx.errors.items()))}
+    out = {
+        "frames_ok": rx.frames_ok,
+        "plans": rx.plans,
+        "heartbeats": heartbeats,
+        "controls": controls,
+        "lost_frames": rx.lost_frames,
+        "errors": dict(sorted(rx.errors.items())),
+    }
     if checker is not None:
         out["limit_checks"] = checker.checked
         out["limit_violations"] = dict(sorted(checker.violations.items()))
@@ -42,28 +49,44 @@ def _summary(rx: PlanReceiver, heartbeats: int, controls: int, checker) -> dict:
 def _describe(kind: str, value, fmt_json: bool) -> str:
     if fmt_json:
         if kind == "plan":
-            return json.dumps({"event": "plan", "plan_seq": value.plan_seq, "scene_seq": value.scene_seq,
-                               "status": value.status, "latency_ms": value.latency_ms,
-                               "points": value.points.round(2).tolist()})
+            return json.dumps(
+                {
+                    "event": "plan",
+                    "plan_seq": value.plan_seq,
+                    "scene_seq": value.scene_seq,
+                    "status": value.status,
+                    "latency_ms": value.latency_ms,
+                    "points": value.points.round(2).tolist(),
+                }
+            )
         return json.dumps({"event": kind, **{k: (float(v) if isinstance(v, float) else v) for k, v in value.items()}})
     if kind == "control":
-        return (f"control  plan {value['PLAN_SEQ']:5d} speed {value['TARGET_SPEED']:6.2f} m/s accel "
-                f"{value['TARGET_ACCEL']:6.2f} m/s^2 curvature {value['TARGET_CURVATURE']:7.4f} 1/m"
-                f"{'  CLAMPED' if value.get('CLAMPED') else ''}")
+        return (
+            f"control  plan {value['PLAN_SEQ']:5d} speed {value['TARGET_SPEED']:6.2f} m/s accel "
+            f"{value['TARGET_ACCEL']:6.2f} m/s^2 curvature {value['TARGET_CURVATURE']:7.4f} 1/m"
+            f"{'  CLAMPED' if value.get('CLAMPED') else ''}"
+        )
     if kind == "plan":
         p = value.points
-        return (f"plan {value.plan_seq:5d} scene {value.scene_seq} {value.status:<8} latency {value.latency_ms:6.1f} ms"
-                f"  p[0]=({p[0, 0]:6.2f},{p[0, 1]:6.2f})  p[39]=({p[39, 0]:6.2f},{p[39, 1]:6.2f})"
-                f"  p[79]=({p[-1, 0]:6.2f},{p[-1, 1]:6.2f}) m")
+        return (
+            f"plan {value.plan_seq:5d} scene {value.scene_seq} {value.status:<8} latency {value.latency_ms:6.1f} ms"
+            f"  p[0]=({p[0, 0]:6.2f},{p[0, 1]:6.2f})  p[39]=({p[39, 0]:6.2f},{p[39, 1]:6.2f})"
+            f"  p[79]=({p[-1, 0]:6.2f},{p[-1, 1]:6.2f}) m"
+        )
     if kind == "heartbeat" and "STATE" in value:
-        return (f"heartbeat {STATE[int(value['STATE'])]:<8} received {value['SCENES_RECEIVED']} "
-                f"rejected {value['SCENES_REJECTED']} plans {value['PLANS_SENT']}")
+        return (
+            f"heartbeat {STATE[int(value['STATE'])]:<8} received {value['SCENES_RECEIVED']} "
+            f"rejected {value['SCENES_REJECTED']} plans {value['PLANS_SENT']}"
+        )
     return ""
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="tiwm-canmon", description="Decode TIWM plans and heartbeats from a CAN bus "
-                                "or a log, checking E2E counters, CRCs and plan completeness.")
+    p = argparse.ArgumentParser(
+        prog="tiwm-canmon",
+        description="Decode TIWM plans and heartbeats from a CAN bus "
+        "or a log, checking E2E counters, CRCs and plan completeness.",
+    )
     add_can_args(p)
     p.add_argument("--log", type=Path, help="also record every frame to FILE (.blf, .asc, .log, .csv)")
     p.add_argument("--replay", type=Path, help="decode a recorded log offline instead of a live bus")
@@ -71,8 +94,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quiet", action="store_true", help="print only the final summary")
     p.add_argument("--heartbeats", action="store_true", help="print heartbeats too")
     p.add_argument("--controls", action="store_true", help="print control targets too")
-    p.add_argument("--vehicle-limits", type=Path, metavar="FILE",
-                   help="check every control target against these limits (tiwm.safety), count violations")
+    p.add_argument(
+        "--vehicle-limits",
+        type=Path,
+        metavar="FILE",
+        help="check every control target against these limits (tiwm.safety), count violations",
+    )
     p.add_argument("--duration", type=float, help="stop after S seconds")
     p.add_argument("--count", type=int, help="stop after N plans")
     args = p.parse_args(argv)
@@ -95,8 +122,9 @@ def main(argv: list[str] | None = None) -> int:
             if kind == "control":
                 value["timestamp"] = msg.timestamp
                 if checker is not None:
-                    value["violations"] = checker.feed(value["TARGET_SPEED"], value["TARGET_ACCEL"],
-                                                       value["TARGET_CURVATURE"], msg.timestamp)
+                    value["violations"] = checker.feed(
+                        value["TARGET_SPEED"], value["TARGET_ACCEL"], value["TARGET_CURVATURE"], msg.timestamp
+                    )
             if args.quiet or (kind == "heartbeat" and not args.heartbeats) or (kind == "control" and not args.controls):
                 continue
             line = _describe(kind, value, args.json)
@@ -131,8 +159,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"tiwm-canmon: error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
     summary = _summary(rx, heartbeats, controls, checker)
-    print(json.dumps({"event": "summary", **summary}) if args.json else f"tiwm-canmon: summary {json.dumps(summary)}",
-          flush=True)
+    print(
+        json.dumps({"event": "summary", **summary}) if args.json else f"tiwm-canmon: summary {json.dumps(summary)}",
+        flush=True,
+    )
     return 0
 
 

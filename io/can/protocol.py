@@ -11,6 +11,7 @@ The commit carries a CRC-32 (IEEE 802.3, zlib.crc32) over bytes 1..DLC-1 of ever
 frame of the plan, in send order, with the counter nibble (low 4 bits of byte 1) set to 0.
 A receiver accepts a plan only when every frame arrived intact and that CRC matches.
 """
+
 from __future__ import annotations
 
 import math
@@ -32,14 +33,24 @@ ENGINE = ("CPU", "OPENVINO")
 
 # Message roles per set. The layouts come from the DBC; only the names are code.
 MESSAGE_SETS = {
-    False: {"control": "TIWM_CONTROL_TARGET",
-            "heartbeat": ("TIWM_HEARTBEAT", "TIWM_HEARTBEAT_INFO", "TIWM_HEARTBEAT_CONFIG"),
-            "header": "TIWM_PLAN_HEADER", "source": "TIWM_PLAN_SOURCE", "points": "TIWM_PLAN_POINT",
-            "commit": "TIWM_PLAN_COMMIT"},
-    True: {"control": "TIWM_FD_CONTROL_TARGET", "heartbeat": ("TIWM_FD_HEARTBEAT",),
-           "header": "TIWM_FD_PLAN_HEADER", "source": None, "points": "TIWM_FD_PLAN_POINTS",
-           "commit": "TIWM_FD_PLAN_COMMIT"},
+    False: {
+        "control": "TIWM_CONTROL_TARGET",
+        "heartbeat": ("TIWM_HEARTBEAT", "TIWM_HEARTBEAT_INFO", "TIWM_HEARTBEAT_CONFIG"),
+        "header": "TIWM_PLAN_HEADER",
+        "source": "TIWM_PLAN_SOURCE",
+        "points": "TIWM_PLAN_POINT",
+        "commit": "TIWM_PLAN_COMMIT",
+    },
+    True: {
+        "control": "TIWM_FD_CONTROL_TARGET",
+        "heartbeat": ("TIWM_FD_HEARTBEAT",),
+        "header": "TIWM_FD_PLAN_HEADER",
+        "source": None,
+        "points": "TIWM_FD_PLAN_POINTS",
+        "commit": "TIWM_FD_PLAN_COMMIT",
+    },
 }
+
 
 class ProtocolError(ValueError):
     pass
@@ -127,9 +138,14 @@ class Layout:
     def _columns(self, names: tuple[str, ...]):
         if names not in self._compiled:
             f = [self.fields[n] for n in names]
-            self._compiled[names] = (np.array([x[0] for x in f]), np.array([x[1] for x in f]),
-                                     np.array([x[2] for x in f], np.int64), np.array([x[3] for x in f]),
-                                     np.array([x[4] for x in f], np.float64), np.array([x[5] for x in f], np.float64))
+            self._compiled[names] = (
+                np.array([x[0] for x in f]),
+                np.array([x[1] for x in f]),
+                np.array([x[2] for x in f], np.int64),
+                np.array([x[3] for x in f]),
+                np.array([x[4] for x in f], np.float64),
+                np.array([x[5] for x in f], np.float64),
+            )
         return self._compiled[names]
 
 
@@ -148,7 +164,7 @@ class Protocol:
         self.roles = MESSAGE_SETS[fd]
         self.msgs = {}
         for role, names in self.roles.items():
-            for name in (names if isinstance(names, tuple) else (names,)):
+            for name in names if isinstance(names, tuple) else (names,):
                 if name is not None:
                     self.msgs[name] = self.db.get_message_by_name(name)
         for msg in self.msgs.values():
@@ -165,8 +181,11 @@ class Protocol:
         self._point_scale = pts.get_signal_by_name("X" if not fd else "X00").scale
         xs = pts.get_signal_by_name("X" if not fd else "X00")
         self._point_raw_limits = (xs.minimum, xs.maximum)
-        self._fd_point_names = ("CHUNK_INDEX", "PLAN_SEQ",
-                                *(f"{a}{j:02d}" for j in range(self.points_per_frame) for a in "XY"))
+        self._fd_point_names = (
+            "CHUNK_INDEX",
+            "PLAN_SEQ",
+            *(f"{a}{j:02d}" for j in range(self.points_per_frame) for a in "XY"),
+        )
 
     # --- framing ----------------------------------------------------------------------------
     def frame(self, name: str, values: dict) -> Frame:
@@ -188,7 +207,7 @@ class Protocol:
         buf = layout.pack_many((*names, "COUNTER"), np.hstack([values, counters]))
         view, size, out = memoryview(buf), layout.length, []
         for i in range(n):
-            chunk = view[i * size: (i + 1) * size]
+            chunk = view[i * size : (i + 1) * size]
             e2e_protect(chunk, data_id)
             out.append(Frame(frame_id, bytes(chunk), name))
         return out
@@ -209,19 +228,49 @@ class Protocol:
         status = STATUS.index(plan.status)
         pts = self.quantize(plan.points)
         if not self.fd:
-            frames = [self.frame(r["header"], self._clipped(r["header"], {
-                "STATUS": status, "N_POINTS": n, "PLAN_SEQ": plan.plan_seq & 0xFFFF, "POINT_DT": plan.point_dt,
-                "LATENCY": float(plan.latency_ms)})),
-                self.frame(r["source"], {"SCENE_SEQ": plan.scene_seq & 0xFFFFF,
-                                         "CAPTURE_TIME_US": (plan.capture_time_ns // 1000) & 0xFFFFFFFF})]
+            frames = [
+                self.frame(
+                    r["header"],
+                    self._clipped(
+                        r["header"],
+                        {
+                            "STATUS": status,
+                            "N_POINTS": n,
+                            "PLAN_SEQ": plan.plan_seq & 0xFFFF,
+                            "POINT_DT": plan.point_dt,
+                            "LATENCY": float(plan.latency_ms),
+                        },
+                    ),
+                ),
+                self.frame(
+                    r["source"],
+                    {
+                        "SCENE_SEQ": plan.scene_seq & 0xFFFFF,
+                        "CAPTURE_TIME_US": (plan.capture_time_ns // 1000) & 0xFFFFFFFF,
+                    },
+                ),
+            ]
             values = np.column_stack([np.arange(n), np.full(n, plan.plan_seq & 0xFF), pts])
             frames += self.frames(r["points"], ("POINT_INDEX", "PLAN_SEQ", "X", "Y"), values)
             commit = {"PLAN_SEQ": plan.plan_seq & 0xFFFF}
         else:
-            frames = [self.frame(r["header"], self._clipped(r["header"], {
-                "STATUS": status, "N_POINTS": n, "POINT_DT": plan.point_dt, "PLAN_SEQ": plan.plan_seq & 0xFFFFFFFF,
-                "SCENE_SEQ": plan.scene_seq & 0xFFFFFFFF, "CAPTURE_TIME_US": plan.capture_time_ns // 1000,
-                "LATENCY": float(plan.latency_ms)}))]
+            frames = [
+                self.frame(
+                    r["header"],
+                    self._clipped(
+                        r["header"],
+                        {
+                            "STATUS": status,
+                            "N_POINTS": n,
+                            "POINT_DT": plan.point_dt,
+                            "PLAN_SEQ": plan.plan_seq & 0xFFFFFFFF,
+                            "SCENE_SEQ": plan.scene_seq & 0xFFFFFFFF,
+                            "CAPTURE_TIME_US": plan.capture_time_ns // 1000,
+                            "LATENCY": float(plan.latency_ms),
+                        },
+                    ),
+                )
+            ]
             k = self.points_per_frame
             chunks = math.ceil(n / k)
             values = np.zeros((chunks, 2 + 2 * k))
@@ -240,38 +289,105 @@ class Protocol:
         msg = self.msgs[self.roles["control"]]
         return {k: msg.get_signal_by_name(f"TARGET_{k.upper()}").scale for k in ("speed", "accel", "curvature")}
 
-    def pack_control(self, plan_seq: int, status: str, speed: float, accel: float, curvature: float,
-                     actuator_delay_ms: float, clamped: bool = False) -> Frame:
+    def pack_control(
+        self,
+        plan_seq: int,
+        status: str,
+        speed: float,
+        accel: float,
+        curvature: float,
+        actuator_delay_ms: float,
+        clamped: bool = False,
+    ) -> Frame:
         name = self.roles["control"]
-        values = {"STATUS": STATUS.index(status), "PLAN_SEQ": plan_seq & (0xFFFFFFFF if self.fd else 0xFF),
-                  "TARGET_SPEED": float(speed), "TARGET_ACCEL": float(accel), "TARGET_CURVATURE": float(curvature),
-                  "CLAMPED": int(clamped)}
+        values = {
+            "STATUS": STATUS.index(status),
+            "PLAN_SEQ": plan_seq & (0xFFFFFFFF if self.fd else 0xFF),
+            "TARGET_SPEED": float(speed),
+            "TARGET_ACCEL": float(accel),
+            "TARGET_CURVATURE": float(curvature),
+            "CLAMPED": int(clamped),
+        }
         if self.fd:
             values["ACTUATOR_DELAY"] = float(actuator_delay_ms)
         return self.frame(name, self._clipped(name, values))
 
-    def pack_heartbeat(self, state: str, received: int, rejected: int, plans_sent: int, deadline_misses: int,
-                       bundle_hash: str, precision: str, uptime_s: float, gate_clamps: int = 0,
-                       limits_hash: str = "", source_conflict: bool = False, engine: str = "CPU") -> list[Frame]:
-        common = {"STATE": STATE.index(state), "BUNDLE_HASH": int(bundle_hash[:8] or "0", 16),
-                  "PRECISION": PRECISION.index(precision), "LIMITS_HASH": int(limits_hash[:8] or "0", 16),
-                  "SOURCE_CONFLICT": int(source_conflict), "ENGINE": ENGINE.index(engine)}
+    def pack_heartbeat(
+        self,
+        state: str,
+        received: int,
+        rejected: int,
+        plans_sent: int,
+        deadline_misses: int,
+        bundle_hash: str,
+        precision: str,
+        uptime_s: float,
+        gate_clamps: int = 0,
+        limits_hash: str = "",
+        source_conflict: bool = False,
+        engine: str = "CPU",
+    ) -> list[Frame]:
+        common = {
+            "STATE": STATE.index(state),
+            "BUNDLE_HASH": int(bundle_hash[:8] or "0", 16),
+            "PRECISION": PRECISION.index(precision),
+            "LIMITS_HASH": int(limits_hash[:8] or "0", 16),
+            "SOURCE_CONFLICT": int(source_conflict),
+            "ENGINE": ENGINE.index(engine),
+        }
         if self.fd:
             m = 0xFFFFFFFF
             name = self.roles["heartbeat"][0]
-            return [self.frame(name, self._clipped(name, {
-                **common, "SCENES_RECEIVED": received & m, "SCENES_REJECTED": rejected & m,
-                "PLANS_SENT": plans_sent & m, "DEADLINE_MISSES": deadline_misses & m, "UPTIME": float(uptime_s),
-                "GATE_CLAMPS": gate_clamps & m, "SOURCE_CONFLICT": common["SOURCE_CONFLICT"],
-                "ENGINE": common["ENGINE"]}))]
+            return [
+                self.frame(
+                    name,
+                    self._clipped(
+                        name,
+                        {
+                            **common,
+                            "SCENES_RECEIVED": received & m,
+                            "SCENES_REJECTED": rejected & m,
+                            "PLANS_SENT": plans_sent & m,
+                            "DEADLINE_MISSES": deadline_misses & m,
+                            "UPTIME": float(uptime_s),
+                            "GATE_CLAMPS": gate_clamps & m,
+                            "SOURCE_CONFLICT": common["SOURCE_CONFLICT"],
+                            "ENGINE": common["ENGINE"],
+                        },
+                    ),
+                )
+            ]
         m = 0xFFFF
         hb, info, config = self.roles["heartbeat"]
-        return [self.frame(hb, {"STATE": common["STATE"], "SCENES_RECEIVED": received & m,
-                                "SCENES_REJECTED": rejected & m, "PLANS_SENT": plans_sent & m}),
-                self.frame(info, {"PRECISION": common["PRECISION"], "FD": 0, "DEADLINE_MISSES": deadline_misses & m,
-                                  "BUNDLE_HASH": common["BUNDLE_HASH"]}),
-                self.frame(config, {"GATE_CLAMPS": gate_clamps & m, "LIMITS_HASH": common["LIMITS_HASH"],
-                                    "SOURCE_CONFLICT": common["SOURCE_CONFLICT"], "ENGINE": common["ENGINE"]})]
+        return [
+            self.frame(
+                hb,
+                {
+                    "STATE": common["STATE"],
+                    "SCENES_RECEIVED": received & m,
+                    "SCENES_REJECTED": rejected & m,
+                    "PLANS_SENT": plans_sent & m,
+                },
+            ),
+            self.frame(
+                info,
+                {
+                    "PRECISION": common["PRECISION"],
+                    "FD": 0,
+                    "DEADLINE_MISSES": deadline_misses & m,
+                    "BUNDLE_HASH": common["BUNDLE_HASH"],
+                },
+            ),
+            self.frame(
+                config,
+                {
+                    "GATE_CLAMPS": gate_clamps & m,
+                    "LIMITS_HASH": common["LIMITS_HASH"],
+                    "SOURCE_CONFLICT": common["SOURCE_CONFLICT"],
+                    "ENGINE": common["ENGINE"],
+                },
+            ),
+        ]
 
 
 def plan_crc(frames: list[Frame]) -> int:
@@ -405,8 +521,9 @@ class PlanReceiver:
             self._pending = None
             n = int(pending.header["N_POINTS"])
             mask = 0xFFFFFFFF if self.proto.fd else 0xFFFF
-            if values["PLAN_SEQ"] != pending.header["PLAN_SEQ"] & mask or any(i not in pending.points
-                                                                              for i in range(n)):
+            if values["PLAN_SEQ"] != pending.header["PLAN_SEQ"] & mask or any(
+                i not in pending.points for i in range(n)
+            ):
                 self._error("incomplete")
                 return []
             if values["PLAN_CRC"] != plan_crc([Frame(0, d, "") for d in pending.frames]):
@@ -415,12 +532,16 @@ class PlanReceiver:
             h = pending.header
             src = pending.source or h
             self.plans += 1
-            plan = ReceivedPlan(plan_seq=int(h["PLAN_SEQ"]), status=STATUS[int(h["STATUS"])],
-                                points=np.array([pending.points[i] for i in range(n)], np.float64).reshape(n, 2),
-                                point_dt=float(h["POINT_DT"]), latency_ms=float(h["LATENCY"]),
-                                scene_seq=int(src["SCENE_SEQ"]) if "SCENE_SEQ" in src else None,
-                                capture_time_us=int(src["CAPTURE_TIME_US"]) if "CAPTURE_TIME_US" in src else None,
-                                timestamp=timestamp)
+            plan = ReceivedPlan(
+                plan_seq=int(h["PLAN_SEQ"]),
+                status=STATUS[int(h["STATUS"])],
+                points=np.array([pending.points[i] for i in range(n)], np.float64).reshape(n, 2),
+                point_dt=float(h["POINT_DT"]),
+                latency_ms=float(h["LATENCY"]),
+                scene_seq=int(src["SCENE_SEQ"]) if "SCENE_SEQ" in src else None,
+                capture_time_us=int(src["CAPTURE_TIME_US"]) if "CAPTURE_TIME_US" in src else None,
+                timestamp=timestamp,
+            )
             return [("plan", plan)]
         return []
 
@@ -443,8 +564,9 @@ def frame_time_s(dlc: int, fd: bool, bitrate: int, data_bitrate: int) -> float:
     return 29 / bitrate + data_phase / data_bitrate
 
 
-def bus_load(fd: bool, replan_hz: float, bitrate: int = 500_000, data_bitrate: int = 2_000_000,
-             points: int = 80, db=None) -> dict:
+def bus_load(
+    fd: bool, replan_hz: float, bitrate: int = 500_000, data_bitrate: int = 2_000_000, points: int = 80, db=None
+) -> dict:
     """Bus utilisation of the protocol at a replanning rate (heartbeat and control at their DBC cycles)."""
     proto = Protocol(fd, db)
     r = proto.roles
@@ -456,5 +578,12 @@ def bus_load(fd: bool, replan_hz: float, bitrate: int = 500_000, data_bitrate: i
     plan_frames += [r["points"]] * math.ceil(points / proto.points_per_frame) + [r["commit"]]
     plan_s = sum(frame_time_s(proto.msgs[n].length, fd, bitrate, data_bitrate) for n in plan_frames)
     busy += replan_hz * plan_s
-    return {"fd": fd, "replan_hz": replan_hz, "bitrate": bitrate, "data_bitrate": data_bitrate if fd else None,
-            "frames_per_plan": len(plan_frames), "plan_ms": plan_s * 1e3, "load": busy}
+    return {
+        "fd": fd,
+        "replan_hz": replan_hz,
+        "bitrate": bitrate,
+        "data_bitrate": data_bitrate if fd else None,
+        "frames_per_plan": len(plan_frames),
+        "plan_ms": plan_s * 1e3,
+        "load": busy,
+    }

@@ -1,6 +1,7 @@
 """A private network namespace where only loopback exists, for udp_multicast CAN across
 processes (it must never leave the machine), and a probe for a TCP listener on loopback.
 Used by the demo, the benchmark's end-to-end harness and the tests."""
+
 from __future__ import annotations
 
 import shlex
@@ -21,11 +22,13 @@ def namespace_unavailable() -> str | None:
     return None if res.returncode == 0 else f"cannot create a network namespace: {res.stderr.strip()[:200]}"
 
 
-def run_in_namespace(script: str, timeout: float = 120, env: dict | None = None,
-                     capture: bool = True) -> subprocess.CompletedProcess:
+def run_in_namespace(
+    script: str, timeout: float = 120, env: dict | None = None, capture: bool = True
+) -> subprocess.CompletedProcess:
     """Run a bash script in a fresh namespace set up as above."""
-    return subprocess.run(["unshare", "-n", "bash", "-c", SETUP + script], capture_output=capture, text=True,
-                          timeout=timeout, env=env)
+    return subprocess.run(
+        ["unshare", "-n", "bash", "-c", SETUP + script], capture_output=capture, text=True, timeout=timeout, env=env
+    )
 
 
 def command(args: list[str]) -> str:

@@ -3,6 +3,7 @@
 (Named for the process, not for DBC signals.) Thread names show in `top -H`, `ps -L` and
 /proc/<pid>/task/*/comm, so the benchmark can say which thread spends the CPU.
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -34,6 +35,7 @@ def name_thread(name: str) -> None:
 
 def named(target, name: str):
     """`target` wrapped to name its thread first: threading.Thread(target=named(fn, "tiwm-x"))."""
+
     def run(*args, **kwargs):
         name_thread(name)
         return target(*args, **kwargs)

@@ -3,6 +3,7 @@
 tqdm's `\\r` updates turn a log file into dozens of overwritten lines per bar, so off a terminal
 a bar prints nothing while it runs and one line when it closes: what it counted, in how long.
 """
+
 from __future__ import annotations
 
 import sys
@@ -10,8 +11,7 @@ import time
 
 
 class Progress:
-    def __init__(self, iterable=None, total: int | None = None, desc: str = "", enabled: bool = True,
-                 initial: int = 0):
+    def __init__(self, iterable=None, total: int | None = None, desc: str = "", enabled: bool = True, initial: int = 0):
         self.iterable, self.total, self.desc, self.n = iterable, total, desc, initial
         self.enabled = enabled
         self.postfix: dict = {}
@@ -20,8 +20,13 @@ class Progress:
         if enabled and sys.stderr.isatty():
             from tqdm import tqdm
 
-            self._bar = tqdm(total=total if total is not None else _len(iterable), desc=desc, leave=False,
-                             dynamic_ncols=True, initial=initial)
+            self._bar = tqdm(
+                total=total if total is not None else _len(iterable),
+                desc=desc,
+                leave=False,
+                dynamic_ncols=True,
+                initial=initial,
+            )
 
     def update(self, n: int = 1) -> None:
         self.n += n
@@ -45,8 +50,9 @@ class Progress:
         elif self.enabled and self.desc:
             of = f" of {self.total}" if self.total else ""
             extra = "".join(f", {k} {v}" for k, v in self.postfix.items())
-            print(f"{self.desc}: {self.n}{of} in {time.monotonic() - self._t0:.1f} s{extra}", file=sys.stderr,
-                  flush=True)
+            print(
+                f"{self.desc}: {self.n}{of} in {time.monotonic() - self._t0:.1f} s{extra}", file=sys.stderr, flush=True
+            )
         self.enabled = False
 
     def __enter__(self):

@@ -11,6 +11,7 @@ images, so layers are drawn in uint8 and scaled to the channel's value.
 The static map is drawn once per map into a world-frame layer stack (2x the raster's
 resolution) and warped into each frame's ego frame with one cv2.warpAffine.
 """
+
 from __future__ import annotations
 
 import math
@@ -18,8 +19,8 @@ import math
 import cv2
 import numpy as np
 
-from tiwm.io.scene.schema import MapData, Scene, points_from_bytes
 from tiwm.io.bundle.spec import MAP_LAYERS, RasterSpec, Spec
+from tiwm.io.scene.schema import MapData, Scene, points_from_bytes
 
 SHIFT = 4  # sub-pixel bits for cv2 drawing
 _SCALE = float(1 << SHIFT)
@@ -50,8 +51,9 @@ def _box_corners(x, y, yaw, length, width) -> np.ndarray:
     local = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]], dtype=np.float64)
     dx = local[None, :, 0] * hl[:, None]
     dy = local[None, :, 1] * hw[:, None]
-    return np.stack([x[:, None] + c[:, None] * dx - s[:, None] * dy,
-                     y[:, None] + s[:, None] * dx + c[:, None] * dy], axis=2)
+    return np.stack(
+        [x[:, None] + c[:, None] * dx - s[:, None] * dy, y[:, None] + s[:, None] * dx + c[:, None] * dy], axis=2
+    )
 
 
 class MapLayers:
@@ -95,9 +97,14 @@ class MapLayers:
         wx[2] += ex - self.origin[0]
         wy[2] += ey - self.origin[1]
         m = np.stack([wx, wy]) / self.res
-        return cv2.warpAffine(self.layers, m.astype(np.float64), (raster.width, raster.height),
-                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
-                              borderValue=0)
+        return cv2.warpAffine(
+            self.layers,
+            m.astype(np.float64),
+            (raster.width, raster.height),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        )
 
 
 class Rasterizer:
@@ -112,8 +119,13 @@ class Rasterizer:
         w_px = int(r.ego_width_m / r.metres_per_pixel)
         front_px = int((r.ego_length_m - r.ego_rear_m) / r.metres_per_pixel)
         rear_px = int(r.ego_rear_m / r.metres_per_pixel)
-        cv2.rectangle(self._ego, (r.ego_col - w_px // 2, r.ego_row - front_px),
-                      (r.ego_col + w_px // 2, r.ego_row + rear_px), 255, -1)
+        cv2.rectangle(
+            self._ego,
+            (r.ego_col - w_px // 2, r.ego_row - front_px),
+            (r.ego_col + w_px // 2, r.ego_row + rear_px),
+            255,
+            -1,
+        )
 
     def set_map(self, map_data: MapData | None) -> None:
         if map_data is None:

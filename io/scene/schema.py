@@ -5,6 +5,7 @@ MapData message (served by a Zenoh queryable) and is cached by map id and versio
 Decoding validates types (msgspec), then finiteness, ranges, counts and order; every failure
 raises one SceneError carrying a reason code and the path of the bad field.
 """
+
 from __future__ import annotations
 
 import math

@@ -1,5 +1,6 @@
 """tiwm-scenes (publish a synthetic or recorded scene stream and serve its map) and
 tiwm-record (save a live scene stream to a file)."""
+
 from __future__ import annotations
 
 import argparse
@@ -9,10 +10,18 @@ from pathlib import Path
 
 import zenoh
 
-from tiwm.io.sim.recording import RecordingError, RecordingWriter, read_recording
-from tiwm.io.scene.schema import SceneError, decode_map, decode_scene, encode
 from tiwm.io.host.process import stop_event
-from tiwm.io.zenoh.transport import Keys, MapServer, TransportError, add_zenoh_args, config_from_args, fetch_maps, open_session
+from tiwm.io.scene.schema import SceneError, decode_map, decode_scene, encode
+from tiwm.io.sim.recording import RecordingError, RecordingWriter, read_recording
+from tiwm.io.zenoh.transport import (
+    Keys,
+    MapServer,
+    TransportError,
+    add_zenoh_args,
+    config_from_args,
+    fetch_maps,
+    open_session,
+)
 
 
 def _served_map(session, key_expr: str, key: tuple[str, int]) -> bytes | None:
@@ -53,8 +62,11 @@ def _publish(session, keys: Keys, map_payload: bytes, items, args, stop) -> int:
     server = MapServer(session, keys.map, map_payload)
     pub = session.declare_publisher(keys.scene)
     if args.wait > 0 and not _wait_for_subscribers(pub, stop, args.wait):
-        print(f"tiwm-scenes: no subscriber on {keys.scene} after {args.wait:g} s; publishing anyway",
-              file=sys.stderr, flush=True)
+        print(
+            f"tiwm-scenes: no subscriber on {keys.scene} after {args.wait:g} s; publishing anyway",
+            file=sys.stderr,
+            flush=True,
+        )
     sent, t0 = 0, time.monotonic()
     try:
         for offset_s, payload in items:
@@ -76,8 +88,11 @@ def _publish(session, keys: Keys, map_payload: bytes, items, args, stop) -> int:
 
 
 def scenes_main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="tiwm-scenes", description="Publish a synthetic (or recorded) scene stream "
-                                "on tiwm/<vehicle>/scene and serve its map on tiwm/<vehicle>/map.")
+    p = argparse.ArgumentParser(
+        prog="tiwm-scenes",
+        description="Publish a synthetic (or recorded) scene stream "
+        "on tiwm/<vehicle>/scene and serve its map on tiwm/<vehicle>/map.",
+    )
     add_zenoh_args(p)
     p.add_argument("--rate", type=float, default=10.0, help="scenes per second; must divide 20 (default 10)")
     p.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
@@ -86,10 +101,18 @@ def scenes_main(argv: list[str] | None = None) -> int:
     p.add_argument("--map-polygons", type=int, default=300, help="approximate map polygon count (default 300)")
     p.add_argument("--replay", type=Path, metavar="FILE", help="play a tiwm-record file instead of synthesizing")
     p.add_argument("--speed", type=float, default=1.0, help="replay speed factor (default 1.0: recorded rate)")
-    p.add_argument("--retime", action="store_true", help="replay with capture times moved to now (each scene "
-                   "re-encoded), so that a runtime's --max-scene-age-ms accepts them; default: the payloads as recorded")
-    p.add_argument("--wait", type=float, default=5.0, help="seconds to wait for a subscriber before the first "
-                   "scene (default 5; 0 disables)")
+    p.add_argument(
+        "--retime",
+        action="store_true",
+        help="replay with capture times moved to now (each scene "
+        "re-encoded), so that a runtime's --max-scene-age-ms accepts them; default: the payloads as recorded",
+    )
+    p.add_argument(
+        "--wait",
+        type=float,
+        default=5.0,
+        help="seconds to wait for a subscriber before the first scene (default 5; 0 disables)",
+    )
     p.add_argument("--linger", type=float, default=0.5, help="seconds to keep serving the map after the last scene")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
@@ -112,9 +135,15 @@ def scenes_main(argv: list[str] | None = None) -> int:
             from tiwm.io.sim.world import iter_scenes
 
             vehicles = max(0, args.agents - args.agents // 4)
-            world, gen = iter_scenes(args.seed, args.rate, args.vehicle, vehicles=vehicles,
-                                     pedestrians=args.agents - vehicles, map_polygons=args.map_polygons,
-                                     base_time_ns=time.time_ns())
+            world, gen = iter_scenes(
+                args.seed,
+                args.rate,
+                args.vehicle,
+                vehicles=vehicles,
+                pedestrians=args.agents - vehicles,
+                map_polygons=args.map_polygons,
+                base_time_ns=time.time_ns(),
+            )
             map_payload = encode(world.to_message())
             items = ((i / args.rate, encode(scene)) for i, scene in enumerate(gen))
         session = open_session(config_from_args(args))
@@ -130,8 +159,11 @@ def scenes_main(argv: list[str] | None = None) -> int:
 
 
 def record_main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="tiwm-record", description="Save the live scene stream of a vehicle, with "
-                                "its map, to a file that tiwm-scenes --replay and calibration read.")
+    p = argparse.ArgumentParser(
+        prog="tiwm-record",
+        description="Save the live scene stream of a vehicle, with "
+        "its map, to a file that tiwm-scenes --replay and calibration read.",
+    )
     add_zenoh_args(p)
     p.add_argument("--out", type=Path, required=True, help="recording file to write")
     p.add_argument("--count", type=int, help="stop after N scenes")
@@ -180,6 +212,9 @@ def record_main(argv: list[str] | None = None) -> int:
     finally:
         sub.close()
         session.close()
-    print(f"tiwm-record: wrote {scenes} scenes and {len(maps_seen)} map(s) to {args.out} "
-          f"({rejected} rejected, {sub.dropped} dropped)", flush=True)
+    print(
+        f"tiwm-record: wrote {scenes} scenes and {len(maps_seen)} map(s) to {args.out} "
+        f"({rejected} rejected, {sub.dropped} dropped)",
+        flush=True,
+    )
     return 0

@@ -2,14 +2,15 @@
 evaluation and training. Each frame is drawn in its own ego frame at its capture time
 (the token-caching contract), exactly as the runtime draws it.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
 
-from tiwm.io.scene.raster import Rasterizer
 from tiwm.io.bundle.spec import Spec
+from tiwm.io.scene.raster import Rasterizer
 from tiwm.io.sim.world import generate
 
 
@@ -26,9 +27,16 @@ class RasterSequences:
         """Every history window of `frames` frames: (bev [W, F, C, H, W], future [W, P, 2], valid [W])."""
         s, t = self.frames.shape[:2]
         idx = [(i, j) for i in range(s) for j in range(frames - 1, t)]
-        bev = np.stack([self.frames[i, j - frames + 1: j + 1] for i, j in idx]) if idx else np.zeros(
-            (0, frames, *self.frames.shape[2:]), np.float32)
-        fut = np.stack([self.futures[i, j] for i, j in idx]) if idx else np.zeros((0,) + self.futures.shape[2:], np.float32)
+        bev = (
+            np.stack([self.frames[i, j - frames + 1 : j + 1] for i, j in idx])
+            if idx
+            else np.zeros((0, frames, *self.frames.shape[2:]), np.float32)
+        )
+        fut = (
+            np.stack([self.futures[i, j] for i, j in idx])
+            if idx
+            else np.zeros((0,) + self.futures.shape[2:], np.float32)
+        )
         val = np.array([self.valid[i, j] for i, j in idx], bool)
         return bev, fut, val
 

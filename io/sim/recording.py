@@ -5,6 +5,7 @@ msgpack Record. The first record is the header (kind "header"); every other one 
 original wire payload (a Scene or a MapData) with its arrival time relative to the start, so a
 recording replays byte for byte and is also valid calibration input.
 """
+
 from __future__ import annotations
 
 import struct
@@ -76,7 +77,7 @@ def read_recording(path: str | Path) -> tuple[Record, list[Record]]:
         if n > MAX_RECORD_BYTES or pos + 4 + n > len(data):
             raise RecordingError(f"{path}: truncated or oversized record at byte {pos}")
         try:
-            records.append(_dec.decode(data[pos + 4: pos + 4 + n]))
+            records.append(_dec.decode(data[pos + 4 : pos + 4 + n]))
         except msgspec.MsgspecError as exc:
             raise RecordingError(f"{path}: malformed record at byte {pos}: {exc}") from None
         pos += 4 + n

@@ -6,6 +6,7 @@ following and stop at stop lines; pedestrians walk the crosswalks; the ego is ve
 and follows its route. The world is simulated at 20 Hz, so it can be sampled at any rate
 that divides 20 Hz; every sample carries the ego's true 80-point future in its ego frame.
 """
+
 from __future__ import annotations
 
 import math
@@ -45,6 +46,7 @@ def _normals(points: np.ndarray) -> np.ndarray:
 @dataclass
 class Path:
     """A lane-following path with arc length, heading and curvature speed limits."""
+
     points: np.ndarray  # [K, 2] at ~1 m spacing
     stop_s: float  # arc length of the stop line (inf: none)
     box_s: tuple[float, float]  # arc length interval inside the intersection box
@@ -68,8 +70,11 @@ class Path:
 
     def at(self, s: float) -> tuple[float, float, float]:
         s = min(max(s, 0.0), self.length)
-        return (float(np.interp(s, self.s, self.points[:, 0])), float(np.interp(s, self.s, self.points[:, 1])),
-                float(np.interp(s, self.s, self.heading)))
+        return (
+            float(np.interp(s, self.s, self.points[:, 0])),
+            float(np.interp(s, self.s, self.points[:, 1])),
+            float(np.interp(s, self.s, self.heading)),
+        )
 
     def speed_limit(self, s: float) -> float:
         return float(np.interp(s, self.s, self.vmax))
@@ -96,12 +101,16 @@ class WorldMap:
                 self.conflicts[i, j] = i == j or d.min() < 3.0
 
     def to_message(self, version: int = 1) -> MapData:
-        return MapData(schema_version=SCHEMA_VERSION, map_id=self.map_id, map_version=version,
-                       features=self.features)
+        return MapData(schema_version=SCHEMA_VERSION, map_id=self.map_id, map_version=version, features=self.features)
 
 
-def build_map(rng: np.random.Generator, map_polygons: int = 300, lanes_per_dir: int = 2,
-              lane_width: float = 3.5, arm_length: float = 150.0) -> WorldMap:
+def build_map(
+    rng: np.random.Generator,
+    map_polygons: int = 300,
+    lanes_per_dir: int = 2,
+    lane_width: float = 3.5,
+    arm_length: float = 150.0,
+) -> WorldMap:
     """An all-way-stop intersection; arms curve after 25 m. ~map_polygons polygons in all."""
     k, w = lanes_per_dir, lane_width
     half = k * w  # intersection box half-size
@@ -113,8 +122,12 @@ def build_map(rng: np.random.Generator, map_polygons: int = 300, lanes_per_dir: 
         s = np.arange(0.0, arm_length + 1e-9, 1.0)
         psi = theta + kappa * np.maximum(0.0, s - 25.0)
         steps = np.stack([np.cos(psi), np.sin(psi)], axis=1)
-        centre = np.concatenate([[[half * math.cos(theta), half * math.sin(theta)]],
-                                 half * np.array([[math.cos(theta), math.sin(theta)]]) + np.cumsum(steps[:-1], axis=0)])
+        centre = np.concatenate(
+            [
+                [[half * math.cos(theta), half * math.sin(theta)]],
+                half * np.array([[math.cos(theta), math.sin(theta)]]) + np.cumsum(steps[:-1], axis=0),
+            ]
+        )
         arms.append(centre)
     fixed = 1 + 4 + 4 * k  # intersection, crosswalks, stop lines
     per_lane = max(1, math.ceil((map_polygons - fixed) / (4 * 2 * k)))
@@ -147,12 +160,23 @@ def build_map(rng: np.random.Generator, map_polygons: int = 300, lanes_per_dir: 
         theta = a * math.pi / 2
         u = np.array([math.cos(theta), math.sin(theta)])
         v = np.array([-u[1], u[0]])
-        poly("CROSSWALK", np.array([u * cw_in - v * half, u * cw_out - v * half, u * cw_out + v * half,
-                                    u * cw_in + v * half]))
+        poly(
+            "CROSSWALK",
+            np.array([u * cw_in - v * half, u * cw_out - v * half, u * cw_out + v * half, u * cw_in + v * half]),
+        )
         for i in range(k):  # inbound lanes lie on the arm's left (+v) side
             lo, hi = i * w + 0.15, (i + 1) * w - 0.15
-            poly("STOP_LINE", np.array([u * stop_at + v * lo, u * (stop_at + 0.5) + v * lo,
-                                        u * (stop_at + 0.5) + v * hi, u * stop_at + v * hi]))
+            poly(
+                "STOP_LINE",
+                np.array(
+                    [
+                        u * stop_at + v * lo,
+                        u * (stop_at + 0.5) + v * lo,
+                        u * (stop_at + 0.5) + v * hi,
+                        u * stop_at + v * hi,
+                    ]
+                ),
+            )
     paths = []
     for a in range(4):
         for i in range(k):
@@ -168,15 +192,20 @@ def build_map(rng: np.random.Generator, map_polygons: int = 300, lanes_per_dir: 
                 chord = np.linalg.norm(p3 - p0)
                 tt = np.linspace(0, 1, max(8, int(chord * 1.5)))[:, None]
                 c1, c2 = p0 + d0 * chord * 0.45, p3 - d3 * chord * 0.45
-                conn = (1 - tt) ** 3 * p0 + 3 * (1 - tt) ** 2 * tt * c1 + 3 * (1 - tt) * tt ** 2 * c2 + tt ** 3 * p3
+                conn = (1 - tt) ** 3 * p0 + 3 * (1 - tt) ** 2 * tt * c1 + 3 * (1 - tt) * tt**2 * c2 + tt**3 * p3
                 pts = _resample(np.concatenate([lane_in[:-1], conn, lane_out[1:]]), 1.0)
                 path = Path(pts, 0.0, (0.0, 0.0))
                 s_in = float(path.s[np.argmin(np.linalg.norm(pts - p0, axis=1))])
                 s_out = float(path.s[np.argmin(np.linalg.norm(pts - p3, axis=1))])
                 path.stop_s, path.box_s = s_in - (stop_at - half), (s_in, s_out)
                 paths.append(path)
-    return WorldMap(map_id=f"synth-{int(rng.integers(1 << 30)):08x}", features=features, paths=paths,
-                    box_half=half, extent=arm_length + half)
+    return WorldMap(
+        map_id=f"synth-{int(rng.integers(1 << 30)):08x}",
+        features=features,
+        paths=paths,
+        box_half=half,
+        extent=arm_length + half,
+    )
 
 
 @dataclass
@@ -214,8 +243,14 @@ class SceneSample:
 class Simulator:
     """Steps the synthetic world at SIM_HZ."""
 
-    def __init__(self, seed: int = 0, vehicles: int = 16, pedestrians: int = 6, map_polygons: int = 300,
-                 ego_before_stop_m: tuple[float, float] | None = None):
+    def __init__(
+        self,
+        seed: int = 0,
+        vehicles: int = 16,
+        pedestrians: int = 6,
+        map_polygons: int = 300,
+        ego_before_stop_m: tuple[float, float] | None = None,
+    ):
         self.rng = np.random.default_rng(seed)
         self.map = build_map(self.rng, map_polygons)
         self.t = 0.0
@@ -228,8 +263,9 @@ class Simulator:
             ego_s = float(self.rng.uniform(40.0, ego_path.stop_s - 40.0))
         else:  # near the stop line: the stop, the wait and the start all fall inside a sequence
             ego_s = ego_path.stop_s - float(self.rng.uniform(*ego_before_stop_m))
-        self.ego = _Vehicle(0, ego_path, ego_s, float(self.rng.uniform(4, 10)), float(self.rng.uniform(9, 12)),
-                            5.176, 2.297)
+        self.ego = _Vehicle(
+            0, ego_path, ego_s, float(self.rng.uniform(4, 10)), float(self.rng.uniform(9, 12)), 5.176, 2.297
+        )
         self.vehicles.append(self.ego)
         for _ in range(vehicles):
             self._spawn_vehicle(initial=True)
@@ -243,8 +279,15 @@ class Simulator:
             s = float(self.rng.uniform(0.0, path.length - 20)) if initial else 0.0
             x, y, _ = path.at(s)
             if all(math.hypot(x - px, y - py) > 12.0 for px, py, _ in (o.path.at(o.s) for o in self.vehicles)):
-                v = _Vehicle(self._next_id, path, s, float(self.rng.uniform(0, 8)), float(self.rng.uniform(8, 13)),
-                             float(self.rng.uniform(4.2, 5.5)), float(self.rng.uniform(1.8, 2.2)))
+                v = _Vehicle(
+                    self._next_id,
+                    path,
+                    s,
+                    float(self.rng.uniform(0, 8)),
+                    float(self.rng.uniform(8, 13)),
+                    float(self.rng.uniform(4.2, 5.5)),
+                    float(self.rng.uniform(1.8, 2.2)),
+                )
                 if s + v.length / 2 > path.stop_s - 3.0:  # spawned at or past its stop line
                     v.state = "free"
                 self._next_id += 1
@@ -255,9 +298,16 @@ class Simulator:
         crosswalks = [f for f in self.map.features if f.layer == "CROSSWALK"]
         cw = np.frombuffer(crosswalks[int(self.rng.integers(len(crosswalks)))].points, "<f4").reshape(-1, 2)
         mid_a, mid_b = (cw[0] + cw[1]) / 2, (cw[2] + cw[3]) / 2
-        self.peds.append(_Pedestrian(self._next_id, mid_a.astype(float), mid_b.astype(float),
-                                     float(self.rng.uniform(0, 1)), float(self.rng.uniform(0.9, 1.6)),
-                                     int(self.rng.choice([-1, 1]))))
+        self.peds.append(
+            _Pedestrian(
+                self._next_id,
+                mid_a.astype(float),
+                mid_b.astype(float),
+                float(self.rng.uniform(0, 1)),
+                float(self.rng.uniform(0.9, 1.6)),
+                int(self.rng.choice([-1, 1])),
+            )
+        )
         self._next_id += 1
 
     # --- dynamics ---------------------------------------------------------------------------
@@ -272,8 +322,13 @@ class Simulator:
         s_ahead = s_ahead[s_ahead <= veh.path.length]
         if len(s_ahead) == 0:
             return math.inf, 0.0
-        ahead = np.stack([np.interp(s_ahead, veh.path.s, veh.path.points[:, 0]),
-                          np.interp(s_ahead, veh.path.s, veh.path.points[:, 1])], axis=1)
+        ahead = np.stack(
+            [
+                np.interp(s_ahead, veh.path.s, veh.path.points[:, 0]),
+                np.interp(s_ahead, veh.path.s, veh.path.points[:, 1]),
+            ],
+            axis=1,
+        )
         others = np.delete(obstacles, idx, axis=0)
         if len(others) == 0:
             return math.inf, 0.0
@@ -357,19 +412,46 @@ class Simulator:
             if v is self.ego:
                 continue
             x, y, yaw = v.path.at(v.s)
-            agents.append(Agent(id=v.id, type="vehicle", x=x, y=y, yaw=yaw, length=v.length, width=v.width,
-                                vx=v.v * math.cos(yaw), vy=v.v * math.sin(yaw)))
+            agents.append(
+                Agent(
+                    id=v.id,
+                    type="vehicle",
+                    x=x,
+                    y=y,
+                    yaw=yaw,
+                    length=v.length,
+                    width=v.width,
+                    vx=v.v * math.cos(yaw),
+                    vy=v.v * math.sin(yaw),
+                )
+            )
         for p in self.peds:
             d = (p.b - p.a) * p.direction
             yaw = math.atan2(d[1], d[0])
             x, y = p.a + (p.b - p.a) * p.u
-            agents.append(Agent(id=p.id, type="pedestrian", x=float(x), y=float(y), yaw=yaw, length=0.6, width=0.6,
-                                vx=p.speed * math.cos(yaw), vy=p.speed * math.sin(yaw)))
+            agents.append(
+                Agent(
+                    id=p.id,
+                    type="pedestrian",
+                    x=float(x),
+                    y=float(y),
+                    yaw=yaw,
+                    length=0.6,
+                    width=0.6,
+                    vx=p.speed * math.cos(yaw),
+                    vy=p.speed * math.sin(yaw),
+                )
+            )
         path = self.ego.path
         near = np.abs(path.s - self.ego.s) <= 120.0
-        header = Header(schema_version=SCHEMA_VERSION, vehicle_id=vehicle_id, seq=seq,
-                        capture_time_ns=BASE_TIME_NS + int(round(self.t * 1e9)), map_id=self.map.map_id,
-                        map_version=1)
+        header = Header(
+            schema_version=SCHEMA_VERSION,
+            vehicle_id=vehicle_id,
+            seq=seq,
+            capture_time_ns=BASE_TIME_NS + int(round(self.t * 1e9)),
+            map_id=self.map.map_id,
+            map_version=1,
+        )
         return Scene(header=header, ego=Pose(ex, ey, eyaw), agents=agents, route=points_to_bytes(path.points[near]))
 
 
@@ -387,10 +469,17 @@ def _stride(rate_hz: float) -> int:
     return int(round(steps))
 
 
-def generate(seed: int = 0, count: int = 40, rate_hz: float = 2.0, vehicle_id: str = DEFAULT_VEHICLE,
-             vehicles: int = 16, pedestrians: int = 6, map_polygons: int = 300,
-             warmup_s: float = 5.0, ego_before_stop_m: tuple[float, float] | None = None
-             ) -> tuple[WorldMap, list[SceneSample]]:
+def generate(
+    seed: int = 0,
+    count: int = 40,
+    rate_hz: float = 2.0,
+    vehicle_id: str = DEFAULT_VEHICLE,
+    vehicles: int = 16,
+    pedestrians: int = 6,
+    map_polygons: int = 300,
+    warmup_s: float = 5.0,
+    ego_before_stop_m: tuple[float, float] | None = None,
+) -> tuple[WorldMap, list[SceneSample]]:
     """A scene sequence at `rate_hz` with the ego's ground-truth futures."""
     stride = _stride(rate_hz)
     sim = Simulator(seed, vehicles, pedestrians, map_polygons, ego_before_stop_m)
@@ -409,15 +498,22 @@ def generate(seed: int = 0, count: int = 40, rate_hz: float = 2.0, vehicle_id: s
     samples = []
     for k, (scene, t) in scenes.items():
         end = k + future_stride * FUTURE_POINTS
-        fut = poses_xy[k + future_stride: end + 1: future_stride]
+        fut = poses_xy[k + future_stride : end + 1 : future_stride]
         valid = epochs[end] == epochs[k]  # the ego was not respawned within the 8 s future
         samples.append(SceneSample(scene, world_to_ego(fut, poses[k]).astype(np.float32), t, valid))
     return sim.map, samples
 
 
-def iter_scenes(seed: int = 0, rate_hz: float = 10.0, vehicle_id: str = DEFAULT_VEHICLE, vehicles: int = 16,
-                pedestrians: int = 6, map_polygons: int = 300, warmup_s: float = 5.0,
-                base_time_ns: int | None = None):
+def iter_scenes(
+    seed: int = 0,
+    rate_hz: float = 10.0,
+    vehicle_id: str = DEFAULT_VEHICLE,
+    vehicles: int = 16,
+    pedestrians: int = 6,
+    map_polygons: int = 300,
+    warmup_s: float = 5.0,
+    base_time_ns: int | None = None,
+):
     """(WorldMap, endless Scene iterator) for live publishing; capture times start at base_time_ns."""
     stride = _stride(rate_hz)
     sim = Simulator(seed, vehicles, pedestrians, map_polygons)

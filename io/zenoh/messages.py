@@ -1,4 +1,5 @@
 """What the runtime publishes on Zenoh: tiwm/<vehicle>/plan and tiwm/<vehicle>/status (msgpack)."""
+
 from __future__ import annotations
 
 import msgspec

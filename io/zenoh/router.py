@@ -2,6 +2,7 @@
 
 Production deployments run zenohd (the eclipse-zenoh pip package ships no router binary).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -13,17 +14,30 @@ from tiwm.io.zenoh.transport import DEFAULT_ENDPOINT, TransportError, make_confi
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="tiwm-router", description="Relay Zenoh traffic between clients and peers "
-                                "(a stand-in for zenohd in demos and tests).")
-    p.add_argument("--listen", action="append", metavar="ENDPOINT",
-                   help=f"listen on ENDPOINT (repeatable; default {DEFAULT_ENDPOINT})")
-    p.add_argument("--zenoh-config", type=Path, metavar="FILE",
-                   help="a zenoh json5 config (TLS, access control); --listen overrides its endpoints")
+    p = argparse.ArgumentParser(
+        prog="tiwm-router",
+        description="Relay Zenoh traffic between clients and peers (a stand-in for zenohd in demos and tests).",
+    )
+    p.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"listen on ENDPOINT (repeatable; default {DEFAULT_ENDPOINT})",
+    )
+    p.add_argument(
+        "--zenoh-config",
+        type=Path,
+        metavar="FILE",
+        help="a zenoh json5 config (TLS, access control); --listen overrides its endpoints",
+    )
     args = p.parse_args(argv)
     stop = stop_event()
     try:
-        conf = make_config(mode="router", config_file=args.zenoh_config,
-                           listen=args.listen or ([DEFAULT_ENDPOINT] if not args.zenoh_config else None))
+        conf = make_config(
+            mode="router",
+            config_file=args.zenoh_config,
+            listen=args.listen or ([DEFAULT_ENDPOINT] if not args.zenoh_config else None),
+        )
         session = open_session(conf)
     except TransportError as exc:
         print(f"tiwm-router: error: {exc}", file=sys.stderr)

@@ -7,6 +7,7 @@ Key expressions (per vehicle id):
     tiwm/<vehicle>/plan     the runtime's plans (msgpack)
     tiwm/<vehicle>/status   the runtime's state and counters (msgpack), ~10 Hz
 """
+
 from __future__ import annotations
 
 import argparse
@@ -20,7 +21,11 @@ from pathlib import Path
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_VEHICLE = "ego"
 DEFAULT_MODE = "peer"
-RECONNECT = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}  # a peer opens even when the router is not up yet, and connects once it is
+RECONNECT = {
+    "period_init_ms": 100,
+    "period_max_ms": 500,
+    "period_increase_factor": 1.5,
+}  # a peer opens even when the router is not up yet, and connects once it is
 
 
 class TransportError(RuntimeError):
@@ -50,19 +55,38 @@ class Keys:
 
 def add_zenoh_args(parser: argparse.ArgumentParser, endpoint_help: str = "connect to ENDPOINT") -> None:
     g = parser.add_argument_group("zenoh")
-    g.add_argument("--zenoh", action="append", metavar="ENDPOINT", dest="zenoh_endpoints",
-                   help=f"{endpoint_help} (repeatable; default {DEFAULT_ENDPOINT})")
-    g.add_argument("--zenoh-mode", choices=("peer", "client"), default=None,
-                   help=f"session mode (default {DEFAULT_MODE}; a client fails at start if no endpoint answers)")
-    g.add_argument("--zenoh-config", type=Path, metavar="FILE",
-                   help="a zenoh json5 config (TLS, access control, ...); flags given here override it")
+    g.add_argument(
+        "--zenoh",
+        action="append",
+        metavar="ENDPOINT",
+        dest="zenoh_endpoints",
+        help=f"{endpoint_help} (repeatable; default {DEFAULT_ENDPOINT})",
+    )
+    g.add_argument(
+        "--zenoh-mode",
+        choices=("peer", "client"),
+        default=None,
+        help=f"session mode (default {DEFAULT_MODE}; a client fails at start if no endpoint answers)",
+    )
+    g.add_argument(
+        "--zenoh-config",
+        type=Path,
+        metavar="FILE",
+        help="a zenoh json5 config (TLS, access control, ...); flags given here override it",
+    )
     g.add_argument("--zenoh-scouting", action="store_true", help="enable multicast scouting (off by default)")
-    parser.add_argument("--vehicle", default=DEFAULT_VEHICLE, help=f"vehicle id in the key expressions "
-                        f"(default {DEFAULT_VEHICLE!r})")
+    parser.add_argument(
+        "--vehicle", default=DEFAULT_VEHICLE, help=f"vehicle id in the key expressions (default {DEFAULT_VEHICLE!r})"
+    )
 
 
-def make_config(endpoints: list[str] | None = None, mode: str | None = None, config_file: Path | None = None,
-                scouting: bool = False, listen: list[str] | None = None):
+def make_config(
+    endpoints: list[str] | None = None,
+    mode: str | None = None,
+    config_file: Path | None = None,
+    scouting: bool = False,
+    listen: list[str] | None = None,
+):
     import zenoh
 
     if config_file is not None:
@@ -81,8 +105,11 @@ def make_config(endpoints: list[str] | None = None, mode: str | None = None, con
             conf.insert_json5("connect/endpoints", json.dumps(endpoints or [DEFAULT_ENDPOINT]))
         if listen:
             conf.insert_json5("listen/endpoints", json.dumps(listen))
-        elif config_file is None and (mode or DEFAULT_MODE) == "peer" and all(
-                _is_loopback(e) for e in (endpoints or [DEFAULT_ENDPOINT])):
+        elif (
+            config_file is None
+            and (mode or DEFAULT_MODE) == "peer"
+            and all(_is_loopback(e) for e in (endpoints or [DEFAULT_ENDPOINT]))
+        ):
             # A peer's default listener advertises every interface; where only loopback exists (a
             # network namespace) peers then fail to reach each other directly and lose data.
             conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))

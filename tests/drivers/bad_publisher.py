@@ -4,6 +4,7 @@ Bad payloads of every kind interleaved with the valid stream, then a flood of ga
 Zenoh takes it, then interleaved again. Publishes with congestion control BLOCK so that nothing it
 sends is dropped before the runtime's subscriber; prints what it sent as JSON.
 """
+
 from __future__ import annotations
 
 import json

@@ -4,6 +4,7 @@ Separate processes: tiwm-router, tiwm-runtime (CAN on udp_multicast), tiwm-scene
 10 Hz stream) and bad_publisher.py (a second publisher on the same key). This process reads
 the runtime's plans on CAN and the scene key itself, and writes one JSON document.
 """
+
 from __future__ import annotations
 
 import json
@@ -16,9 +17,9 @@ sys.path.insert(0, str(Path(__file__).parents[1]))
 import can  # noqa: E402
 from helpers import finish, spawn, spawn_router, stop, wait_for, zenoh_session  # noqa: E402
 
-from tiwm.io.zenoh import messages as plan_msg  # noqa: E402
 from tiwm.io.can.protocol import PlanReceiver  # noqa: E402
 from tiwm.io.scene.schema import SceneError, decode_scene  # noqa: E402
+from tiwm.io.zenoh import messages as plan_msg  # noqa: E402
 from tiwm.io.zenoh.transport import Keys  # noqa: E402
 
 VALID_SCENES = 120  # 12 s at 10 Hz
@@ -61,14 +62,27 @@ def main() -> None:
     threading.Thread(target=receive, daemon=True).start()
     router = spawn_router(ep)
     stats = out.with_suffix(".runtime.json")
-    runtime = spawn("tiwm-runtime", "--zenoh", ep, "--model", bundle, "-i", "udp_multicast", "-c", group,
-                    "--stats-json", str(stats))
+    runtime = spawn(
+        "tiwm-runtime", "--zenoh", ep, "--model", bundle, "-i", "udp_multicast", "-c", group, "--stats-json", str(stats)
+    )
     result: dict = {}
     with zenoh_session(ep) as session:
         subs = [session.declare_subscriber(keys.scene, on_scene), session.declare_subscriber(keys.status, on_status)]
         result["warmed_up"] = wait_for(lambda: "WARMING" in states, 60)
-        valid = spawn("tiwm-scenes", "--zenoh", ep, "--count", str(VALID_SCENES), "--rate", "10", "--seed", "4",
-                      "--quiet", "--wait", "10")
+        valid = spawn(
+            "tiwm-scenes",
+            "--zenoh",
+            ep,
+            "--count",
+            str(VALID_SCENES),
+            "--rate",
+            "10",
+            "--seed",
+            "4",
+            "--quiet",
+            "--wait",
+            "10",
+        )
         wait_for(lambda: len(valid_seqs) >= 20, 30)  # the bad publisher joins once the runtime is ACTIVE
         bad = spawn(sys.executable, str(Path(__file__).parent / "bad_publisher.py"), ep, str(BAD_SECONDS))
         rc, bad_out, bad_err = finish(bad, BAD_SECONDS + 60)
@@ -84,11 +98,19 @@ def main() -> None:
     stop(router)
     bus.shutdown()
     runtime_stats = json.loads(stats.read_text()) if stats.is_file() else {}
-    result.update(runtime_rc=rc, runtime_stderr=err[-2000:], states=states, valid_seqs=valid_seqs,
-                  can_plans=can_plans, can_errors=rx.errors, counters=runtime_stats.get("counters", {}),
-                  rejected=runtime_stats.get("rejected", {}),
-                  records=[{"scene_seq": r["scene_seq"], "history_seqs": r["history_seqs"]}
-                           for r in runtime_stats.get("records", [])])
+    result.update(
+        runtime_rc=rc,
+        runtime_stderr=err[-2000:],
+        states=states,
+        valid_seqs=valid_seqs,
+        can_plans=can_plans,
+        can_errors=rx.errors,
+        counters=runtime_stats.get("counters", {}),
+        rejected=runtime_stats.get("rejected", {}),
+        records=[
+            {"scene_seq": r["scene_seq"], "history_seqs": r["history_seqs"]} for r in runtime_stats.get("records", [])
+        ],
+    )
     out.write_text(json.dumps(result))
 
 

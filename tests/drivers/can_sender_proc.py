@@ -1,4 +1,5 @@
 """A sender process for the cross-process CAN test: N plans through CanSender, then exit."""
+
 from __future__ import annotations
 
 import json
@@ -17,10 +18,20 @@ def main() -> None:
     iface, channel, fd, n = sys.argv[1], sys.argv[2], sys.argv[3] == "fd", int(sys.argv[4])
     proto = Protocol(fd)
     kw = {"interface": iface, "channel": channel, "fd": fd}
-    status = {"state": "ACTIVE", "received": 0, "rejected": 0, "deadline_misses": 0, "bundle_hash": "00c0ffee",
-              "precision": "FP32"}
-    sender = CanSender(proto, lambda: open_bus(kw), lambda: dict(status),
-                       CommandGate(load_limits(), Resolution(**proto.control_resolution())))
+    status = {
+        "state": "ACTIVE",
+        "received": 0,
+        "rejected": 0,
+        "deadline_misses": 0,
+        "bundle_hash": "00c0ffee",
+        "precision": "FP32",
+    }
+    sender = CanSender(
+        proto,
+        lambda: open_bus(kw),
+        lambda: dict(status),
+        CommandGate(load_limits(), Resolution(**proto.control_resolution())),
+    )
     sender.start()
     time.sleep(1.0)  # let the monitor join the group
     rng = np.random.default_rng(0)

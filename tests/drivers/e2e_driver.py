@@ -4,6 +4,7 @@ Separate processes: tiwm-router, tiwm-runtime (CAN on udp_multicast), tiwm-canmo
 tiwm-scenes streams one after the other. This process watches the scene, plan and status keys.
 Prints one JSON document with everything the test checks.
 """
+
 from __future__ import annotations
 
 import json
@@ -29,10 +30,12 @@ def main() -> None:
     router = spawn_router(ep)
     mon_log = out_dir / "canmon.jsonl"
     mon_sink = open(mon_log, "w")  # a file, not a pipe: a full pipe would stall canmon's reading
-    mon = subprocess.Popen([str(BIN / "tiwm-canmon"), *can, "--json", "--heartbeats"], stdout=mon_sink,
-                           stderr=subprocess.PIPE, text=True)
-    runtime = spawn("tiwm-runtime", "--zenoh", ep, "--model", bundle, *can, "--stats-json",
-                    str(out_dir / "runtime.json"))
+    mon = subprocess.Popen(
+        [str(BIN / "tiwm-canmon"), *can, "--json", "--heartbeats"], stdout=mon_sink, stderr=subprocess.PIPE, text=True
+    )
+    runtime = spawn(
+        "tiwm-runtime", "--zenoh", ep, "--model", bundle, *can, "--stats-json", str(out_dir / "runtime.json")
+    )
     scenes, plans, states = [], [], []
     lock = threading.Lock()
 
@@ -53,15 +56,19 @@ def main() -> None:
 
     result = {}
     with zenoh_session(ep) as session:
-        subs = [session.declare_subscriber(keys.scene, on_scene), session.declare_subscriber(keys.plan, on_plan),
-                session.declare_subscriber(keys.status, on_status)]
+        subs = [
+            session.declare_subscriber(keys.scene, on_scene),
+            session.declare_subscriber(keys.plan, on_plan),
+            session.declare_subscriber(keys.status, on_status),
+        ]
         ok = wait_for(lambda: "WARMING" in states, 60)
         result["warmed_up"] = ok
         stream_marks = []
         for count, seed in streams:
             stream_marks.append(len(scenes))
-            pub = spawn("tiwm-scenes", "--zenoh", ep, "--count", str(count), "--rate", "10", "--seed", str(seed),
-                        "--quiet")
+            pub = spawn(
+                "tiwm-scenes", "--zenoh", ep, "--count", str(count), "--rate", "10", "--seed", str(seed), "--quiet"
+            )
             try:
                 pub.wait(timeout=count / 10 + 30)
             except subprocess.TimeoutExpired:
@@ -77,8 +84,11 @@ def main() -> None:
     time.sleep(0.3)
     rc, _, err = stop(mon, 10)
     mon_sink.close()
-    result["canmon"] = {"rc": rc, "events": [json.loads(x) for x in mon_log.read_text().splitlines()
-                                             if x.startswith("{")], "stderr": err[-2000:]}
+    result["canmon"] = {
+        "rc": rc,
+        "events": [json.loads(x) for x in mon_log.read_text().splitlines() if x.startswith("{")],
+        "stderr": err[-2000:],
+    }
     stop(router)
     result.update(scenes=scenes, plans=plans, states=states, stream_marks=stream_marks)
     (out_dir / "e2e.json").write_text(json.dumps(result))

@@ -4,6 +4,7 @@ Separate processes: tiwm-router, tiwm-runtime on the given bundle and extra argu
 tiwm-canmon checking every control target against the default vehicle limits, and one
 tiwm-scenes stream. Writes gate.json with canmon's events and the runtime's statistics.
 """
+
 from __future__ import annotations
 
 import json
@@ -26,8 +27,12 @@ def main() -> None:
     router = spawn_router(ep)
     events = out_dir / "canmon.jsonl"  # a file, not a pipe: a full pipe would stall canmon's reading
     with open(events, "w") as sink:
-        mon = subprocess.Popen([str(BIN / "tiwm-canmon"), *can, "--json", "--controls", "--heartbeats",
-                                "--vehicle-limits", str(limits)], stdout=sink, stderr=subprocess.PIPE, text=True)
+        mon = subprocess.Popen(
+            [str(BIN / "tiwm-canmon"), *can, "--json", "--controls", "--heartbeats", "--vehicle-limits", str(limits)],
+            stdout=sink,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
     stats = out_dir / "runtime.json"
     runtime = spawn("tiwm-runtime", "--zenoh", ep, "--model", bundle, *can, "--stats-json", str(stats), *runtime_args)
     lines: list[str] = []
@@ -38,8 +43,11 @@ def main() -> None:
     result = {"runtime": {"rc": rc, "stdout": "".join(lines) + out[-4000:], "stderr": err[-2000:]}}
     time.sleep(CATCH_UP_S)
     rc, _, err = stop(mon, 10)
-    result["canmon"] = {"rc": rc, "stderr": err[-2000:],
-                        "events": [json.loads(x) for x in events.read_text().splitlines() if x.startswith("{")]}
+    result["canmon"] = {
+        "rc": rc,
+        "stderr": err[-2000:],
+        "events": [json.loads(x) for x in events.read_text().splitlines() if x.startswith("{")],
+    }
     stop(router)
     result["runtime_stats"] = json.loads(stats.read_text()) if stats.is_file() else {}
     (out_dir / "gate.json").write_text(json.dumps(result))

@@ -6,6 +6,7 @@ source_info, as a logging tool replaying by mistake would) and single-bit flips 
 live scene (from an entity that sets none, as a faulty publisher might), some of which still
 decode. Prints what it sent as JSON.
 """
+
 from __future__ import annotations
 
 import json

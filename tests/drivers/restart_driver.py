@@ -4,6 +4,7 @@ tiwm-router, tiwm-runtime and tiwm-scenes (both clients of the router, as with z
 production) in their own processes; this process reads the runtime's CAN heartbeats and plans
 on udp_multicast. The router is SIGKILLed mid-stream and restarted 2 s later.
 """
+
 from __future__ import annotations
 
 import json
@@ -42,10 +43,32 @@ def main() -> None:
     threading.Thread(target=receive, daemon=True).start()
     router = spawn_router(ep)
     stats = Path(out).with_suffix(".runtime.json")
-    runtime = spawn("tiwm-runtime", "--zenoh", ep, "--zenoh-mode", "client", "--model", bundle, *can_args,
-                    "--stats-json", str(stats))
-    pub = spawn("tiwm-scenes", "--zenoh", ep, "--zenoh-mode", "client", "--rate", "10", "--count", "200",
-                "--quiet", "--wait", "60")
+    runtime = spawn(
+        "tiwm-runtime",
+        "--zenoh",
+        ep,
+        "--zenoh-mode",
+        "client",
+        "--model",
+        bundle,
+        *can_args,
+        "--stats-json",
+        str(stats),
+    )
+    pub = spawn(
+        "tiwm-scenes",
+        "--zenoh",
+        ep,
+        "--zenoh-mode",
+        "client",
+        "--rate",
+        "10",
+        "--count",
+        "200",
+        "--quiet",
+        "--wait",
+        "60",
+    )
     deadline = time.monotonic() + 90
     while time.monotonic() < deadline and sum(1 for e in events if e[1] == "plan") < 20:
         time.sleep(0.1)
@@ -67,12 +90,20 @@ def main() -> None:
     bus.shutdown()
     after = [t for t, k, _ in events if k == "plan" and t > restarted]
     outage_states = sorted({v for t, k, v in events if k == "state" and killed < t < restarted + 0.5})
-    out.write_text(json.dumps({
-        "stale_seen_during_outage": "STALE" in outage_states, "heartbeat_states": outage_states,
-        "resumed_after_s": (after[0] - restarted) if after else None, "final_state": final[0] if final else None,
-        "runtime_rc": rc, "runtime_stderr": rt_err[-2000:],
-        "counters": json.loads(stats.read_text())["counters"] if stats.is_file() else {},
-        "plans": sum(1 for e in events if e[1] == "plan")}))
+    out.write_text(
+        json.dumps(
+            {
+                "stale_seen_during_outage": "STALE" in outage_states,
+                "heartbeat_states": outage_states,
+                "resumed_after_s": (after[0] - restarted) if after else None,
+                "final_state": final[0] if final else None,
+                "runtime_rc": rc,
+                "runtime_stderr": rt_err[-2000:],
+                "counters": json.loads(stats.read_text())["counters"] if stats.is_file() else {},
+                "plans": sum(1 for e in events if e[1] == "plan"),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ Separate processes: tiwm-router, tiwm-runtime (CAN on udp_multicast, --stats-jso
   clock_step    stepped_publisher.py: 40 scenes 3 s ahead of the wall clock, then 60 at true time
 This process watches the status topic (states, source conflicts). Writes OUT_DIR/CASE.json.
 """
+
 from __future__ import annotations
 
 import json
@@ -36,8 +37,20 @@ def _to_file(cmd: list[str], path: Path) -> tuple[subprocess.Popen, object]:
 
 
 def _scenes(count: int, seed: int) -> subprocess.Popen:
-    return spawn("tiwm-scenes", "--zenoh", EP, "--count", str(count), "--rate", "10", "--seed", str(seed), "--quiet",
-                 "--wait", "10")
+    return spawn(
+        "tiwm-scenes",
+        "--zenoh",
+        EP,
+        "--count",
+        str(count),
+        "--rate",
+        "10",
+        "--seed",
+        str(seed),
+        "--quiet",
+        "--wait",
+        "10",
+    )
 
 
 def run_case(case: str) -> dict:
@@ -80,8 +93,10 @@ def main() -> None:
     router = spawn_router(EP)
     mon, mon_sink = _to_file([str(BIN / "tiwm-canmon"), *CAN, "--json"], out_dir / f"{case}.canmon.jsonl")
     stats = out_dir / f"{case}.runtime.json"
-    runtime, rt_sink = _to_file([str(BIN / "tiwm-runtime"), "--zenoh", EP, "--model", bundle, *CAN,
-                                 "--stats-json", str(stats)], out_dir / f"{case}.runtime.log")
+    runtime, rt_sink = _to_file(
+        [str(BIN / "tiwm-runtime"), "--zenoh", EP, "--model", bundle, *CAN, "--stats-json", str(stats)],
+        out_dir / f"{case}.runtime.log",
+    )
     states: list[str] = []
     conflicts: set[str] = set()
     lock = threading.Lock()
@@ -107,10 +122,16 @@ def main() -> None:
     for sink in (mon_sink, rt_sink):
         sink.close()
     events = [json.loads(x) for x in (out_dir / f"{case}.canmon.jsonl").read_text().splitlines() if x.startswith("{")]
-    result.update(runtime_rc=rc, canmon_rc=mon_rc, states=states, source_conflicts=sorted(conflicts),
-                  runtime_log=(out_dir / f"{case}.runtime.log").read_text()[-3000:],
-                  can_plans=[e["scene_seq"] for e in events if e["event"] == "plan"], can_summary=events[-1],
-                  runtime_stats=json.loads(stats.read_text()) if stats.is_file() else {})
+    result.update(
+        runtime_rc=rc,
+        canmon_rc=mon_rc,
+        states=states,
+        source_conflicts=sorted(conflicts),
+        runtime_log=(out_dir / f"{case}.runtime.log").read_text()[-3000:],
+        can_plans=[e["scene_seq"] for e in events if e["event"] == "plan"],
+        can_summary=events[-1],
+        runtime_stats=json.loads(stats.read_text()) if stats.is_file() else {},
+    )
     (out_dir / f"{case}.json").write_text(json.dumps(result))
 
 

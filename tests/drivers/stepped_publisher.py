@@ -4,6 +4,7 @@ The first `before` scenes carry capture times `step_s` ahead of the wall clock (
 clock ran fast); then its clock is corrected and the next `after` scenes carry true times: a
 genuine step back of `step_s` on the only stream. It serves the map and sets source_info.
 """
+
 from __future__ import annotations
 
 import json

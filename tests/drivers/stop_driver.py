@@ -7,6 +7,7 @@
   stuck_inference  BUNDLE's encoder runs for minutes: the runtime is inside that ONNX Runtime call
 Writes the exit code, the seconds from SIGTERM to exit, and the runtime's last output.
 """
+
 from __future__ import annotations
 
 import json
@@ -29,8 +30,12 @@ def main() -> None:
     router = spawn_router(EP)
     log = out.with_suffix(".log")
     sink = open(log, "w")
-    runtime = subprocess.Popen([str(BIN / "tiwm-runtime"), "--zenoh", EP, "--model", bundle, *CAN],
-                               stdout=sink, stderr=subprocess.STDOUT, text=True)
+    runtime = subprocess.Popen(
+        [str(BIN / "tiwm-runtime"), "--zenoh", EP, "--model", bundle, *CAN],
+        stdout=sink,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     scenes = None
     reached = False
     if case == "stuck_inference":
@@ -63,8 +68,9 @@ def main() -> None:
     sink.close()
     if case == "bus_failing":
         subprocess.run([a.format("add") for a in ROUTE], check=False)
-    out.write_text(json.dumps({"case": case, "reached": reached, "rc": rc, "seconds": took,
-                               "log": log.read_text()[-3000:]}))
+    out.write_text(
+        json.dumps({"case": case, "reached": reached, "rc": rc, "seconds": took, "log": log.read_text()[-3000:]})
+    )
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ Seeds are valid payloads; libFuzzer mutates them and random bytes. Any exception
 the decoder's own typed rejection is a crash (libFuzzer stops and reports it). At RUNS cases
 the rejection reasons are written to OUT.json and the process exits 0.
 """
+
 from __future__ import annotations
 
 import json
@@ -28,9 +29,16 @@ receiver = can_protocol.PlanReceiver(fd=False)
 
 def _finish():
     with open(OUT, "w") as f:
-        json.dump({"target": TARGET, "cases": sum(counts.values()), "outcomes": dict(counts),
-                   "receiver_errors": receiver.errors if TARGET == "can" else None,
-                   "max_rss_kb": int(open("/proc/self/status").read().split("VmHWM:")[1].split()[0])}, f)
+        json.dump(
+            {
+                "target": TARGET,
+                "cases": sum(counts.values()),
+                "outcomes": dict(counts),
+                "receiver_errors": receiver.errors if TARGET == "can" else None,
+                "max_rss_kb": int(open("/proc/self/status").read().split("VmHWM:")[1].split()[0]),
+            },
+            f,
+        )
     os._exit(0)
 
 
