@@ -26,7 +26,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from tiwm.io.can.protocol import PlanReceiver
+from tiwm.io.can.receiver import PlanReceiver
 from tiwm.io.host import netns
 from tiwm.io.host.netns import wait_listening
 from tiwm.io.scene.schema import encode
@@ -226,7 +226,7 @@ def run(
     e2e = {seq: (arrivals[seq] - puts[seq]) / 1e6 for seq in arrivals if seq in puts}
     records = stats.get("records", [])
     planned = stats.get("counters", {}).get("planned", 0)
-    minutes = {}
+    minutes: dict[int, list[float]] = {}
     for seq, ms in e2e.items():
         minutes.setdefault(int((puts[seq] - puts[0]) / 60e9), []).append(ms)
     phases = {}

@@ -231,7 +231,7 @@ def plots(r: dict, out: Path) -> list[Path]:
         main = r["end_to_end"]["main"]
         fig, ax = plt.subplots(figsize=(8, 3.2))
         left = 0.0
-        colors = plt.cm.tab10.colors
+        colors = plt.get_cmap("tab10").colors  # type: ignore[attr-defined]  # a ListedColormap
         for i, s in enumerate(STAGES):
             v = main["stages_ms"].get(s, {}).get("p50", 0.0)
             ax.barh(["runtime tick (p50)"], [v], left=left, color=colors[i], label=f"{s} {v:.2f} ms")

@@ -23,6 +23,7 @@ import os
 import platform
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -366,7 +367,7 @@ def run_suite(args) -> int:
         result["variants"] = {name: {**_summary(t), **info[name]} for name, t in times.items()}
         result["product"] = PRODUCT if PRODUCT in variants else "cpu-int8-ring"
         base = result["variants"].get("torch-full", {}).get("p50")
-        for name, v in result["variants"].items():
+        for v in result["variants"].values():
             v["speedup_vs_torch_full_p50"] = base / v["p50"] if base else None
         result["variant_samples_ms"] = {k: [round(x, 3) for x in v] for k, v in times.items()}
         # the product alone at the runtime's own cadence, 10 Hz: the cost of idle cores between ticks
@@ -376,9 +377,7 @@ def run_suite(args) -> int:
         roof = gemm_roofline(10 if quick else 40)
         encoders = _encoder_sessions(args)
         bev = frames[:1]
-        et = interleaved(
-            {k: (lambda s=s: s.run(None, {"bev": bev})) for k, s in encoders.items()}, 20 if quick else 100
-        )
+        et = interleaved({k: partial(s.run, None, {"bev": bev}) for k, s in encoders.items()}, 20 if quick else 100)
         eff = {"encoder_gmac_per_frame": macs / 1e9, **roof, "encoders": {}}
         for k, t in et.items():
             p50 = float(np.median(t))
@@ -451,7 +450,7 @@ def run_suite(args) -> int:
                     ),
                 )
             ]
-            for name, kw in runs[4:]:
+            for _, kw in runs[4:]:
                 kw.setdefault("runtime_args", engine_args)
         if args.soak:
             runs.append(
@@ -470,7 +469,7 @@ def run_suite(args) -> int:
                 **kw,
             )
         main_run = result["end_to_end"]["main"]
-        scaling = {"agents": {}, "map_polygons": {}, "rate_hz": {}}
+        scaling: dict[str, dict] = {"agents": {}, "map_polygons": {}, "rate_hz": {}}
         for name, r in result["end_to_end"].items():
             if name in ("main-realtime", "main-cpu", "main-cpu-spin", "can-outage"):
                 continue

@@ -59,7 +59,7 @@ def _strided_windows(times_ns: np.ndarray, spec: Spec) -> np.ndarray:
     """Windows t, t-stride, ... matched within tolerance, as the runtime's ring does."""
     f, stride, tol = spec.history.frames, int(spec.history.stride_s * 1e9), int(spec.history.tolerance_s * 1e9)
     out = []
-    for i, t in enumerate(times_ns):
+    for t in times_ns:
         idx = []
         for k in range(f - 1, -1, -1):
             j = int(np.argmin(np.abs(times_ns - (t - k * stride))))

@@ -6,6 +6,7 @@ import dataclasses
 import shutil
 import statistics
 import tempfile
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -132,7 +133,7 @@ def _quantize(fp32_dir, out, tmp, spec, cal: FrameSet, ev: FrameSet, split, meth
         sessions["bf16"] = accuracy.session(pre["planner"], cores, dataclasses.replace(engine, precision="bf16"))
         candidates["bf16"] = pre["planner"]
     with pinned(cores):
-        times = interleaved({n: (lambda s=s: s.run(None, feed)) for n, s in sessions.items()}, SPEED_REPS)
+        times = interleaved({n: partial(s.run, None, feed) for n, s in sessions.items()}, SPEED_REPS)
     measured = {}
     for name, sess in sessions.items():
         d = accuracy.drift(ref, accuracy.plan_all(sess, ev_tokens, ev.windows))
@@ -175,7 +176,7 @@ def _quantize(fp32_dir, out, tmp, spec, cal: FrameSet, ev: FrameSet, split, meth
     }
     bev = {"bev": ev.rasters[:1]}
     with pinned(cores) as used:
-        enc_times = interleaved({n: (lambda s=s: s.run(None, bev)) for n, s in enc.items()}, SPEED_REPS)
+        enc_times = interleaved({n: partial(s.run, None, bev) for n, s in enc.items()}, SPEED_REPS)
     speed = {
         "cores": used,
         "reps": SPEED_REPS,

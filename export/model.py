@@ -14,7 +14,7 @@ from torch import nn
 
 from tiwm.io.bundle.spec import Spec
 
-# Finite, so that calibration statistics and int8 stay finite (DESIGN.md).
+# Finite, so that calibration statistics and int8 stay finite (docs/architecture.md, "The model").
 MASK_NEG = -1.0e4
 # The head predicts trajectories in units of 10 m: 8 s futures span tens of metres, and a unit-scale
 # output would make SmoothL1's bounded gradient crawl towards them.
@@ -105,7 +105,7 @@ class FrameEncoder(nn.Module):
         b, c, h, w = x.shape
         attn = torch.softmax(self.phi(x).flatten(2), dim=-1)  # [B, N, hw]
         pooled = torch.bmm(attn, x.flatten(2).transpose(1, 2))  # [B, N, C]
-        where = attn @ self.grid  # [B, N, 2] attention centroids
+        where = attn @ self.grid  # type: ignore[operator]  # a buffer, a Tensor  # [B, N, 2] centroids
         return self.proj(torch.cat([pooled, where], dim=-1)), attn.view(b, -1, h, w)
 
     def forward(self, bev: torch.Tensor) -> torch.Tensor:

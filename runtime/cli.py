@@ -18,15 +18,24 @@ from tiwm.engine import add_engine_args
 from tiwm.engine import config_from_args as engine_config
 from tiwm.io.bundle.manifest import BundleError, load_bundle
 from tiwm.io.bundle.signing import verify_signature
-from tiwm.io.can.bus import CanSender, add_can_args, bus_kwargs, open_bus
+from tiwm.io.can.bus import CanSender, HeartbeatFigures, add_can_args, bus_kwargs, open_bus
 from tiwm.io.can.protocol import Protocol
 from tiwm.io.host.process import named, normal_scheduling, realtime, stop_event
-from tiwm.io.zenoh.transport import TransportError, add_zenoh_args, config_from_args, open_session
+from tiwm.io.zenoh.transport import (
+    BoundedSubscriber,
+    Keys,
+    Publishers,
+    TransportError,
+    add_zenoh_args,
+    config_from_args,
+    open_session,
+)
 from tiwm.safety.gate import CommandGate, Resolution
 from tiwm.safety.limits import LimitsError, load_limits
 
 from .engine import Engine
-from .loop import DEFAULT_BUDGET_MS, STAGES, Runtime, RuntimeConfig
+from .loop import DEFAULT_BUDGET_MS, QUEUE_CAPACITY, STAGES, Runtime, RuntimeConfig
+from .maps import MapCache
 
 DEFAULT_BUNDLE = Path("build/tiwm")
 STOP_DEADLINE_S = 2.0  # SIGINT/SIGTERM end the process within this, in every state
@@ -118,6 +127,7 @@ class Parts:
         self.runtime: Runtime | None = None
         self.sender: CanSender | None = None
         self.session = None
+        self.io: list = []  # the subscriber and publishers, closed after the runtime's last status
         self.rc = 1
         self.closing = threading.Event()
         self._lock = threading.Lock()
@@ -129,6 +139,8 @@ class Parts:
             self.closing.set()
         if self.runtime is not None:
             _bounded(self.runtime.close, CLOSE_STEP_S)  # STOPPED on the status topic
+        for part in self.io:
+            _bounded(part.close, CLOSE_STEP_S)
         if self.sender is not None:
             _bounded(lambda: self.sender.stop(final_status=True), CLOSE_STEP_S)  # STOPPED on CAN
         if self.session is not None:
@@ -200,18 +212,23 @@ def _serve(args, stop: threading.Event, log, parts: Parts) -> None:
         log(f"tiwm-runtime: {realtime(args.realtime, args.cpus)}")  # the loop and what it starts: warm-up, sender
     proto = Protocol(fd=args.fd)
     gate = CommandGate(limits, Resolution(**proto.control_resolution()))
+    figures = HeartbeatFigures()
     parts.sender = sender = CanSender(
         proto,
         lambda: open_bus(kw),
-        lambda: runtime.heartbeat(),
+        figures,
         gate,
         actuator_delay_s=limits.actuator.delay_s,
         max_plan_age_s=args.max_plan_age_ms / 1e3,
     )
+    keys = Keys(args.vehicle)
+    scenes = BoundedSubscriber(parts.session, keys.scene, QUEUE_CAPACITY)
+    publish = Publishers(parts.session, keys)
+    parts.io = [scenes, publish]
+    maps = MapCache(parts.session, keys.map, log)  # fetched off the loop's thread: never stalls a tick
     max_age = args.max_scene_age_ms / 1e3 if args.max_scene_age_ms > 0 else None
     parts.runtime = runtime = Runtime(
         engine,
-        parts.session,
         sender,
         proto,
         RuntimeConfig(
@@ -221,7 +238,11 @@ def _serve(args, stop: threading.Event, log, parts: Parts) -> None:
             limits=limits,
             max_scene_age_s=max_age,
         ),
-        log,
+        scenes=scenes,
+        publish=publish,
+        maps=maps,
+        figures=figures,
+        log=log,
     )
     sender.start(bus)
     log(f"tiwm-runtime: {engine.describe()}")

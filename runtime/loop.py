@@ -1,8 +1,11 @@
 """The on-vehicle loop, top to bottom: receive, decode, rasterize, encode the newest frame,
-plan over the token ring, post-process, emit on CAN and Zenoh.
+plan over the token ring, post-process, check, emit on CAN and Zenoh.
 
+The loop is the core: it opens nothing. Its scene source, its publishers, its map source and its
+CAN sender are handed in (tiwm.runtime.cli wires the real ones; the tests also use fakes), and it
+keeps the heartbeat's figures in a HeartbeatFigures the sender reads on its own cycle.
 Every plan is stamped with its frame id (scene seq), frame age, latency and stage times.
-States: INIT -> WARMING -> ACTIVE, with DEGRADED, STALE and FAULT (README, "State machine").
+States: INIT -> WARMING -> ACTIVE, with DEGRADED, STALE and FAULT (docs/architecture.md).
 Every received scene ends in exactly one bucket:
     received = dropped (queue overflow) + rejected (by reason) + unplanned (by reason) + planned
 """
@@ -17,15 +20,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tiwm.io.can.protocol import Plan
+from tiwm.io.can.bus import HeartbeatFigures
+from tiwm.io.plan import EngineKind, Plan, State, Status
 from tiwm.io.scene.raster import Rasterizer
 from tiwm.io.scene.schema import SceneError, decode_scene, points_to_bytes
 from tiwm.io.zenoh import messages as plan_msg
-from tiwm.io.zenoh.transport import BoundedSubscriber, Keys
 from tiwm.safety.limits import VehicleLimits, load_limits
 from tiwm.safety.plan_check import DEVIATION_BASE_S, PlanPose, check_plan
 
-from .maps import MapCache
 from .postprocess import InvalidPlan, postprocess
 from .records import PlanRecords
 from .ring import TokenRing
@@ -39,7 +41,7 @@ DEGRADE_DROP_RATIO = 0.2  # openpilot degrades above 20 % dropped frames
 DROP_EMA_ALPHA = 0.1
 STATUS_PERIOD_S = 0.1
 RATE_LIMIT_SHARE = 0.9  # scenes closer than 0.9 / max_rate to the last encoded one are not encoded
-QUEUE_CAPACITY = 8
+QUEUE_CAPACITY = 8  # scenes waiting per source queue of the subscriber
 
 
 @dataclass
@@ -85,11 +87,27 @@ class Stopwatch:
 
 
 class Runtime:
-    def __init__(self, engine, session, sender, protocol, config: RuntimeConfig, log=print):
-        self.engine, self.session, self.sender, self.proto, self.cfg = engine, session, sender, protocol, config
+    """One tick per scene, from `scenes` (get, pending, prefer, received, dropped: a BoundedSubscriber),
+    to `sender` (a CanSender) and `publish` (plan and status payloads: Publishers), with maps from
+    `maps` (a MapCache). `figures` is what the sender's heartbeat carries, kept current here."""
+
+    def __init__(
+        self,
+        engine,
+        sender,
+        protocol,
+        config: RuntimeConfig,
+        *,
+        scenes,
+        publish,
+        maps,
+        figures: HeartbeatFigures,
+        log=print,
+    ):
+        self.engine, self.sender, self.proto, self.cfg = engine, sender, protocol, config
+        self.sub, self.publish, self.maps, self.figures = scenes, publish, maps, figures
         self.spec = engine.spec
         self.log = log
-        self.keys = Keys(config.vehicle)
         self.bundle_hash = engine.bundle.short_hash
         self.precision = engine.precision
         h, t = self.spec.history, self.spec.tokens
@@ -98,7 +116,7 @@ class Runtime:
         self.bev = np.zeros(self.spec.raster_shape, np.float32)
         self.stream = LiveStream(config.max_scene_age_s)
         self.counters = Counters()
-        self.state = "INIT"
+        self.state = State.INIT
         self.records = PlanRecords(config.keep_records, h.frames, STAGES)
         self._last_capture_ns: int | None = None
         self._periods: collections.deque = collections.deque(maxlen=16)
@@ -107,30 +125,19 @@ class Runtime:
         self._last_valid: tuple[np.ndarray, PlanPose] | None = None  # the plan check's reference
         self._started = time.monotonic()
         self._next_status = 0.0
-        self.maps = MapCache(session, self.keys.map, log)  # fetched off this thread: never stalls a tick
-        self.sub = BoundedSubscriber(session, self.keys.scene, QUEUE_CAPACITY)
-        self.plan_pub = session.declare_publisher(self.keys.plan)
-        self.status_pub = session.declare_publisher(self.keys.status)
+        figures.state, figures.bundle_hash, figures.precision = self.state, self.bundle_hash, self.precision
+        figures.limits_hash, figures.engine = config.limits.short_hash, EngineKind(engine.name.upper())
 
     # --- status -------------------------------------------------------------------------------
     @property
     def expected_period_s(self) -> float:
         return float(np.median(self._periods)) if self._periods else self.spec.history.stride_s
 
-    def heartbeat(self) -> dict:
-        """What the CAN heartbeat carries (called from the sender thread)."""
-        return {
-            "state": self.state,
-            "received": self.sub.received,
-            "rejected": sum(self.counters.rejected.values()),
-            "deadline_misses": self.counters.late,
-            "bundle_hash": self.bundle_hash,
-            "precision": self.precision,
-            "gate_clamps": self.sender.gate.commands_clamped,
-            "limits_hash": self.cfg.limits.short_hash,
-            "source_conflict": bool(self.stream.conflicts(time.monotonic())),
-            "engine": self.engine.name.upper(),
-        }
+    def _update_figures(self) -> None:
+        """The heartbeat's counts (the sender reads them on its cycle; each field is one assignment)."""
+        f, c = self.figures, self.counters
+        f.received, f.rejected, f.deadline_misses = self.sub.received, sum(c.rejected.values()), c.late
+        f.source_conflict = bool(self.stream.conflicts(time.monotonic()))
 
     def counter_snapshot(self) -> dict[str, int]:
         c = self.counters
@@ -179,15 +186,15 @@ class Runtime:
             engine_detail=self.engine.describe(),
         )
         try:
-            self.status_pub.put(plan_msg.encode(msg))
+            self.publish.status(plan_msg.encode(msg))
         except Exception:  # a closing session must not take the loop down
             pass
 
-    def _set_state(self, state: str) -> None:
+    def _set_state(self, state: State) -> None:
         if state != self.state:
             self.log(f"tiwm-runtime: state {self.state} -> {state}")
-            self.state = state
-            if state in ("STALE", "FAULT", "WARMING"):
+            self.state = self.figures.state = state
+            if state in (State.STALE, State.FAULT, State.WARMING):
                 self.sender.withdraw()
                 self._last_valid = None
 
@@ -195,7 +202,7 @@ class Runtime:
         self.counters.faults += 1
         self.counters.skip(reason)
         self.log(f"tiwm-runtime: {message}")
-        self._set_state("FAULT")
+        self._set_state(State.FAULT)
 
     # --- one tick -------------------------------------------------------------------------------
     def tick(self, payload: bytes, arrival_ns: int, arrival_wall_ns: int, source: str | None = None) -> None:
@@ -213,7 +220,7 @@ class Runtime:
             key = (scene.header.map_id, scene.header.map_version)
             if self.rasterizer.map_key != key:
                 # wait for the fetch only while no plans are being served
-                map_data = self.maps.get(key, wait=self.state in ("INIT", "WARMING", "STALE"))
+                map_data = self.maps.get(key, wait=self.state in (State.INIT, State.WARMING, State.STALE))
                 if map_data is None:
                     raise SceneError("map_unavailable", f"map {key[0]} v{key[1]} is not available", "$.header.map_id")
                 self.rasterizer.set_map(map_data)
@@ -268,7 +275,7 @@ class Runtime:
             needed = (self.spec.history.frames - 1) * self.spec.history.stride_s - self.spec.history.tolerance_s
             warming = self.ring.span_s() < needed
             c.skip("warming" if warming else "history_gap")
-            self._set_state("WARMING" if warming else "DEGRADED")
+            self._set_state(State.WARMING if warming else State.DEGRADED)
             return
         try:
             raw = self.engine.plan(history)
@@ -296,7 +303,7 @@ class Runtime:
         late = latency_ms > self.cfg.budget_ms
         conflict = bool(self.stream.conflicts(arrival_s))  # a second publisher on the key: say so
         degraded = self.drop_ratio > DEGRADE_DROP_RATIO or bool(failed) or conflict
-        status = "INVALID" if failed else "LATE" if late else ("DEGRADED" if degraded else "OK")
+        status = Status.INVALID if failed else Status.LATE if late else Status.DEGRADED if degraded else Status.OK
         plan = Plan(self._plan_seq, h.seq, h.capture_time_ns, status, points, self.spec.trajectory.dt_s, latency_ms)
         frames = self.proto.pack_plan(plan)
         sw.lap("pack")
@@ -306,7 +313,7 @@ class Runtime:
         c.late += late
         c.invalid += bool(failed)
         c.outliers_replaced += replaced
-        self._set_state("DEGRADED" if degraded else "ACTIVE")
+        self._set_state(State.DEGRADED if degraded else State.ACTIVE)
         frame_age_ms = (time.time_ns() - h.capture_time_ns) / 1e6
         msg = plan_msg.PlanMessage(
             version=plan_msg.PLAN_VERSION,
@@ -325,8 +332,8 @@ class Runtime:
             failed_checks=[str(v) for v in failed],
         )
         try:
-            self.plan_pub.put(plan_msg.encode(msg))
-        except Exception:
+            self.publish.plan(plan_msg.encode(msg))
+        except Exception:  # a closing session must not take the loop down
             pass
         self.records.append(self._plan_seq, h.seq, latency_ms, late, seqs, sw.ms)
         self._plan_seq += 1
@@ -339,7 +346,7 @@ class Runtime:
             gc.collect()
             gc.freeze()  # everything allocated so far is permanent: keep it out of collections
             gc.disable()  # collect young objects when idle instead (below), never mid-tick
-        self._set_state("WARMING")
+        self._set_state(State.WARMING)
 
     def run(self, stop: threading.Event) -> None:
         self.warm_up(stop)
@@ -351,12 +358,13 @@ class Runtime:
             item = self.sub.get(timeout=max(0.0, deadline - now))
             if item is not None:
                 self.tick(*item)
-                if self.state == "STALE" and self.stream.last_accept_s != last:  # accepted: the stream is back
-                    self._set_state("WARMING")
+                if self.state == State.STALE and self.stream.last_accept_s != last:  # accepted: the stream is back
+                    self._set_state(State.WARMING)
+            self._update_figures()
             now = time.monotonic()
             last = self.stream.last_accept_s
-            if last is not None and now - last >= watchdog_s and self.state != "STALE":
-                self._set_state("STALE")
+            if last is not None and now - last >= watchdog_s and self.state != State.STALE:
+                self._set_state(State.STALE)
             if now >= self._next_status:
                 self.publish_status()
                 self._next_status = now + STATUS_PERIOD_S
@@ -364,14 +372,10 @@ class Runtime:
                 gc.collect(0)
 
     def close(self) -> None:
-        self._set_state("STOPPED")
+        """STOPPED on the status topic (the heartbeat's figures say it too); the inputs and outputs
+        belong to whoever handed them in."""
+        self._set_state(State.STOPPED)
         self.publish_status()
-        self.sub.close()
-        for pub in (self.plan_pub, self.status_pub):
-            try:
-                pub.undeclare()
-            except Exception:
-                pass
         gc.enable()
 
 

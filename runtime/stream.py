@@ -82,7 +82,7 @@ class LiveStream:
                 "$.header.capture_time_ns",
             )
         key = self.key(source)
-        if self.source is None:
+        if self.source is None or self.last_seq is None or self.last_time_ns is None:
             return self._adopt("bind", key, seq, t, arrival_s)
         if key == self.source and seq > self.last_seq and t > self.last_time_ns:
             self._runs.pop(key, None)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from .control import control_target
 from .limits import VehicleLimits
 
 RESET_CYCLES = 2.5  # a gap longer than this many cycles starts the rate limits afresh
@@ -135,6 +136,10 @@ class CommandGate:
             for kind in clamped:
                 self.clamps[kind] = self.clamps.get(kind, 0) + 1
         return ControlCommand(v, a, k, tuple(clamped))
+
+    def target(self, points, dt: float, t: float, now: float) -> ControlCommand:
+        """The plan's control target at t seconds after its start (tiwm.safety.control), bounded."""
+        return self.command(*control_target(points, dt, t), now)
 
     def _speed_for_curvature(self, last_k: float, lo: float, hi: float, dt: float, step: float) -> float:
         """The highest speed in [lo, hi] at which |curvature| can still come down from last_k in time

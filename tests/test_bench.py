@@ -12,6 +12,8 @@ import pytest
 from tiwm.calibration.timing import interleaved
 from tiwm.runtime.loop import Stopwatch
 
+pytestmark = pytest.mark.system  # real processes, sessions and buses
+
 VARIANTS = {"torch-full", "torch-ring", "cpu-fp32-full", "cpu-fp32-ring", "cpu-int8-ring"}
 
 

@@ -14,18 +14,13 @@ import cantools
 import numpy as np
 import pytest
 
-from tiwm.io.can.bus import CanSender, bus_kwargs, open_bus
-from tiwm.io.can.protocol import (
-    COUNTER_MODULO,
-    MESSAGE_SETS,
-    Plan,
-    PlanReceiver,
-    Protocol,
-    bus_load,
-    dbc_path,
-    plan_crc,
-)
+from tiwm.io.can.bus import CanSender, HeartbeatFigures, bus_kwargs, open_bus
+from tiwm.io.can.e2e import COUNTER_MODULO
+from tiwm.io.can.load import bus_load
+from tiwm.io.can.protocol import MESSAGE_SETS, Protocol, dbc_path, plan_crc
+from tiwm.io.can.receiver import PlanReceiver
 from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
+from tiwm.io.plan import Plan, State
 from tiwm.safety.gate import CommandGate, Resolution
 from tiwm.safety.limits import load_limits
 
@@ -220,14 +215,7 @@ def _gate(proto: Protocol) -> CommandGate:
 
 
 def _status():
-    return {
-        "state": "ACTIVE",
-        "received": 1,
-        "rejected": 0,
-        "deadline_misses": 0,
-        "bundle_hash": "01234567",
-        "precision": "FP32",
-    }
+    return HeartbeatFigures(state=State.ACTIVE, received=1, bundle_hash="01234567")
 
 
 def test_sender_facing_a_bus_that_raises_keeps_going_and_counts():
@@ -238,7 +226,7 @@ def test_sender_facing_a_bus_that_raises_keeps_going_and_counts():
         return buses[-1]
 
     proto = Protocol(False)
-    sender = CanSender(proto, factory, _status, _gate(proto), cycle_s=0.02, backoff_s=(0.01, 0.05))
+    sender = CanSender(proto, factory, _status(), _gate(proto), cycle_s=0.02, backoff_s=(0.01, 0.05))
     sender.start()
     t0 = time.perf_counter()
     for i in range(5):
@@ -262,7 +250,7 @@ def test_sender_survives_a_closed_real_bus_and_reopens():
     kw = {"interface": "virtual", "channel": "tiwm-test-closed"}
     listener = can.Bus(**kw)
     proto = Protocol(False)
-    sender = CanSender(proto, lambda: open_bus(kw), _status, _gate(proto), cycle_s=0.02, backoff_s=(0.01, 0.05))
+    sender = CanSender(proto, lambda: open_bus(kw), _status(), _gate(proto), cycle_s=0.02, backoff_s=(0.01, 0.05))
     sender.start()
     time.sleep(0.1)
     sender._bus.shutdown()  # the bus closes under the sender (interface gone)
@@ -283,7 +271,7 @@ def test_sender_survives_a_closed_real_bus_and_reopens():
 def test_expired_plan_is_never_sent():
     bus = _FlakyBus(0)
     proto = Protocol(False)
-    sender = CanSender(proto, lambda: bus, _status, _gate(proto), cycle_s=0.02, max_plan_age_s=0.05)
+    sender = CanSender(proto, lambda: bus, _status(), _gate(proto), cycle_s=0.02, max_plan_age_s=0.05)
     sender.start()
     plan = _plan(1)
     sender.submit(plan, proto.pack_plan(plan), time.monotonic() - 1.0)  # ready a second ago
@@ -373,7 +361,7 @@ def _cantools_frames(proto: Protocol, plan: Plan, counters: dict) -> list[bytes]
     """The plan's frames encoded by cantools itself, signal by signal, with counters kept in `counters`."""
     from e2e.p11 import e2e_p11_protect
 
-    from tiwm.io.can.protocol import STATUS, Frame
+    from tiwm.io.can.protocol import Frame
 
     r, n, out = proto.roles, len(plan.points), []
     pts = proto.quantize(plan.points)
@@ -386,7 +374,7 @@ def _cantools_frames(proto: Protocol, plan: Plan, counters: dict) -> list[bytes]
         out.append(bytes(data))
 
     header = {
-        "STATUS": STATUS.index(plan.status),
+        "STATUS": proto.codes["STATUS"][plan.status],
         "N_POINTS": n,
         "POINT_DT": plan.point_dt,
         "LATENCY": float(plan.latency_ms),

@@ -9,6 +9,8 @@ from helpers import finish, spawn
 
 from tiwm.io.host.netns import namespace_unavailable
 
+pytestmark = pytest.mark.system  # real processes, sessions and buses
+
 
 def test_demo_plans_every_scene_after_warm_up_and_the_monitor_decodes_them(fp32_bundle):
     why = namespace_unavailable()

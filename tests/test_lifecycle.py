@@ -15,6 +15,8 @@ from helpers import endpoint, spawn, spawn_router, stop
 from tiwm.io.bundle.manifest import GRAPHS, sha256_file
 from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
 
+pytestmark = pytest.mark.system  # real processes, sessions and buses
+
 HERE = Path(__file__).parent
 STOP_DEADLINE_S = 2.0  # the runtime's promise (tiwm.runtime.cli)
 

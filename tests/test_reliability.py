@@ -1,6 +1,7 @@
 """Reliability: fuzzing, bad traffic, time faults, CPU starvation, router restart, soak.
 
-Long variants: TIWM_LONG=1 (hypothesis 100k cases, a 5-minute soak).
+Long variants are marked `long` and deselected by default: `scripts/test -m long` runs them
+(hypothesis over 100k cases, a 5-minute soak).
 """
 
 from __future__ import annotations
@@ -8,7 +9,6 @@ from __future__ import annotations
 import copy
 import json
 import math
-import os
 import subprocess
 import sys
 import threading
@@ -21,24 +21,25 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tiwm.io.bundle.manifest import load_bundle
-from tiwm.io.can.bus import CanSender, open_bus
-from tiwm.io.can.protocol import PlanReceiver, Protocol
+from tiwm.io.can.bus import CanSender, HeartbeatFigures, open_bus
+from tiwm.io.can.protocol import Protocol
+from tiwm.io.can.receiver import PlanReceiver
 from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
 from tiwm.io.scene.schema import SceneError, decode_scene, encode
 from tiwm.io.sim.world import iter_scenes
-from tiwm.io.zenoh.transport import MapServer, make_config, open_session
+from tiwm.io.zenoh.transport import BoundedSubscriber, Keys, MapServer, Publishers, make_config, open_session
 
 HERE = Path(__file__).parent
 sys.path.insert(0, str(HERE))
 from helpers import bad_payloads, expected_rejection  # noqa: E402
 
-LONG = bool(os.environ.get("TIWM_LONG"))
 DRAIN_S = 5.0  # reading every queued plan frame takes well under a second
 KNOWN_REASONS = {"accepted", "msgpack", "type", "version", "nonfinite", "range", "count", "size"}
 
 
 # --- fuzzing ---------------------------------------------------------------------------------------
 @pytest.mark.parametrize("target", ["scene", "can"])
+@pytest.mark.system
 def test_coverage_guided_fuzzing_finds_no_crash(target, tmp_path):
     pytest.importorskip("atheris")
     out = tmp_path / "fuzz.json"
@@ -78,14 +79,28 @@ def _valid_payloads():
 VALID = _valid_payloads()
 
 
-@settings(max_examples=100_000 if LONG else 3000, deadline=None, suppress_health_check=list(HealthCheck))
-@given(
+MUTATIONS = (
     st.sampled_from(VALID),
     st.lists(st.tuples(st.integers(0, 10_000), st.integers(0, 255)), max_size=8),
     st.integers(0, 10_000),
     st.binary(max_size=64),
 )
+
+
+@settings(max_examples=3000, deadline=None, suppress_health_check=list(HealthCheck))
+@given(*MUTATIONS)
 def test_mutated_scenes_are_rejected_with_a_reason_or_valid(base, flips, cut, insert):
+    _check_mutated(base, flips, cut, insert)
+
+
+@pytest.mark.long
+@settings(max_examples=100_000, deadline=None, suppress_health_check=list(HealthCheck))
+@given(*MUTATIONS)
+def test_mutated_scenes_100k(base, flips, cut, insert):
+    _check_mutated(base, flips, cut, insert)
+
+
+def _check_mutated(base, flips, cut, insert):
     data = bytearray(base)
     for pos, value in flips:
         data[pos % len(data)] = value
@@ -120,6 +135,7 @@ class Rig:
     def __init__(self, bundle_dir, channel: str, budget_ms: float = 1000.0):
         from tiwm.runtime.engine import Engine
         from tiwm.runtime.loop import Runtime, RuntimeConfig
+        from tiwm.runtime.maps import MapCache
 
         self.session = open_session(make_config(mode="peer", listen=["tcp/127.0.0.1:0"]))
         self.world, self.gen = iter_scenes(seed=3, rate_hz=10, base_time_ns=10**18)
@@ -128,14 +144,21 @@ class Rig:
         self.proto = Protocol(False)
         kw = {"interface": "virtual", "channel": channel}
         gate = CommandGate(load_limits(), Resolution(**self.proto.control_resolution()))
-        self.sender = CanSender(self.proto, lambda: open_bus(kw), lambda: self.runtime.heartbeat(), gate, cycle_s=0.05)
+        figures = HeartbeatFigures()
+        self.sender = CanSender(self.proto, lambda: open_bus(kw), figures, gate, cycle_s=0.05)
+        keys = Keys("ego")
+        self.scenes = BoundedSubscriber(self.session, keys.scene)
+        self.publish = Publishers(self.session, keys)
         self.runtime = Runtime(
             Engine(load_bundle(bundle_dir)),
-            self.session,
             self.sender,
             self.proto,
             # scenes from 2001: the timeline rules here, the wall-clock bound has tests of its own
             RuntimeConfig(vehicle="ego", budget_ms=budget_ms, freeze_gc=False, max_scene_age_s=None),
+            scenes=self.scenes,
+            publish=self.publish,
+            maps=MapCache(self.session, keys.map),
+            figures=figures,
             log=lambda m: None,
         )
         self.runtime.warm_up()
@@ -172,6 +195,8 @@ class Rig:
     def close(self):
         self.sender.stop()
         self.runtime.close()
+        self.scenes.close()
+        self.publish.close()
         self.server.close()
         self.listener.shutdown()
         self.session.close()
@@ -322,6 +347,7 @@ def _run_driver(driver: str, bundle, tmp_path) -> dict:
     return json.loads(out.read_text())
 
 
+@pytest.mark.system
 def test_router_killed_and_restarted(fp32_bundle, tmp_path):
     r = _run_driver("restart_driver", fp32_bundle, tmp_path)
     assert r["stale_seen_during_outage"], r["heartbeat_states"]
@@ -331,6 +357,7 @@ def test_router_killed_and_restarted(fp32_bundle, tmp_path):
     assert c["received"] == c["dropped"] + c["rejected"] + c["unplanned"] + c["planned"] + c["pending"]
 
 
+@pytest.mark.system
 def test_live_runtime_under_bad_traffic_from_a_second_publisher_process(fp32_bundle, tmp_path):
     """Bad payloads of every kind and a flood arrive over Zenoh from a second publisher while a valid
     stream plays: the runtime stays bound to the valid stream, whose every scene is planned."""
@@ -363,6 +390,7 @@ SOURCE_CASES = {  # case: scenes of the live stream that can be planned (after e
 }
 
 
+@pytest.mark.system
 @pytest.mark.parametrize("case", sorted(SOURCE_CASES))
 def test_one_stream_one_source_plans_the_live_stream(case, fp32_bundle, tmp_path):
     """A second publisher, a restart or a clock step: at least 90 % of the live stream's plannable
@@ -392,6 +420,7 @@ def test_one_stream_one_source_plans_the_live_stream(case, fp32_bundle, tmp_path
         assert c["resyncs"] == 1 and rejected == {"replay": CONFIRM_SCENES - 1} and c["unplanned"] == 30
 
 
+@pytest.mark.system
 def test_can_bus_refusing_frames_never_stalls_planning(int8_bundle, tmp_path):
     """The real udp_multicast bus refuses every frame for 8 s (its route removed), then recovers."""
     _namespace_or_skip()
@@ -426,12 +455,22 @@ def test_can_bus_refusing_frames_never_stalls_planning(int8_bundle, tmp_path):
     (tmp_path / "outage-summary.json").write_text(json.dumps(ph))
 
 
+@pytest.mark.system
 def test_soak_at_10hz(int8_bundle, tmp_path):
+    _soak(int8_bundle, tmp_path, 60)
+
+
+@pytest.mark.system
+@pytest.mark.long
+def test_soak_5min(int8_bundle, tmp_path):
+    _soak(int8_bundle, tmp_path, 300)
+
+
+def _soak(int8_bundle, tmp_path, seconds: int):
     _namespace_or_skip()
     from tiwm.bench import e2e
 
     bundle, _ = int8_bundle
-    seconds = 300 if LONG else 60
     r = e2e.run_isolated(
         tmp_path / "soak.json",
         timeout=seconds + 300,

@@ -20,6 +20,8 @@ from tiwm.io.sim.world import iter_scenes
 from tiwm.runtime.postprocess import postprocess
 from tiwm.runtime.stream import CONFIRM_SCENES
 
+pytestmark = pytest.mark.system  # real processes, sessions and buses
+
 HERE = Path(__file__).parent
 STREAMS = [(40, 1), (30, 2)]  # (count, seed) at 10 Hz, one after the other
 # the first scene planned per stream: after warm-up, and for a later stream (another publisher, so

@@ -12,7 +12,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from tiwm.io.can.protocol import PlanReceiver, Protocol
+from tiwm.io.can.protocol import Protocol
+from tiwm.io.can.receiver import PlanReceiver
 from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
 from tiwm.io.sim.world import generate
 from tiwm.safety.control import control_target

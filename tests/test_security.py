@@ -75,7 +75,7 @@ def test_access_control_lets_only_perception_put_scenes_and_only_the_runtime_put
         runtime.declare_subscriber("tiwm/ego/scene", lambda s: got["scene"].append(s.payload.to_bytes()))
         observer.declare_subscriber("tiwm/ego/plan", lambda s: got["plan"].append(s.payload.to_bytes()))
         time.sleep(0.5)
-        for i in range(5):
+        for _ in range(5):
             sessions["perception"].put("tiwm/ego/scene", b"perception")
             sessions["observer"].put("tiwm/ego/scene", b"intruder")  # valid certificate, wrong role
             runtime.put("tiwm/ego/plan", b"runtime")

@@ -69,7 +69,7 @@ def test_the_preferred_source_is_served_first_and_never_evicted(router):
         sub.prefer(live_id)
         for i in range(3):
             live.put(b"live%d" % i, source_info=zenoh.SourceInfo(live.id, i))
-            for j in range(20):
+            for _ in range(20):
                 flood.put(b"flood")
         assert wait_for(lambda: sub.received == 63, 5)
         got = [sub.get(0.1) for _ in range(sub.pending())]

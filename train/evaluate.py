@@ -100,6 +100,7 @@ def evaluate(spec: Spec, predict, scenes: int, seeds_from: int = EVAL_SEEDS_FROM
         seqs = synthetic_sequences(spec, list(range(seeds_from, seeds_from + scenes)), EVAL_FRAMES, progress=bar.update)
     f = spec.history.frames
     pred = predict(seqs.frames)  # [S, W, P, 2]
+    assert seqs.poses is not None  # synthetic sequences carry their poses
     gate = _gate_report(pred, seqs.poses[:, f - 1 :], spec.trajectory.dt_s, limits)
     drift = None
     if reference is not None:

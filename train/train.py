@@ -218,7 +218,7 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
             g["lr"] = args.lr * sched(step)
         net.train()
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
-            traj, out, tokens = windows_forward(model if world == 1 else net.module, bev, f, return_all=True)
+            traj, out, tokens = windows_forward(model if world == 1 else net.module, bev, f, return_all=True)  # type: ignore[arg-type]
         loss = trajectory_loss(traj.float()[valid], fut[valid])
         if args.intent_loss > 0 and tokens.shape[1] > f:
             intent = out["intent"].view(traj.shape[0], traj.shape[1], *out["intent"].shape[1:])[:, :-1]

@@ -2,7 +2,7 @@
 
 It is written into every bundle's manifest.json. The runtime rasterizes by the bundle's
 spec, never by its own defaults. Raster conventions follow nuPlan's RasterFeatureBuilder
-(see docs in io/SPEC.md).
+(docs/architecture.md, "The spec").
 """
 
 from __future__ import annotations
@@ -162,8 +162,8 @@ def _make(preset: str, channels: tuple[Channel, ...]) -> Spec:
     )
 
 
-def _map(name: str, *layers: tuple[str, float]) -> Channel:
-    return Channel(name=name, source="map", layers=tuple(MapLayerValue(l, v) for l, v in layers))
+def _map(name: str, *layers: tuple[MapLayerName, float]) -> Channel:
+    return Channel(name=name, source="map", layers=tuple(MapLayerValue(layer, v) for layer, v in layers))
 
 
 PRESETS: dict[str, Spec] = {

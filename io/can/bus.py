@@ -22,9 +22,9 @@ from dataclasses import dataclass, field
 
 import can
 
-from tiwm.io.can.protocol import Frame, Plan, Protocol
+from tiwm.io.can.protocol import Frame, Protocol
 from tiwm.io.host.process import named
-from tiwm.safety.control import control_target
+from tiwm.io.plan import EngineKind, Plan, Precision, State
 
 DEFAULT_INTERFACE = "virtual"
 DEFAULT_CHANNEL = "tiwm"
@@ -58,9 +58,10 @@ def bus_kwargs(args) -> dict:
     if args.data_bitrate:
         kw["data_bitrate"] = args.data_bitrate
     if "interface" not in kw:
+        configured: dict
         try:
-            configured = can.util.load_config()
-        except Exception:
+            configured = dict(can.util.load_config())
+        except Exception:  # a malformed python-can configuration: as if there were none
             configured = {}
         if not configured.get("interface"):
             kw["interface"] = DEFAULT_INTERFACE
@@ -78,6 +79,22 @@ def to_message(frame: Frame, fd: bool) -> can.Message:
     return can.Message(
         arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False, is_fd=fd, bitrate_switch=fd
     )
+
+
+@dataclass
+class HeartbeatFigures:
+    """What the heartbeat carries, kept current by whoever owns the figures (the runtime's loop)
+    and read by the sender on its cycle: no call back into the loop."""
+
+    state: State = State.INIT
+    received: int = 0
+    rejected: int = 0
+    deadline_misses: int = 0
+    bundle_hash: str = ""
+    precision: Precision = Precision.FP32
+    limits_hash: str = ""
+    source_conflict: bool = False
+    engine: EngineKind = EngineKind.CPU
 
 
 @dataclass
@@ -110,15 +127,16 @@ class _PendingPlan:
 class CanSender:
     """Sends plans as they come, and heartbeat + control target every `cycle_s`.
 
-    `gate` has command(speed, accel, curvature, now) -> a command with speed, accel, curvature
-    and clamped: it bounds every control target before it is packed.
+    `figures` (HeartbeatFigures) is what the heartbeat says. `gate` has target(points, dt, t, now)
+    -> a command with speed, accel, curvature and clamped (tiwm.safety.gate.CommandGate): it samples
+    the plan and bounds every control target before it is packed.
     """
 
     def __init__(
         self,
         protocol: Protocol,
         bus_factory,
-        status,
+        figures: HeartbeatFigures,
         gate,
         cycle_s: float = 0.1,
         send_timeout_s: float = 0.005,
@@ -129,7 +147,7 @@ class CanSender:
     ):
         self.proto = protocol
         self._bus_factory = bus_factory
-        self._status = status  # callable -> dict for heartbeats
+        self.figures = figures
         self.gate = gate
         self.cycle_s, self.send_timeout_s = cycle_s, send_timeout_s
         self.max_plan_age_s, self.actuator_delay_s = max_plan_age_s, actuator_delay_s
@@ -245,11 +263,23 @@ class CanSender:
         self._latest = p
 
     def _send_heartbeat(self) -> None:
-        s = self._status()
-        s.setdefault("plans_sent", self.stats.plans_sent)
-        s.setdefault("uptime_s", time.monotonic() - self._start)
-        for f in self.proto.pack_heartbeat(**s):
-            self._send(f)
+        f = self.figures
+        frames = self.proto.pack_heartbeat(
+            f.state,
+            f.received,
+            f.rejected,
+            self.stats.plans_sent,
+            f.deadline_misses,
+            f.bundle_hash,
+            f.precision,
+            time.monotonic() - self._start,
+            self.gate.commands_clamped,
+            f.limits_hash,
+            f.source_conflict,
+            f.engine,
+        )
+        for frame in frames:
+            self._send(frame)
         self.stats.heartbeats_sent += 1
 
     def _send_control(self) -> None:
@@ -262,8 +292,7 @@ class CanSender:
             return
         since_capture = age + p.plan.latency_ms / 1e3
         t0 = time.perf_counter()
-        target = control_target(p.plan.points, p.plan.point_dt, since_capture + self.actuator_delay_s)
-        cmd = self.gate.command(*target, time.monotonic())
+        cmd = self.gate.target(p.plan.points, p.plan.point_dt, since_capture + self.actuator_delay_s, time.monotonic())
         frame = self.proto.pack_control(
             p.plan.plan_seq,
             p.plan.status,

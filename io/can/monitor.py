@@ -14,11 +14,12 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import can
 
 from tiwm.io.can.bus import add_can_args, bus_kwargs, open_bus
-from tiwm.io.can.protocol import STATE, PlanReceiver
+from tiwm.io.can.receiver import PlanReceiver
 from tiwm.io.host.process import stop_event
 
 
@@ -46,7 +47,7 @@ def _summary(rx: PlanReceiver, heartbeats: int, controls: int, checker) -> dict:
     return out
 
 
-def _describe(kind: str, value, fmt_json: bool) -> str:
+def _describe(kind: str, value, fmt_json: bool, rx: PlanReceiver) -> str:
     if fmt_json:
         if kind == "plan":
             return json.dumps(
@@ -75,7 +76,7 @@ def _describe(kind: str, value, fmt_json: bool) -> str:
         )
     if kind == "heartbeat" and "STATE" in value:
         return (
-            f"heartbeat {STATE[int(value['STATE'])]:<8} received {value['SCENES_RECEIVED']} "
+            f"heartbeat {rx.proto.names['STATE'][int(value['STATE'])]:<8} received {value['SCENES_RECEIVED']} "
             f"rejected {value['SCENES_REJECTED']} plans {value['PLANS_SENT']}"
         )
     return ""
@@ -116,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         nonlocal heartbeats, controls
         if msg.is_error_frame or msg.is_remote_frame:
             return
+        value: Any
         for kind, value in rx.feed(msg.arbitration_id, bytes(msg.data), msg.timestamp):
             heartbeats += kind == "heartbeat"
             controls += kind == "control"
@@ -127,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
                     )
             if args.quiet or (kind == "heartbeat" and not args.heartbeats) or (kind == "control" and not args.controls):
                 continue
-            line = _describe(kind, value, args.json)
+            line = _describe(kind, value, args.json, rx)
             if line:
                 print(line, flush=True)
 
@@ -145,9 +147,10 @@ def main(argv: list[str] | None = None) -> int:
                         break
                     if args.count is not None and rx.plans >= args.count:
                         break
-                    msg = bus.recv(timeout=0.1)
-                    if msg is None:
+                    received = bus.recv(timeout=0.1)
+                    if received is None:
                         continue
+                    msg = received
                     if writer is not None:
                         writer.on_message_received(msg)
                     handle(msg)

@@ -1,10 +1,8 @@
 """The CAN trajectory protocol: io/can/tiwm.dbc is the source of truth, read by cantools.
 
-Every frame is protected by AUTOSAR E2E Profile 11 (the profile AUTOSAR defines for CAN),
-DataIDMode BOTH, header at offset 0: byte 0 is the CRC-8 SAE J1850 over the 16-bit data ID
-(low byte, then high byte) and bytes 1..DLC-1; bits 8..11 hold the 4-bit counter (0..14, one
-per message). The data IDs are the DBC attribute E2EDataID. The CRC is computed and checked by
-`autosar-e2e` (an independent implementation of the AUTOSAR E2E library, with a C core).
+Every frame is protected by AUTOSAR E2E Profile 11 (tiwm.io.can.e2e); the data IDs are the DBC
+attribute E2EDataID. The numbers of the value tables (STATUS, STATE, PRECISION, ENGINE) are read
+from the DBC too; the names are the enums of tiwm.io.plan.
 
 A plan is a header, (classic only) a source frame, the point frames and a commit frame.
 The commit carries a CRC-32 (IEEE 802.3, zlib.crc32) over bytes 1..DLC-1 of every earlier
@@ -16,23 +14,21 @@ from __future__ import annotations
 
 import math
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import resources
+from typing import Any
 
 import cantools
 import numpy as np
-from e2e.p11 import E2E_P11_DATAID_BOTH, e2e_p11_check, e2e_p11_protect
 
-COUNTER_MODULO = 15  # Profile 11: counter values 0..14
-MAX_BAD_COUNTERS = 5  # opendbc: a message is invalid after 5 bad counters in a row
-MAX_DELTA_COUNTER = 3  # a step of 2..3 is accepted with the loss counted; more is a wrong sequence
-STATUS = ("OK", "WARMING", "DEGRADED", "LATE", "STALE", "FAULT", "INVALID")
-STATE = ("INIT", "WARMING", "ACTIVE", "DEGRADED", "STALE", "FAULT", "STOPPED")
-PRECISION = ("FP32", "INT8", "MIXED", "BF16")
-ENGINE = ("CPU", "OPENVINO")
+from tiwm.io.can.e2e import COUNTER_MODULO, e2e_protect
+from tiwm.io.plan import EngineKind, Plan, Precision, State, Status
+
+# each value table's signal and the enum that names its entries
+VALUE_TABLES = {"STATUS": Status, "STATE": State, "PRECISION": Precision, "ENGINE": EngineKind}
 
 # Message roles per set. The layouts come from the DBC; only the names are code.
-MESSAGE_SETS = {
+MESSAGE_SETS: dict[bool, dict[str, Any]] = {
     False: {
         "control": "TIWM_CONTROL_TARGET",
         "heartbeat": ("TIWM_HEARTBEAT", "TIWM_HEARTBEAT_INFO", "TIWM_HEARTBEAT_CONFIG"),
@@ -63,27 +59,6 @@ def dbc_path():
 def load_database():
     with resources.as_file(dbc_path()) as path:
         return cantools.database.load_file(str(path), strict=True)
-
-
-def e2e_protect(data: bytearray, data_id: int) -> None:
-    """Write the Profile 11 CRC into byte 0 (the counter is already in place)."""
-    e2e_p11_protect(data, data_id, data_id_mode=E2E_P11_DATAID_BOTH, increment_counter=False)
-
-
-def e2e_check(data: bytes, data_id: int) -> bool:
-    """The Profile 11 check of a received frame."""
-    return e2e_p11_check(bytearray(data), data_id, data_id_mode=E2E_P11_DATAID_BOTH)
-
-
-@dataclass
-class Plan:
-    plan_seq: int
-    scene_seq: int
-    capture_time_ns: int
-    status: str
-    points: np.ndarray  # [P, 2] metres, ego frame
-    point_dt: float
-    latency_ms: float
 
 
 @dataclass
@@ -149,6 +124,30 @@ class Layout:
         return self._compiled[names]
 
 
+def _value_tables(messages) -> tuple[dict, dict]:
+    """From the DBC's value tables: each table's code by name, and its enum member by code. Every
+    message that carries a table must agree with the others, and name every member of its enum."""
+    codes: dict[str, dict[str, int]] = {}
+    for msg in messages:
+        for sig in msg.signals:
+            enum = VALUE_TABLES.get(sig.name)
+            if enum is None or not sig.choices:
+                continue
+            table = {str(label): int(code) for code, label in sig.choices.items()}
+            if set(table) != {m.value for m in enum}:
+                raise ProtocolError(
+                    f"{msg.name}.{sig.name}: the DBC's values {sorted(table)} do not name "
+                    f"{enum.__name__}'s {[m.value for m in enum]}"
+                )
+            if codes.setdefault(sig.name, table) != table:
+                raise ProtocolError(f"{msg.name}.{sig.name}: its value table differs from another message's")
+    missing = set(VALUE_TABLES) - set(codes)
+    if missing:
+        raise ProtocolError(f"the DBC has no value table for {sorted(missing)}")
+    names = {t: {code: VALUE_TABLES[t](label) for label, code in table.items()} for t, table in codes.items()}
+    return codes, names
+
+
 def _clip_to(signal, value: float) -> float:
     lo = signal.minimum if signal.minimum is not None else -math.inf
     hi = signal.maximum if signal.maximum is not None else math.inf
@@ -163,7 +162,7 @@ class Protocol:
         self.db = db or load_database()
         self.roles = MESSAGE_SETS[fd]
         self.msgs = {}
-        for role, names in self.roles.items():
+        for names in self.roles.values():
             for name in names if isinstance(names, tuple) else (names,):
                 if name is not None:
                     self.msgs[name] = self.db.get_message_by_name(name)
@@ -174,6 +173,7 @@ class Protocol:
             if msg.is_fd != fd:
                 raise ProtocolError(f"{msg.name}: frame format does not match the {'FD' if fd else 'classic'} set")
         self.data_id = {name: int(m.dbc.attributes["E2EDataID"].value) for name, m in self.msgs.items()}
+        self.codes, self.names = _value_tables(self.msgs.values())
         self.layouts = {name: Layout(m) for name, m in self.msgs.items()}
         self.counters = {name: 0 for name in self.msgs}
         pts = self.msgs[self.roles["points"]]
@@ -225,7 +225,7 @@ class Protocol:
     def pack_plan(self, plan: Plan) -> list[Frame]:
         r = self.roles
         n = len(plan.points)
-        status = STATUS.index(plan.status)
+        status = self.codes["STATUS"][plan.status]
         pts = self.quantize(plan.points)
         if not self.fd:
             frames = [
@@ -301,7 +301,7 @@ class Protocol:
     ) -> Frame:
         name = self.roles["control"]
         values = {
-            "STATUS": STATUS.index(status),
+            "STATUS": self.codes["STATUS"][status],
             "PLAN_SEQ": plan_seq & (0xFFFFFFFF if self.fd else 0xFF),
             "TARGET_SPEED": float(speed),
             "TARGET_ACCEL": float(accel),
@@ -327,13 +327,14 @@ class Protocol:
         source_conflict: bool = False,
         engine: str = "CPU",
     ) -> list[Frame]:
+        c = self.codes
         common = {
-            "STATE": STATE.index(state),
+            "STATE": c["STATE"][state],
             "BUNDLE_HASH": int(bundle_hash[:8] or "0", 16),
-            "PRECISION": PRECISION.index(precision),
+            "PRECISION": c["PRECISION"][precision],
             "LIMITS_HASH": int(limits_hash[:8] or "0", 16),
             "SOURCE_CONFLICT": int(source_conflict),
-            "ENGINE": ENGINE.index(engine),
+            "ENGINE": c["ENGINE"][engine],
         }
         if self.fd:
             m = 0xFFFFFFFF
@@ -398,192 +399,3 @@ def plan_crc(frames: list[Frame]) -> int:
         body[0] &= 0xF0
         value = zlib.crc32(body, value)
     return value
-
-
-# --- receiving ---------------------------------------------------------------------------------
-@dataclass
-class ReceivedPlan:
-    plan_seq: int
-    status: str
-    points: np.ndarray
-    point_dt: float
-    latency_ms: float
-    scene_seq: int | None
-    capture_time_us: int | None
-    timestamp: float  # bus timestamp of the commit frame
-
-
-@dataclass
-class _Pending:
-    header: dict
-    frames: list[bytes]
-    points: dict[int, tuple[float, float]] = field(default_factory=dict)
-    source: dict | None = None
-
-
-class PlanReceiver:
-    """Checks E2E on every frame and assembles plans; reports every fault as a count.
-
-    feed() returns a list of events: ("plan", ReceivedPlan), ("heartbeat", dict),
-    ("control", dict). Faults are counted in `errors` by kind:
-      crc, counter (skipped or repeated counter), length, unknown_id, decode, incomplete (a plan
-      missing frames), orphan (a plan frame without its header), plan_crc, invalid (a message's
-      counter failed MAX_BAD_COUNTERS times in a row)
-    `lost_frames` estimates frames missing from counter gaps.
-    """
-
-    def __init__(self, fd: bool = False, db=None):
-        self.proto = Protocol(fd, db)
-        self.by_id = {m.frame_id: m for m in self.proto.msgs.values()}
-        self.last_counter: dict[str, int] = {}
-        self.bad_counter_run: dict[str, int] = {}
-        self.errors: dict[str, int] = {}
-        self.lost_frames = 0
-        self.frames_ok = 0
-        self.plans = 0
-        self._pending: _Pending | None = None
-
-    def _error(self, kind: str) -> None:
-        self.errors[kind] = self.errors.get(kind, 0) + 1
-
-    def _check_counter(self, name: str, counter: int) -> bool:
-        last = self.last_counter.get(name)
-        self.last_counter[name] = counter
-        if last is None:
-            return True
-        step = (counter - last) % COUNTER_MODULO
-        if step == 1:
-            self.bad_counter_run[name] = 0
-            return True
-        self._error("counter")
-        run = self.bad_counter_run.get(name, 0) + 1
-        self.bad_counter_run[name] = run
-        if run == MAX_BAD_COUNTERS:
-            self._error("invalid")
-        if 1 < step <= MAX_DELTA_COUNTER:
-            self.lost_frames += step - 1
-            return True  # frames were lost; this one is new
-        return False  # a repeat or a jump: a replayed or out-of-sequence frame is dropped
-
-    def feed(self, arbitration_id: int, data: bytes, timestamp: float = 0.0) -> list[tuple[str, object]]:
-        msg = self.by_id.get(arbitration_id)
-        if msg is None:
-            self._error("unknown_id")
-            return []
-        name = msg.name
-        if len(data) != msg.length:
-            self._error("length")
-            return []
-        if not e2e_check(data, self.proto.data_id[name]):
-            self._error("crc")
-            return []
-        if not self._check_counter(name, data[1] & 0x0F):
-            return []
-        self.frames_ok += 1
-        try:
-            values = msg.decode(data, decode_choices=False)
-        except Exception:  # cantools raises several types for undecodable bytes
-            self._error("decode")
-            return []
-        r = self.proto.roles
-        if name in r["heartbeat"]:
-            return [("heartbeat", {"message": name, **values})]
-        if name == r["control"]:
-            return [("control", values)]
-        if name == r["header"]:
-            if self._pending is not None:
-                self._error("incomplete")
-            self._pending = _Pending(values, [data])
-            return []
-        pending = self._pending
-        if pending is None:
-            self._error("orphan")  # a plan frame whose header was lost or rejected
-            return []
-        if name == r["source"]:
-            pending.source = values
-            pending.frames.append(data)
-            return []
-        if name == r["points"]:
-            pending.frames.append(data)
-            k = self.proto.points_per_frame
-            if not self.proto.fd:
-                if values["PLAN_SEQ"] != pending.header["PLAN_SEQ"] & 0xFF:
-                    self._error("incomplete")
-                    self._pending = None
-                    return []
-                pending.points[int(values["POINT_INDEX"])] = (values["X"], values["Y"])
-            else:
-                chunk = int(values["CHUNK_INDEX"])
-                for j in range(k):
-                    pending.points[chunk * k + j] = (values[f"X{j:02d}"], values[f"Y{j:02d}"])
-            return []
-        if name == r["commit"]:
-            self._pending = None
-            n = int(pending.header["N_POINTS"])
-            mask = 0xFFFFFFFF if self.proto.fd else 0xFFFF
-            if values["PLAN_SEQ"] != pending.header["PLAN_SEQ"] & mask or any(
-                i not in pending.points for i in range(n)
-            ):
-                self._error("incomplete")
-                return []
-            if values["PLAN_CRC"] != plan_crc([Frame(0, d, "") for d in pending.frames]):
-                self._error("plan_crc")
-                return []
-            h = pending.header
-            src = pending.source or h
-            self.plans += 1
-            plan = ReceivedPlan(
-                plan_seq=int(h["PLAN_SEQ"]),
-                status=STATUS[int(h["STATUS"])],
-                points=np.array([pending.points[i] for i in range(n)], np.float64).reshape(n, 2),
-                point_dt=float(h["POINT_DT"]),
-                latency_ms=float(h["LATENCY"]),
-                scene_seq=int(src["SCENE_SEQ"]) if "SCENE_SEQ" in src else None,
-                capture_time_us=int(src["CAPTURE_TIME_US"]) if "CAPTURE_TIME_US" in src else None,
-                timestamp=timestamp,
-            )
-            return [("plan", plan)]
-        return []
-
-
-# --- bus load ----------------------------------------------------------------------------------
-def frame_time_s(dlc: int, fd: bool, bitrate: int, data_bitrate: int) -> float:
-    """Worst-case on-wire time of one standard-ID frame, stuff bits included.
-
-    Classic: 8n + 47 bits plus worst-case stuffing floor((34 + 8n - 1) / 4) (Davis et al. 2007).
-    FD (ISO): ~29 bits at the nominal rate (arbitration, ACK, EOF, IFS; stuffing counted);
-    ESI, DLC, data, stuff count and CRC (17 or 21 bits plus fixed stuff bits) at the data rate,
-    with worst-case dynamic stuffing of a quarter over DLC and data.
-    """
-    if not fd:
-        bits = 8 * dlc + 47 + (34 + 8 * dlc - 1) // 4
-        return bits / bitrate
-    crc_bits = 17 if dlc <= 16 else 21
-    data_bits = 1 + 4 + 8 * dlc
-    data_phase = data_bits + data_bits // 4 + 4 + crc_bits + math.ceil(crc_bits / 4) + 1
-    return 29 / bitrate + data_phase / data_bitrate
-
-
-def bus_load(
-    fd: bool, replan_hz: float, bitrate: int = 500_000, data_bitrate: int = 2_000_000, points: int = 80, db=None
-) -> dict:
-    """Bus utilisation of the protocol at a replanning rate (heartbeat and control at their DBC cycles)."""
-    proto = Protocol(fd, db)
-    r = proto.roles
-    busy = 0.0
-    for name in (*r["heartbeat"], r["control"]):
-        cycle = proto.msgs[name].cycle_time
-        busy += (1000.0 / cycle) * frame_time_s(proto.msgs[name].length, fd, bitrate, data_bitrate)
-    plan_frames = [r["header"]] + ([r["source"]] if r["source"] else [])
-    plan_frames += [r["points"]] * math.ceil(points / proto.points_per_frame) + [r["commit"]]
-    plan_s = sum(frame_time_s(proto.msgs[n].length, fd, bitrate, data_bitrate) for n in plan_frames)
-    busy += replan_hz * plan_s
-    return {
-        "fd": fd,
-        "replan_hz": replan_hz,
-        "bitrate": bitrate,
-        "data_bitrate": data_bitrate if fd else None,
-        "frames_per_plan": len(plan_frames),
-        "plan_ms": plan_s * 1e3,
-        "load": busy,
-    }

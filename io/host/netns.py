@@ -23,7 +23,7 @@ def namespace_unavailable() -> str | None:
 
 
 def run_in_namespace(
-    script: str, timeout: float = 120, env: dict | None = None, capture: bool = True
+    script: str, timeout: float | None = 120, env: dict | None = None, capture: bool = True
 ) -> subprocess.CompletedProcess:
     """Run a bash script in a fresh namespace set up as above."""
     return subprocess.run(

@@ -22,8 +22,11 @@ class RecordingError(ValueError):
     pass
 
 
+RecordKind = Literal["header", "scene", "map"]
+
+
 class Record(msgspec.Struct, forbid_unknown_fields=True):
-    kind: Literal["header", "scene", "map"]
+    kind: RecordKind
     t_ns: int  # arrival time since the recording began
     payload: bytes = b""
     vehicle: str = ""
@@ -46,7 +49,7 @@ class RecordingWriter:
         self._f.write(struct.pack("<I", len(data)) + data)
         self._f.flush()
 
-    def add(self, kind: str, t_ns: int, payload: bytes) -> None:
+    def add(self, kind: RecordKind, t_ns: int, payload: bytes) -> None:
         self._write(Record(kind, t_ns, payload))
         self.records += 1
 

@@ -14,7 +14,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tiwm.io.scene.schema import SCHEMA_VERSION, Agent, Header, MapData, MapFeature, Pose, Scene, points_to_bytes
+from tiwm.io.scene.schema import (
+    SCHEMA_VERSION,
+    Agent,
+    Header,
+    MapData,
+    MapFeature,
+    MapLayer,
+    Pose,
+    Scene,
+    points_to_bytes,
+)
 
 SIM_HZ = 20
 SIM_DT = 1.0 / SIM_HZ
@@ -44,7 +54,7 @@ def _normals(points: np.ndarray) -> np.ndarray:
 
 
 @dataclass
-class Path:
+class LanePath:
     """A lane-following path with arc length, heading and curvature speed limits."""
 
     points: np.ndarray  # [K, 2] at ~1 m spacing
@@ -84,10 +94,10 @@ class Path:
 class WorldMap:
     map_id: str
     features: list[MapFeature]
-    paths: list[Path]
+    paths: list[LanePath]
     box_half: float
     extent: float
-    conflicts: np.ndarray = field(default=None)  # [P, P] paths whose box segments come close
+    conflicts: np.ndarray | None = field(default=None)  # [P, P] paths whose box segments come close
 
     def __post_init__(self):
         for i, p in enumerate(self.paths):
@@ -134,7 +144,7 @@ def build_map(
     features: list[MapFeature] = []
     fid = iter(range(1, 1 << 30))
 
-    def poly(layer: str, pts: np.ndarray) -> None:
+    def poly(layer: MapLayer, pts: np.ndarray) -> None:
         features.append(MapFeature(id=next(fid), layer=layer, kind="polygon", points=points_to_bytes(pts)))
 
     poly("INTERSECTION", np.array([[-half, -half], [half, -half], [half, half], [-half, half]], float))
@@ -194,7 +204,7 @@ def build_map(
                 c1, c2 = p0 + d0 * chord * 0.45, p3 - d3 * chord * 0.45
                 conn = (1 - tt) ** 3 * p0 + 3 * (1 - tt) ** 2 * tt * c1 + 3 * (1 - tt) * tt**2 * c2 + tt**3 * p3
                 pts = _resample(np.concatenate([lane_in[:-1], conn, lane_out[1:]]), 1.0)
-                path = Path(pts, 0.0, (0.0, 0.0))
+                path = LanePath(pts, 0.0, (0.0, 0.0))
                 s_in = float(path.s[np.argmin(np.linalg.norm(pts - p0, axis=1))])
                 s_out = float(path.s[np.argmin(np.linalg.norm(pts - p3, axis=1))])
                 path.stop_s, path.box_s = s_in - (stop_at - half), (s_in, s_out)
@@ -211,7 +221,7 @@ def build_map(
 @dataclass
 class _Vehicle:
     id: int
-    path: Path
+    path: LanePath
     s: float
     v: float
     v0: float
@@ -353,6 +363,7 @@ class Simulator:
     def _may_cross(self, veh: _Vehicle, crossing: list[_Vehicle], waiting: list[_Vehicle]) -> bool:
         """All-way stop: go when no conflicting path is in the box and no conflicting car came first."""
         conflicts = self.map.conflicts
+        assert conflicts is not None  # computed when the map is built
         me = veh.path.index
         if any(conflicts[me, c.path.index] for c in crossing):
             return False

@@ -215,6 +215,27 @@ class BoundedSubscriber:
             pass
 
 
+class Publishers:
+    """The runtime's outputs: plans on tiwm/<vehicle>/plan and status on tiwm/<vehicle>/status."""
+
+    def __init__(self, session, keys: Keys):
+        self._plan = session.declare_publisher(keys.plan)
+        self._status = session.declare_publisher(keys.status)
+
+    def plan(self, payload: bytes) -> None:
+        self._plan.put(payload)
+
+    def status(self, payload: bytes) -> None:
+        self._status.put(payload)
+
+    def close(self) -> None:
+        for pub in (self._plan, self._status):
+            try:
+                pub.undeclare()
+            except Exception:  # a session already closed
+                pass
+
+
 class MapServer:
     """Serves encoded MapData payloads on the map key; replies to every get with the current map."""
 

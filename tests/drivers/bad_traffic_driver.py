@@ -17,7 +17,7 @@ sys.path.insert(0, str(Path(__file__).parents[1]))
 import can  # noqa: E402
 from helpers import finish, spawn, spawn_router, stop, wait_for, zenoh_session  # noqa: E402
 
-from tiwm.io.can.protocol import PlanReceiver  # noqa: E402
+from tiwm.io.can.receiver import PlanReceiver  # noqa: E402
 from tiwm.io.scene.schema import SceneError, decode_scene  # noqa: E402
 from tiwm.io.zenoh import messages as plan_msg  # noqa: E402
 from tiwm.io.zenoh.transport import Keys  # noqa: E402

@@ -8,8 +8,9 @@ import time
 
 import numpy as np
 
-from tiwm.io.can.bus import CanSender, open_bus
-from tiwm.io.can.protocol import Plan, Protocol
+from tiwm.io.can.bus import CanSender, HeartbeatFigures, open_bus
+from tiwm.io.can.protocol import Protocol
+from tiwm.io.plan import Plan, State
 from tiwm.safety.gate import CommandGate, Resolution
 from tiwm.safety.limits import load_limits
 
@@ -18,19 +19,9 @@ def main() -> None:
     iface, channel, fd, n = sys.argv[1], sys.argv[2], sys.argv[3] == "fd", int(sys.argv[4])
     proto = Protocol(fd)
     kw = {"interface": iface, "channel": channel, "fd": fd}
-    status = {
-        "state": "ACTIVE",
-        "received": 0,
-        "rejected": 0,
-        "deadline_misses": 0,
-        "bundle_hash": "00c0ffee",
-        "precision": "FP32",
-    }
+    status = HeartbeatFigures(state=State.ACTIVE, bundle_hash="00c0ffee")
     sender = CanSender(
-        proto,
-        lambda: open_bus(kw),
-        lambda: dict(status),
-        CommandGate(load_limits(), Resolution(**proto.control_resolution())),
+        proto, lambda: open_bus(kw), status, CommandGate(load_limits(), Resolution(**proto.control_resolution()))
     )
     sender.start()
     time.sleep(1.0)  # let the monitor join the group
@@ -39,7 +30,7 @@ def main() -> None:
     for i in range(n):
         pts = np.cumsum(rng.normal(0, 0.2, (80, 2)) + [0.8, 0.0], axis=0)
         plan = Plan(i, 100 + i, 1_767_225_600_000_000_000 + i * 10**8, "OK", pts, 0.1, 5.0 + i)
-        status["received"] = i + 1
+        status.received = i + 1
         sender.submit(plan, proto.pack_plan(plan), time.monotonic())
         sent.append(proto.quantize(pts).round(2).tolist())
         time.sleep(0.1)

@@ -18,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).parents[1]))
 import can  # noqa: E402
 from helpers import spawn, spawn_router, stop  # noqa: E402
 
-from tiwm.io.can.protocol import STATE, PlanReceiver  # noqa: E402
+from tiwm.io.can.receiver import PlanReceiver  # noqa: E402
 
 
 def main() -> None:
@@ -38,7 +38,7 @@ def main() -> None:
                 if kind == "plan":
                     events.append((time.monotonic(), "plan", v.scene_seq))
                 elif kind == "heartbeat" and "STATE" in v:
-                    events.append((time.monotonic(), "state", STATE[int(v["STATE"])]))
+                    events.append((time.monotonic(), "state", str(rx.proto.names["STATE"][int(v["STATE"])])))
 
     threading.Thread(target=receive, daemon=True).start()
     router = spawn_router(ep)

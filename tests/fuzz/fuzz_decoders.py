@@ -18,13 +18,15 @@ from collections import Counter
 import atheris
 
 with atheris.instrument_imports():
-    from tiwm.io.can import protocol as can_protocol
+    from tiwm.io.can.protocol import Protocol
+    from tiwm.io.can.receiver import PlanReceiver
+    from tiwm.io.plan import Plan, Status
     from tiwm.io.scene import schema as scene
     from tiwm.io.sim.world import generate
 
 TARGET, RUNS, OUT = sys.argv[1], int(sys.argv[2]), sys.argv[3]
 counts: Counter = Counter()
-receiver = can_protocol.PlanReceiver(fd=False)
+receiver = PlanReceiver(fd=False)
 
 
 def _finish():
@@ -68,8 +70,8 @@ def seeds() -> str:
     else:
         import numpy as np
 
-        proto = can_protocol.Protocol(False)
-        plan = can_protocol.Plan(1, 2, 10**18, "OK", np.cumsum(np.ones((80, 2)), axis=0), 0.1, 5.0)
+        proto = Protocol(False)
+        plan = Plan(1, 2, 10**18, Status.OK, np.cumsum(np.ones((80, 2)), axis=0), 0.1, 5.0)
         items = [bytes([f.arbitration_id - 0x180]) + f.data for f in proto.pack_plan(plan)[:20]]
     for i, item in enumerate(items):
         with open(os.path.join(d, f"seed{i}"), "wb") as f:

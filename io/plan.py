@@ -1,0 +1,63 @@
+"""What the runtime emits, shared by the runtime, the CAN protocol and the Zenoh messages.
+
+The names are code; the numbers on the wire are the value tables of io/can/tiwm.dbc, which
+the CAN protocol reads (a test ties each enum to every table that carries it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+
+
+class State(StrEnum):
+    """The runtime's state machine (docs/architecture.md)."""
+
+    INIT = "INIT"
+    WARMING = "WARMING"
+    ACTIVE = "ACTIVE"
+    DEGRADED = "DEGRADED"
+    STALE = "STALE"
+    FAULT = "FAULT"
+    STOPPED = "STOPPED"
+
+
+class Status(StrEnum):
+    """A plan's, and its control targets', status."""
+
+    OK = "OK"
+    WARMING = "WARMING"
+    DEGRADED = "DEGRADED"
+    LATE = "LATE"
+    STALE = "STALE"
+    FAULT = "FAULT"
+    INVALID = "INVALID"  # the plan failed the plan check (docs/safety.md)
+
+
+class Precision(StrEnum):
+    """What the encoder computes in."""
+
+    FP32 = "FP32"
+    INT8 = "INT8"
+    MIXED = "MIXED"
+    BF16 = "BF16"
+
+
+class EngineKind(StrEnum):
+    """The inference engine in use (tiwm.engine)."""
+
+    CPU = "CPU"
+    OPENVINO = "OPENVINO"
+
+
+@dataclass
+class Plan:
+    plan_seq: int
+    scene_seq: int
+    capture_time_ns: int
+    status: Status
+    points: np.ndarray  # [P, 2] metres, ego frame
+    point_dt: float
+    latency_ms: float

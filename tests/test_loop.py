@@ -1,0 +1,163 @@
+"""The loop's logic with plain in-memory fakes: no Zenoh session, no ONNX Runtime, no CAN bus.
+
+(The system tests run the same Runtime with the real parts.)
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from tiwm.io.bundle.spec import preset
+from tiwm.io.can.bus import HeartbeatFigures, SenderStats
+from tiwm.io.can.protocol import Protocol
+from tiwm.io.plan import State, Status
+from tiwm.io.scene.schema import encode
+from tiwm.io.sim.world import iter_scenes
+from tiwm.io.zenoh import messages as plan_msg
+from tiwm.runtime.loop import Runtime, RuntimeConfig
+from tiwm.safety.gate import CommandGate, Resolution
+from tiwm.safety.limits import load_limits
+
+
+class FakeEngine:
+    name, precision = "cpu", "FP32"
+
+    def __init__(self, trajectory: np.ndarray):
+        self.spec = preset("tiwm")
+        self.bundle = type("B", (), {"short_hash": "0badcafe"})()
+        self.trajectory = trajectory
+
+    def encode(self, bev):
+        return np.full((self.spec.tokens.count, self.spec.tokens.dim), float(bev.mean()), np.float32)
+
+    def plan(self, tokens):
+        return self.trajectory
+
+    def warm_up(self, runs, stop=None):
+        pass
+
+    def describe(self):
+        return "fake engine"
+
+
+class FakeScenes:
+    def __init__(self):
+        self.received = self.dropped = 0
+        self.preferred = None
+
+    def pending(self):
+        return 0
+
+    def prefer(self, source):
+        self.preferred = source
+
+
+class FakeSender:
+    def __init__(self):
+        self.stats, self.gate = SenderStats(), CommandGate(load_limits(), Resolution())
+        self.plans, self.withdrawn = [], 0
+
+    def submit(self, plan, frames, ready):
+        self.plans.append((plan, frames))
+
+    def withdraw(self):
+        self.withdrawn += 1
+
+
+class FakePublish:
+    def __init__(self):
+        self.plans, self.statuses = [], []
+
+    def plan(self, payload):
+        self.plans.append(plan_msg.decode_plan(payload))
+
+    def status(self, payload):
+        self.statuses.append(plan_msg.decode_status(payload))
+
+
+class FakeMaps:
+    def __init__(self, world):
+        self.map = world.to_message()
+        self.fetches = 0
+
+    def get(self, key, wait=False):
+        return self.map if key == (self.map.map_id, self.map.map_version) else None
+
+
+def _rig(trajectory: np.ndarray):
+    world, gen = iter_scenes(seed=2, rate_hz=10, base_time_ns=time.time_ns())
+    scenes, sender, publish, figures = FakeScenes(), FakeSender(), FakePublish(), HeartbeatFigures()
+    rt = Runtime(
+        FakeEngine(trajectory),
+        sender,
+        Protocol(False),
+        RuntimeConfig(vehicle="ego", freeze_gc=False),
+        scenes=scenes,
+        publish=publish,
+        maps=FakeMaps(world),
+        figures=figures,
+        log=lambda m: None,
+    )
+    rt.warm_up()
+
+    def feed(n: int, source: str | None = "A", payload: bytes | None = None):
+        for _ in range(n):
+            scenes.received += 1
+            data = payload if payload is not None else encode(next(gen))
+            rt.tick(data, time.monotonic_ns(), time.time_ns(), source)
+
+    return rt, sender, publish, figures, feed
+
+
+def _straight(speed: float) -> np.ndarray:
+    t = np.arange(1, 81) * 0.1
+    return np.stack([speed * t, np.zeros_like(t)], axis=1).astype(np.float32)
+
+
+def _accounted(rt) -> int:
+    c = rt.counters
+    return c.planned + sum(c.rejected.values()) + sum(c.unplanned.values())
+
+
+def test_warms_up_then_plans_every_scene_once():
+    rt, sender, publish, figures, feed = _rig(_straight(5.0))
+    feed(30)
+    assert rt.counters.unplanned == {"warming": 15} and rt.counters.planned == 15
+    assert [p.status for p, _ in sender.plans] == [Status.OK] * 15 and len(sender.plans[0][1]) == 83
+    assert [m.scene_seq for m in publish.plans] == list(range(15, 30)) and publish.plans[0].status == "OK"
+    assert rt.state == State.ACTIVE and figures.state == State.ACTIVE and _accounted(rt) == 30
+    rt._update_figures()
+    assert figures.received == 30 and figures.limits_hash == load_limits().short_hash
+
+
+def test_a_plan_that_fails_the_plan_check_goes_out_flagged_invalid():
+    rt, sender, publish, _, feed = _rig(_straight(60.0))  # 60 m/s, 480 m in 8 s: beyond the plan check's 45, 300
+    feed(20)
+    assert [p.status for p, _ in sender.plans] == [Status.INVALID] * 5 and rt.counters.invalid == 5
+    assert rt.counters.plan_check == {"range": 5, "speed": 5} and rt.state == State.DEGRADED
+    assert publish.plans[0].failed_checks == ["range 480 > 300", "speed 60 > 45"]
+
+
+def test_a_nan_plan_is_a_fault_and_withdraws_the_control_target():
+    rt, sender, _, figures, feed = _rig(np.full((80, 2), np.nan, np.float32))
+    feed(20)
+    assert sender.plans == [] and rt.counters.unplanned == {"warming": 15, "invalid_plan": 5}
+    assert rt.state == State.FAULT and figures.state == State.FAULT and sender.withdrawn >= 1
+
+
+def test_another_source_is_rejected_undecoded_while_ours_is_alive():
+    rt, sender, _, _, feed = _rig(_straight(5.0))
+    feed(20)
+    feed(3, source="B", payload=b"not even msgpack")  # undecoded: foreign, not a decode error
+    feed(2)
+    assert rt.counters.rejected == {"foreign_source": 3} and rt.counters.planned == 7
+    assert rt.stream.conflicts(time.monotonic()) == ["B"] and rt.state == State.DEGRADED
+    assert [p.status for p, _ in sender.plans][-2:] == [Status.DEGRADED] * 2 and _accounted(rt) == 25
+
+
+@pytest.mark.parametrize("status", list(Status))
+def test_every_status_has_its_number_in_the_dbc(status):
+    assert Protocol(False).codes["STATUS"][status] == Protocol(True).codes["STATUS"][status]
