@@ -102,6 +102,7 @@ def run(
     budget_ms: float | None = None,
     runtime_args: tuple[str, ...] = (),
     can_outage_s: tuple[float, float] | None = None,
+    viewer: bool = False,
     progress=None,
 ) -> dict:
     """Stream `seconds` of scenes at `rate_hz` through a runtime process; returns every figure.
@@ -109,6 +110,8 @@ def run(
     can_outage_s=(start, end): between those stream times the namespace's multicast route is
     removed, so the runtime's real udp_multicast bus refuses every frame (CanOperationError) and
     cannot be reopened until the route is back; the loop's timing is reported per phase.
+    viewer=True attaches tiwm-view (a Foxglove server with one WebSocket client subscribed to
+    every channel), as a developer watching the vehicle would; its own CPU is reported apart.
     """
     if can_outage_s and not os.environ.get(NS_MARK):
         raise RuntimeError("a CAN outage changes routes: only inside the harness's own namespace")
@@ -119,10 +122,12 @@ def run(
     tmp.mkdir(parents=True)
     stats_path = tmp / "runtime.json"
     router = subprocess.Popen([str(BIN / "tiwm-router"), "--listen", ep], stdout=subprocess.DEVNULL, env=env)
-    runtime = None
+    runtime = view = None
     bus = None
     try:
         wait_listening(ep)
+        if viewer:
+            view, watcher = _start_viewer(ep, bundle, env)
         budget = ["--budget-ms", str(budget_ms)] if budget_ms is not None else []
         runtime = subprocess.Popen(
             [
@@ -187,6 +192,7 @@ def run(
                 sc.header.capture_time_ns = base_ns + round(i * 1e9 / rate_hz)
             payloads = [encode(sc) for sc in scenes]
             cpu0, t0 = _cpu_seconds(runtime.pid), time.monotonic() + (base_ns - time.time_ns()) / 1e9
+            view_cpu0 = _cpu_seconds(view.pid) if view else 0.0
             threads0 = _thread_cpu_seconds(runtime.pid)
             for i, payload in enumerate(payloads):
                 delay = t0 + i / rate_hz - time.monotonic()
@@ -202,6 +208,7 @@ def run(
                     progress(1)
             time.sleep(1.0)
             cpu1 = _cpu_seconds(runtime.pid)
+            view_cpu1 = _cpu_seconds(view.pid) if view else 0.0
             threads1 = _thread_cpu_seconds(runtime.pid)
             status = _proc_status(runtime.pid)
             rss.append((time.monotonic() - t0, status.get("VmRSS", 0)))
@@ -215,7 +222,9 @@ def run(
     finally:
         if bus is not None:
             bus.shutdown()
-        for p in (runtime, router):
+        if viewer:
+            watcher.set()
+        for p in (runtime, view, router):
             if p is not None and p.poll() is None:
                 p.send_signal(signal.SIGTERM)
                 try:
@@ -266,6 +275,7 @@ def run(
         "engine": stats.get("engine"),
         "peak_rss_mb": status.get("VmHWM", 0) / 2**20,
         "cpu_ms_per_tick": (cpu1 - cpu0) * 1e3 / max(1, count),
+        "viewer_cpu_ms_per_tick": (view_cpu1 - view_cpu0) * 1e3 / max(1, count) if viewer else None,
         "cpu_ms_per_tick_by_thread": dict(
             sorted(
                 ((k, round((v - threads0.get(k, 0.0)) * 1e3 / max(1, count), 2)) for k, v in threads1.items()),
@@ -281,6 +291,36 @@ def run(
         "runtime_stderr": err[-2000:],
         "e2e_samples_ms": [round(v, 3) for v in e2e.values()],
     }
+
+
+def _start_viewer(ep: str, bundle: Path, env: dict) -> tuple[subprocess.Popen, threading.Event]:
+    """tiwm-view on a free port, and a Foxglove-protocol client subscribed to all its channels."""
+    port = _free_port()
+    view = subprocess.Popen(
+        [str(BIN / "tiwm-view"), "--zenoh", ep, "--model", str(bundle), "--port", str(port)],
+        stdout=subprocess.DEVNULL,
+        env=env,
+    )
+    wait_listening(f"tcp/127.0.0.1:{port}")
+    done = threading.Event()
+
+    def watch():
+        from websockets.sync.client import connect
+
+        with connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"]) as ws:
+            subscribed: set[int] = set()
+            while not done.is_set():
+                try:
+                    frame = ws.recv(timeout=0.2)
+                except TimeoutError:
+                    continue
+                if isinstance(frame, str) and '"advertise"' in frame:
+                    new = [c["id"] for c in json.loads(frame)["channels"] if c["id"] not in subscribed]
+                    subscribed.update(new)
+                    ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": i, "channelId": i} for i in new]}))
+
+    threading.Thread(target=watch, daemon=True).start()
+    return view, done
 
 
 def _wait_warm(runtime: subprocess.Popen, pub, timeout: float = 120.0) -> None:

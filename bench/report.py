@@ -131,6 +131,17 @@ def markdown(r: dict) -> str:
                 f"ms); CPU {cpu['cpu_ms_per_tick']:.1f} and {spin['cpu_ms_per_tick']:.1f} ms per tick "
                 f"({main['cpu_ms_per_tick']:.1f} on the default engine).",
             ]
+        viewed = r["end_to_end"].get("main-viewer")
+        if viewed:
+            lines += [
+                "",
+                "**With tiwm-view attached** (a Foxglove server and one client subscribed to every channel; same "
+                f"run): end to end p50 / p99 {_f(viewed['end_to_end_ms'].get('p50'))} / "
+                f"{_f(viewed['end_to_end_ms'].get('p99'))} ms (without: {_f(main['end_to_end_ms'].get('p50'))} / "
+                f"{_f(main['end_to_end_ms'].get('p99'))}); runtime CPU {viewed['cpu_ms_per_tick']:.1f} ms per tick "
+                f"(without: {main['cpu_ms_per_tick']:.1f}); the viewer's own CPU "
+                f"{viewed['viewer_cpu_ms_per_tick']:.1f} ms per tick.",
+            ]
         outage = r["end_to_end"].get("can-outage")
         if outage:
             c = outage["counters"]

@@ -428,6 +428,19 @@ def run_suite(args) -> int:
                 )
             ]
             runs += [
+                (
+                    "main-viewer",
+                    dict(
+                        rate_hz=10.0,
+                        seconds=seconds,
+                        agents=64,
+                        map_polygons=300,
+                        runtime_args=engine_args,
+                        viewer=True,
+                    ),
+                )
+            ]
+            runs += [
                 (f"agents-{a}", dict(rate_hz=10.0, seconds=seconds / 2, agents=a, map_polygons=300))
                 for a in (0, 16, 256)
             ]
@@ -450,7 +463,7 @@ def run_suite(args) -> int:
                     ),
                 )
             ]
-            for _, kw in runs[4:]:
+            for _, kw in runs[5:]:
                 kw.setdefault("runtime_args", engine_args)
         if args.soak:
             runs.append(
@@ -471,7 +484,7 @@ def run_suite(args) -> int:
         main_run = result["end_to_end"]["main"]
         scaling: dict[str, dict] = {"agents": {}, "map_polygons": {}, "rate_hz": {}}
         for name, r in result["end_to_end"].items():
-            if name in ("main-realtime", "main-cpu", "main-cpu-spin", "can-outage"):
+            if name in ("main-realtime", "main-cpu", "main-cpu-spin", "main-viewer", "can-outage"):
                 continue
             if name == "main":
                 scaling["agents"][64] = scaling["map_polygons"][300] = scaling["rate_hz"][10.0] = r["end_to_end_ms"]

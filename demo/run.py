@@ -3,7 +3,9 @@
 CAN crosses processes on udp_multicast, which must never leave this machine, so the demo
 re-runs itself inside a private network namespace (root, `unshare -n`) where only loopback
 exists. Without one, the runtime's CAN stays in-process (virtual) and the plans are shown
-from the Zenoh plan topic instead, and the demo says so.
+from the Zenoh plan topic instead, and the demo says so. With --view it runs on the host's
+loopback the same way (a namespace would hide the viewer from the browser) and adds tiwm-view,
+a Foxglove WebSocket server, for the whole duration.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ def _ensure_bundle(bundle: Path, int8: bool) -> None:
     subprocess.run(cmd, check=True)
 
 
-def _run_parts(bundle: Path, duration: float, rate: float, can_cross: bool) -> int:
+def _run_parts(bundle: Path, duration: float, rate: float, can_cross: bool, view_port: int | None = None) -> int:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     procs = []
 
@@ -50,6 +52,8 @@ def _run_parts(bundle: Path, duration: float, rate: float, can_cross: bool) -> i
     try:
         start(_tool("tiwm-router"), "--listen", ENDPOINT, stdout=subprocess.DEVNULL)
         wait_listening(ENDPOINT)
+        if view_port is not None:
+            start(_tool("tiwm-view"), "--zenoh", ENDPOINT, "--model", str(bundle), "--port", str(view_port))
         can_args = CAN if can_cross else []
         if can_cross:
             start(_tool("tiwm-canmon"), *can_args)
@@ -115,12 +119,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fp32", action="store_true", help="export/use an fp32 bundle instead of int8")
     p.add_argument("--duration", type=float, default=20.0, help="seconds of scenes (default 20)")
     p.add_argument("--rate", type=float, default=10.0, help="scene rate in Hz (default 10)")
+    p.add_argument(
+        "--view",
+        action="store_true",
+        help="also serve the live view to Foxglove (tiwm-view, the `view` extra) on ws://127.0.0.1:PORT",
+    )
+    p.add_argument("--view-port", type=int, default=8765, metavar="PORT", help="the viewer's port (default 8765)")
     args = p.parse_args(argv)
     if args.fp32 and args.model == Path("build/tiwm-int8"):
         args.model = Path("build/tiwm")
     if os.environ.get(NS_MARK):
         return _run_parts(args.model, args.duration, args.rate, can_cross=True)
     _ensure_bundle(args.model, not args.fp32)
+    if args.view:
+        print("tiwm-demo: with the viewer, on the host's loopback: CAN stays in-process (virtual)", flush=True)
+        return _run_parts(args.model, args.duration, args.rate, can_cross=False, view_port=args.view_port)
     if namespace_unavailable() is None:
         print(
             "tiwm-demo: running inside a private network namespace (CAN on udp_multicast stays on loopback)", flush=True

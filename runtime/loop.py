@@ -184,6 +184,7 @@ class Runtime:
             source_conflicts=self.stream.conflicts(time.monotonic()),
             engine=self.engine.name,
             engine_detail=self.engine.describe(),
+            control=dict(self.sender.last_control),
         )
         try:
             self.publish.status(plan_msg.encode(msg))

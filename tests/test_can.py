@@ -301,6 +301,8 @@ def test_canmon_replays_a_recorded_log(tmp_path):
     log = tmp_path / "plans.asc"
     writer = can.Logger(str(log))
     frames = proto.pack_plan(_plan(1)) + proto.pack_plan(_plan(2))
+    frames.append(proto.pack_control(2, "OK", 5.0, 0.1, 0.01, 200.0, clamped=True))
+    frames += proto.pack_heartbeat("ACTIVE", 2, 0, 2, 0, "deadbeef", "INT8", 0.2, 2, "bda8edde")
     bad = bytearray(frames[90].data)
     bad[4] ^= 1
     frames[90].data = bytes(bad)
@@ -310,7 +312,16 @@ def test_canmon_replays_a_recorded_log(tmp_path):
         )
     writer.stop()
     res = subprocess.run(
-        [sys.executable, "-m", "tiwm.io.can.monitor", "--replay", str(log), "--json"],
+        [
+            sys.executable,
+            "-m",
+            "tiwm.io.can.monitor",
+            "--replay",
+            str(log),
+            "--json",
+            "--mcap",
+            str(tmp_path / "c.mcap"),
+        ],
         capture_output=True,
         text=True,
         timeout=60,
@@ -321,6 +332,25 @@ def test_canmon_replays_a_recorded_log(tmp_path):
     assert [x["event"] for x in lines].count("plan") == 1
     # the corrupted frame fails its CRC; the next frame of that message then shows the gap
     assert summary["errors"] == {"crc": 1, "counter": 1, "incomplete": 1} and summary["lost_frames"] == 1
+    assert summary["controls"] == 1 and summary["heartbeats"] >= 1
+
+    # the same events in MCAP, as JSON channels with schemas, timed by the frames
+    from mcap.reader import make_reader
+
+    with open(tmp_path / "c.mcap", "rb") as f:
+        reader = make_reader(f)
+        got = [
+            (c.topic, s.encoding, c.message_encoding, m.log_time, json.loads(m.data))
+            for s, c, m in reader.iter_messages()
+        ]
+    by_topic = {t: [m for tt, *_, m in got if tt == t] for t in ("/can/plan", "/can/control", "/can/heartbeat")}
+    assert {(e, me) for _, e, me, *_ in got} == {("jsonschema", "json")}
+    assert [p["plan_seq"] for p in by_topic["/can/plan"]] == [1]  # plan 2 lost its corrupted frame
+    assert np.allclose(by_topic["/can/plan"][0]["points"], _plan(1).points, atol=0.01)
+    (control,) = by_topic["/can/control"]
+    assert control["PLAN_SEQ"] == 2 and control["CLAMPED"] == 1 and abs(control["TARGET_SPEED"] - 5.0) < 0.01
+    assert len(by_topic["/can/heartbeat"]) == summary["heartbeats"]
+    assert [t for *_, t, _ in got] == sorted(t for *_, t, _ in got)
 
 
 @pytest.mark.parametrize("fd", [False, True])

@@ -132,7 +132,7 @@ def test_recording_split_is_disjoint_in_time(tmp_path):
     from tiwm.io.sim.world import generate
 
     world, samples = generate(seed=8, count=60, rate_hz=10)
-    path = tmp_path / "rec.tiwm"
+    path = tmp_path / "rec.mcap"
     with RecordingWriter(path, "ego", 1) as rec:
         rec.add("map", 0, encode(world.to_message()))
         for i, s in enumerate(samples):
@@ -146,7 +146,7 @@ def test_recording_split_is_disjoint_in_time(tmp_path):
 
 
 def test_malformed_calibration_file_is_a_clear_error(tmp_path):
-    bad = tmp_path / "cal.tiwm"
+    bad = tmp_path / "cal.mcap"
     bad.write_bytes(b"garbage")
     with pytest.raises(CalibrationError, match="not a tiwm recording"):
         load_sets(preset("tiwm"), str(bad))

@@ -58,7 +58,7 @@ class FakeScenes:
 class FakeSender:
     def __init__(self):
         self.stats, self.gate = SenderStats(), CommandGate(load_limits(), Resolution())
-        self.plans, self.withdrawn = [], 0
+        self.plans, self.withdrawn, self.last_control = [], 0, {}
 
     def submit(self, plan, frames, ready):
         self.plans.append((plan, frames))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 
 import pytest
@@ -146,7 +147,7 @@ def test_cli_router_and_scenes_deliver_20_scenes_and_the_map():
 
 def test_record_and_replay_reproduce_the_stream(tmp_path):
     ep = endpoint()
-    rec_file = tmp_path / "rec.tiwm"
+    rec_file = tmp_path / "rec.mcap"
     router = spawn_router(ep)
     try:
         with zenoh_session(ep) as s:
@@ -183,11 +184,73 @@ def test_record_and_replay_reproduce_the_stream(tmp_path):
         stop(router)
 
 
+def _small_recording(path, kinds=("scene", "map")):
+    from tiwm.io.scene.schema import encode
+    from tiwm.io.sim.recording import RecordingWriter
+    from tiwm.io.sim.world import generate
+
+    world, samples = generate(seed=4, count=20, rate_hz=10)
+    with RecordingWriter(path, "ego", 1_700_000_000 * 10**9, kinds) as rec:
+        rec.add("map", 0, encode(world.to_message()))
+        for i, s in enumerate(samples):
+            rec.add("scene", i * 10**8, encode(s.scene), publish_ns=s.scene.header.capture_time_ns)
+    return world, samples
+
+
+def test_recording_is_plain_mcap_with_a_schema_per_channel(tmp_path):
+    """Any MCAP reader (here the reference indexed reader, not our stream reader) sees typed channels."""
+    import msgspec
+    from mcap.reader import make_reader
+
+    path = tmp_path / "drive.mcap"
+    _, samples = _small_recording(path)
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        messages = list(reader.iter_messages())
+    assert meta["tiwm"]["vehicle"] == "ego" and meta["tiwm"]["format"] == "tiwm-recording/2"
+    topics = {c.topic: c for c in summary.channels.values()}
+    assert set(topics) == {"/tiwm/scene", "/tiwm/map"}
+    assert summary.statistics.message_count == 21
+    for channel in topics.values():
+        schema = summary.schemas[channel.schema_id]
+        assert channel.message_encoding == "msgpack" and schema.encoding == "jsonschema"
+        doc = json.loads(schema.data)
+        assert schema.name in ("tiwm.Scene", "tiwm.MapData") and "$defs" in doc
+    scenes = [(m, c) for _, c, m in messages if c.topic == "/tiwm/scene"]
+    assert [m.publish_time for m, _ in scenes] == [s.scene.header.capture_time_ns for s in samples]
+    scene_schema = json.loads(summary.schemas[topics["/tiwm/scene"].schema_id].data)
+    root = scene_schema["$defs"][scene_schema["$ref"].rsplit("/", 1)[1]]
+    fields = msgspec.msgpack.decode(scenes[0][0].data)
+    assert set(fields) <= set(root["properties"]) and set(root["required"]) <= set(fields)
+
+
 def test_malformed_recording(tmp_path):
-    bad = tmp_path / "bad.tiwm"
-    bad.write_bytes(b"TIWMREC1\xff\xff\x00")
-    with pytest.raises(RecordingError, match="truncated"):
+    from mcap.writer import Writer
+
+    good = tmp_path / "good.mcap"
+    _small_recording(good)
+    data = good.read_bytes()
+    bad = tmp_path / "bad.mcap"
+    for cut in (len(data) // 2, len(data) - 10, 30):
+        bad.write_bytes(data[:cut])
+        with pytest.raises(RecordingError, match="truncated"):
+            read_recording(bad)
+    damaged = bytearray(data)
+    damaged[len(data) // 3 : len(data) // 3 + 16] = bytes(16)
+    bad.write_bytes(bytes(damaged))
+    with pytest.raises(RecordingError, match="damaged MCAP file.*crc"):
         read_recording(bad)
     bad.write_bytes(b"hello")
-    with pytest.raises(RecordingError, match="not a tiwm recording"):
+    with pytest.raises(RecordingError, match="not a tiwm recording .not an MCAP file"):
         read_recording(bad)
+    with open(bad, "wb") as f:  # a valid MCAP from someone else's tool
+        w = Writer(f)
+        w.start()
+        w.add_message(w.register_channel("/other", "json", 0), 1, b"{}", 1)
+        w.finish()
+    with pytest.raises(RecordingError, match="no 'tiwm' metadata"):
+        read_recording(bad)
+    with pytest.raises(RecordingError, match="cannot read recording"):
+        read_recording(tmp_path / "absent.mcap")

@@ -153,6 +153,7 @@ class CanSender:
         self.max_plan_age_s, self.actuator_delay_s = max_plan_age_s, actuator_delay_s
         self.reopen_after, self.backoff_s = reopen_after, backoff_s
         self.stats = SenderStats()
+        self.last_control: dict = {}  # the last control target sent, as the status topic shows it
         self._bus: can.BusABC | None = None
         self._failures_in_row = 0
         self._next_reopen = 0.0
@@ -304,6 +305,15 @@ class CanSender:
         )
         self.stats.control_ms.append((time.perf_counter() - t0) * 1e3)
         self._send(frame)
+        self.last_control = {
+            "plan_seq": p.plan.plan_seq,
+            "status": str(p.plan.status),
+            "speed_mps": cmd.speed,
+            "accel_mps2": cmd.accel,
+            "curvature_per_m": cmd.curvature,
+            "clamped": list(cmd.clamped),
+            "sent_wall_ns": time.time_ns(),
+        }
         self.stats.controls_sent += 1
 
     def _run(self) -> None:

@@ -4,7 +4,8 @@ Checks every frame's CRC and alive counter (AUTOSAR E2E Profile 11), accepts a p
 when whole and intact, and reports losses and corruption as counts. With --vehicle-limits it
 also checks every control target against the limits and their rates, independently of the
 runtime's command gate, and counts each violation. It can record with python-can's log writers
-(.blf, .asc, ...) and decode such a log offline with --replay.
+(.blf, .asc, ...), decode such a log offline with --replay, and write the decoded plans,
+controls and heartbeats to MCAP (--mcap) as JSON channels that Foxglove plots.
 """
 
 from __future__ import annotations
@@ -47,20 +48,55 @@ def _summary(rx: PlanReceiver, heartbeats: int, controls: int, checker) -> dict:
     return out
 
 
+def _mcap_log(path: Path, rx: PlanReceiver):
+    """Decoded events as JSON channels /can/plan, /can/control and /can/heartbeat, schemas from the DBC."""
+    from tiwm.io.sim.recording import JsonLog
+
+    def signals(names) -> dict:
+        return {"type": "object", "properties": {n: {"type": "number"} for n in names}}
+
+    roles = rx.proto.roles
+    plan = {
+        "type": "object",
+        "properties": {
+            "plan_seq": {"type": "integer"},
+            "scene_seq": {"type": "integer"},
+            "status": {"type": "string"},
+            "latency_ms": {"type": "number"},
+            "points": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
+        },
+    }
+    beat_signals = {s.name for m in roles["heartbeat"] for s in rx.proto.msgs[m].signals}
+    control = signals(s.name for s in rx.proto.msgs[roles["control"]].signals)
+    control["properties"].update(timestamp={"type": "number"}, violations={"type": "array"})
+    heartbeat = signals(sorted(beat_signals))
+    heartbeat["properties"]["message"] = {"type": "string"}
+    return JsonLog(
+        path,
+        {
+            "/can/plan": ("tiwm.can.Plan", plan),
+            "/can/control": ("tiwm.can.Control", control),
+            "/can/heartbeat": ("tiwm.can.Heartbeat", heartbeat),
+        },
+        {"source": "tiwm-canmon", "frame_format": "CAN FD" if rx.proto.fd else "classic CAN"},
+    )
+
+
+def _event(kind: str, value) -> dict:
+    if kind == "plan":
+        return {
+            "plan_seq": value.plan_seq,
+            "scene_seq": value.scene_seq,
+            "status": value.status,
+            "latency_ms": value.latency_ms,
+            "points": value.points.round(3).tolist(),
+        }
+    return {k: (float(v) if isinstance(v, float) else v) for k, v in value.items()}
+
+
 def _describe(kind: str, value, fmt_json: bool, rx: PlanReceiver) -> str:
     if fmt_json:
-        if kind == "plan":
-            return json.dumps(
-                {
-                    "event": "plan",
-                    "plan_seq": value.plan_seq,
-                    "scene_seq": value.scene_seq,
-                    "status": value.status,
-                    "latency_ms": value.latency_ms,
-                    "points": value.points.round(2).tolist(),
-                }
-            )
-        return json.dumps({"event": kind, **{k: (float(v) if isinstance(v, float) else v) for k, v in value.items()}})
+        return json.dumps({"event": kind, **_event(kind, value)})
     if kind == "control":
         return (
             f"control  plan {value['PLAN_SEQ']:5d} speed {value['TARGET_SPEED']:6.2f} m/s accel "
@@ -91,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     add_can_args(p)
     p.add_argument("--log", type=Path, help="also record every frame to FILE (.blf, .asc, .log, .csv)")
     p.add_argument("--replay", type=Path, help="decode a recorded log offline instead of a live bus")
+    p.add_argument("--mcap", type=Path, help="write the decoded plans, controls and heartbeats to FILE (MCAP)")
     p.add_argument("--json", action="store_true", help="print one JSON object per event")
     p.add_argument("--quiet", action="store_true", help="print only the final summary")
     p.add_argument("--heartbeats", action="store_true", help="print heartbeats too")
@@ -112,6 +149,11 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"tiwm-canmon: error: vehicle limits: {exc}", file=sys.stderr)
         return 2
+    try:
+        mcap = _mcap_log(args.mcap, rx) if args.mcap else None
+    except ValueError as exc:
+        print(f"tiwm-canmon: error: {exc}", file=sys.stderr)
+        return 2
 
     def handle(msg: can.Message) -> None:
         nonlocal heartbeats, controls
@@ -127,6 +169,8 @@ def main(argv: list[str] | None = None) -> int:
                     value["violations"] = checker.feed(
                         value["TARGET_SPEED"], value["TARGET_ACCEL"], value["TARGET_CURVATURE"], msg.timestamp
                     )
+            if mcap is not None:
+                mcap.log(f"/can/{kind}", int(msg.timestamp * 1e9), _event(kind, value))
             if args.quiet or (kind == "heartbeat" and not args.heartbeats) or (kind == "control" and not args.controls):
                 continue
             line = _describe(kind, value, args.json, rx)
@@ -161,6 +205,9 @@ def main(argv: list[str] | None = None) -> int:
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         print(f"tiwm-canmon: error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
+    finally:
+        if mcap is not None:
+            mcap.close()
     summary = _summary(rx, heartbeats, controls, checker)
     print(
         json.dumps({"event": "summary", **summary}) if args.json else f"tiwm-canmon: summary {json.dumps(summary)}",

@@ -99,7 +99,7 @@ def scenes_main(argv: list[str] | None = None) -> int:
     p.add_argument("--count", type=int, help="stop after N scenes (default: run until SIGINT/SIGTERM)")
     p.add_argument("--agents", type=int, default=22, help="vehicles + pedestrians in the world (default 22)")
     p.add_argument("--map-polygons", type=int, default=300, help="approximate map polygon count (default 300)")
-    p.add_argument("--replay", type=Path, metavar="FILE", help="play a tiwm-record file instead of synthesizing")
+    p.add_argument("--replay", type=Path, metavar="FILE", help="play a tiwm-record MCAP file instead of synthesizing")
     p.add_argument("--speed", type=float, default=1.0, help="replay speed factor (default 1.0: recorded rate)")
     p.add_argument(
         "--retime",
@@ -161,13 +161,14 @@ def scenes_main(argv: list[str] | None = None) -> int:
 def record_main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="tiwm-record",
-        description="Save the live scene stream of a vehicle, with "
-        "its map, to a file that tiwm-scenes --replay and calibration read.",
+        description="Save the live scene stream of a vehicle, with its map (and on request the runtime's plans "
+        "and status), to an MCAP file that tiwm-scenes --replay, calibration, tiwm-eval and Foxglove read.",
     )
     add_zenoh_args(p)
-    p.add_argument("--out", type=Path, required=True, help="recording file to write")
+    p.add_argument("--out", type=Path, required=True, help="MCAP file to write (e.g. drive.mcap)")
     p.add_argument("--count", type=int, help="stop after N scenes")
     p.add_argument("--duration", type=float, help="stop after S seconds")
+    p.add_argument("--plans", action="store_true", help="also record the runtime's plans and status")
     args = p.parse_args(argv)
     stop = stop_event()
     keys = Keys(args.vehicle)
@@ -179,20 +180,32 @@ def record_main(argv: list[str] | None = None) -> int:
     from tiwm.io.zenoh.transport import BoundedSubscriber
 
     sub = BoundedSubscriber(session, keys.scene, capacity=1024)
+    outputs = (
+        {
+            kind: BoundedSubscriber(session, key, capacity=1024)
+            for kind, key in (("plan", keys.plan), ("status", keys.status))
+        }
+        if args.plans
+        else {}
+    )
     maps_seen: set[tuple[str, int]] = set()
+    created_ns = time.time_ns()
     t0 = time.monotonic_ns()
-    rejected = 0
+    rejected = scenes = 0
     try:
-        with RecordingWriter(args.out, args.vehicle, time.time_ns()) as rec:
+        with RecordingWriter(args.out, args.vehicle, created_ns, ("scene", "map", *outputs)) as rec:
             while not stop.is_set():
-                if args.count is not None and rec.records - len(maps_seen) >= args.count:
+                if args.count is not None and scenes >= args.count:
                     break
                 if args.duration is not None and (time.monotonic_ns() - t0) / 1e9 >= args.duration:
                     break
-                item = sub.get(timeout=0.2)
+                for kind, out in outputs.items():  # plans and status as they come, stamped with their arrival
+                    while (item := out.get(timeout=0)) is not None:
+                        rec.add(kind, item[2] - created_ns, item[0])
+                item = sub.get(timeout=0.05)
                 if item is None:
                     continue
-                payload, arrival_ns, *_ = item
+                payload, _, arrival_wall_ns, _ = item
                 try:
                     header = decode_scene(payload).header
                 except SceneError as exc:
@@ -206,11 +219,16 @@ def record_main(argv: list[str] | None = None) -> int:
                         print(f"tiwm-record: map {key[0]} v{key[1]} is not served yet; scene skipped", file=sys.stderr)
                         continue
                     maps_seen.add(key)
-                    rec.add("map", arrival_ns - t0, data)
-                rec.add("scene", arrival_ns - t0, payload)
-        scenes = rec.records - len(maps_seen)
+                    rec.add("map", arrival_wall_ns - created_ns, data)
+                rec.add("scene", arrival_wall_ns - created_ns, payload, publish_ns=header.capture_time_ns)
+                scenes += 1
+    except RecordingError as exc:
+        print(f"tiwm-record: error: {exc}", file=sys.stderr)
+        return 2
     finally:
         sub.close()
+        for out in outputs.values():
+            out.close()
         session.close()
     print(
         f"tiwm-record: wrote {scenes} scenes and {len(maps_seen)} map(s) to {args.out} "

@@ -43,6 +43,7 @@ class StatusMessage(msgspec.Struct, forbid_unknown_fields=True):
     source_conflicts: list[str]  # other sources publishing on the scene key within the last second
     engine: str  # openvino or cpu (tiwm.engine)
     engine_detail: str  # why that engine, its float precision, the sessions' build times
+    control: dict  # the last control target sent on CAN (after the command gate), {} before the first
 
 
 _enc = msgspec.msgpack.Encoder()
