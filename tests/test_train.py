@@ -117,3 +117,14 @@ def test_eval_situations_and_scene_bootstrap():
     pred = gt + np.array([1.0, 1.0, 3.0, 3.0])[:, None, None] * [1.0, 0.0]  # scene 0: 1 m off, scene 1: 3 m
     lo, hi = ade_ci95(pred, gt, scene=np.array([0, 0, 1, 1]))
     assert lo == pytest.approx(1.0) and hi == pytest.approx(3.0)  # only all-0 or all-1 resamples reach the ends
+
+
+def test_floor_rollouts_replay_the_simulator_exactly():
+    """The floor's rule planners run from copies of the simulator; a copy must replay the truth."""
+    from tiwm.train.floor import measure
+
+    r = measure(3)
+    assert r["windows"] == 39 and r["replay_checked_windows"] >= 39
+    assert r["replay_max_error_m"] < 1e-3
+    assert 0.0 <= r["floor_ade_m"] <= r["blind_rule_ade_m"]["best"] + 1e-9 or r["hidden_order_windows"] == 0
+    assert r["observable_rule_ade_m"] < 1.0  # the history holds what the rules need

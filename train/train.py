@@ -29,6 +29,7 @@ VAL_SEEDS_FROM = 1_000_000  # tiwm-eval uses 2_000_000.. (export/evaluate.py)
 STOP_LINE_SEEDS_FROM = 5_000_000  # --stop-line-scenes (int8 calibration uses 3e6.. and 4e6..)
 STOP_LINE_START_M = (15.0, 45.0)  # ego spawn distance before its stop line, 5 s before frame 0
 SEQ_LEN = 16  # frames at the history stride per sequence (8 s at 2 Hz) -> 13 windows
+RASTER_CHUNK = 32  # sequences rasterized in float32 at a time (22 MB each) before they become uint8
 
 
 def cpu_has_amx() -> bool:
@@ -49,9 +50,15 @@ def load_or_make(spec, seeds: list[int], length: int, cache: Path | None, desc: 
         if path.is_file():
             z = np.load(path)
             return RasterSequences(z["frames"], z["futures"], z["valid"], list(z["seeds"]))
+    frames = np.empty((len(seeds), length, *spec.raster_shape), np.uint8)
+    futures, valid = [], []
     with Progress(total=len(seeds), desc=f"rasterizing {desc} scenes") as bar:
-        seqs = synthetic_sequences(spec, seeds, length, progress=bar.update, **world)
-    seqs.frames = np.round(seqs.frames * 255).astype(np.uint8)
+        for lo in range(0, len(seeds), RASTER_CHUNK):
+            part = synthetic_sequences(spec, seeds[lo : lo + RASTER_CHUNK], length, progress=bar.update, **world)
+            frames[lo : lo + len(part.seeds)] = np.round(part.frames * 255)
+            futures.append(part.futures)
+            valid.append(part.valid)
+    seqs = RasterSequences(frames, np.concatenate(futures), np.concatenate(valid), list(seeds))
     if cache is not None:
         cache.mkdir(parents=True, exist_ok=True)
         np.savez(path, frames=seqs.frames, futures=seqs.futures, valid=seqs.valid, seeds=np.array(seqs.seeds))
@@ -192,6 +199,7 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
             np.concatenate([data.valid, extra.valid]),
             data.seeds + extra.seeds,
         )
+        del extra
     val = load_or_make(spec, list(range(VAL_SEEDS_FROM, VAL_SEEDS_FROM + args.val_scenes)), SEQ_LEN, args.cache, "val")
     f = spec.history.frames
     shard = np.arange(rank, len(data.frames), world)
@@ -203,7 +211,8 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
         warm = min(1.0, (s + 1) / args.warmup) if args.warmup else 1.0
         return warm * 0.5 * (1 + math.cos(math.pi * min(s, args.steps) / args.steps))
 
-    t0 = time.monotonic()
+    started = time.monotonic()
+    t0 = started - 60 * (history[-1]["minutes"] if history else 0.0)  # minutes add up across resumes
     val_ade = float("nan")
     bar = Progress(total=args.steps, initial=step, desc="tiwm-train", enabled=rank == 0)
     while step < args.steps:
@@ -231,12 +240,12 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
         if rank == 0 and (step % args.val_every == 0 or step == args.steps):
             val_ade = evaluate_model(model, val, device, autocast)["ade_m"]
             history.append(
-                {"step": step, "loss": float(loss), "val_ade_m": val_ade, "minutes": (time.monotonic() - t0) / 60}
+                {"step": step, "loss": loss.item(), "val_ade_m": val_ade, "minutes": (time.monotonic() - t0) / 60}
             )
             _save(last, model, opt, step, history, args, autocast)
-        bar.set_postfix(loss=f"{float(loss):.3f}", val_ade=f"{val_ade:.2f}")
+        bar.set_postfix(loss=f"{loss.item():.3f}", val_ade=f"{val_ade:.2f}")
         bar.update(1)
-        if args.max_minutes and (time.monotonic() - t0) / 60 >= args.max_minutes:
+        if args.max_minutes and (time.monotonic() - started) / 60 >= args.max_minutes:
             if rank == 0:
                 _save(last, model, opt, step, history, args, autocast)
             break
