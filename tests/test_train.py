@@ -128,3 +128,20 @@ def test_floor_rollouts_replay_the_simulator_exactly():
     assert r["replay_max_error_m"] < 1e-3
     assert 0.0 <= r["floor_ade_m"] <= r["blind_rule_ade_m"]["best"] + 1e-9 or r["hidden_order_windows"] == 0
     assert r["observable_rule_ade_m"] < 1.0  # the history holds what the rules need
+
+
+def test_chunked_rasterization_equals_one_pass(monkeypatch):
+    """tiwm-train rasterizes large sets in chunks; the uint8 frames must not depend on the chunk size."""
+    import numpy as np
+
+    from tiwm.io.bundle.spec import preset
+    from tiwm.train import train as trainer
+
+    spec = preset("tiwm")
+    whole = trainer.load_or_make(spec, [0, 1, 2], 3, None, "t")
+    monkeypatch.setattr(trainer, "RASTER_CHUNK", 2)
+    chunked = trainer.load_or_make(spec, [0, 1, 2], 3, None, "t")
+    assert whole.frames.dtype == np.uint8 and whole.frames.any()
+    np.testing.assert_array_equal(whole.frames, chunked.frames)
+    np.testing.assert_array_equal(whole.futures, chunked.futures)
+    np.testing.assert_array_equal(whole.valid, chunked.valid)
