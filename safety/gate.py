@@ -67,7 +67,16 @@ def _bounded(
 
     Returns (value, rate bounds held). Where the two do not meet, the absolute bounds win.
     """
-    window = _grid(max(absolute[0], rate[0]), min(absolute[1], rate[1]), step) if rate else None
+    window = None
+    if rate is not None:
+        lo, hi = max(absolute[0], rate[0]), min(absolute[1], rate[1])
+        window = _grid(lo, hi, step)
+        grid = _grid(*absolute, step)
+        if window is None and lo <= hi + 1e-12 and grid is not None:
+            # the bounds meet but are narrower than one wire step: the nearest grid point holds them
+            # to the wire's resolution, as a receiver checks them
+            nearest = min(max(round((lo + hi) / 2 / step) * step, grid[0]), grid[1])
+            window = (nearest, nearest)
     feasible = window is not None or rate is None
     if window is None:
         window = _grid(*absolute, step) or (absolute[0], absolute[0])

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from tiwm.io.can.protocol import Protocol
@@ -136,6 +136,10 @@ _target = st.tuples(
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(_target, min_size=1, max_size=60))
+@example(  # found by hypothesis: a rate window narrower than one speed step, between two grid points
+    [(0.0, 0.0, 0.0, 0.0), (37.0, 0.0, -1.0, 0.3125), (0.0, 0.0, 0.0, 0.01171875)]
+    + [(0.0, 0.0, -1000.0, 0.076171875), (0.0, 0.0, 0.0, 0.013671875)]
+)
 def test_every_decoded_control_target_respects_the_limits_and_rates(targets):
     """Arbitrary and adversarial targets through the gate, the packer and a receiver, both sets:
     each decoded frame lies within the limits and each step within the rate limits."""
