@@ -19,7 +19,7 @@ from tiwm.io.bundle.manifest import load_bundle  # noqa: E402
 from tiwm.io.bundle.spec import preset  # noqa: E402
 
 
-def _export(out, *extra):
+def _export(out, *extra, calibration=CAL):
     return subprocess.run(
         [
             sys.executable,
@@ -30,7 +30,7 @@ def _export(out, *extra):
             "--out",
             str(out),
             "--calibration",
-            CAL,
+            calibration,
             "--eval-scenes",
             str(EVAL),
             *extra,
@@ -152,20 +152,5 @@ def test_malformed_calibration_file_is_a_clear_error(tmp_path):
         load_sets(preset("tiwm"), str(bad))
     with pytest.raises(CalibrationError, match="synthetic:N"):
         load_sets(preset("tiwm"), "synthetic:many")
-    res = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "tiwm.export.cli",
-            "--random-init",
-            "--int8",
-            "--out",
-            str(tmp_path / "o"),
-            "--calibration",
-            str(bad),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    res = _export(tmp_path / "o", calibration=str(bad))
     assert res.returncode == 2 and "not a tiwm recording" in res.stderr and "Traceback" not in res.stderr
