@@ -44,6 +44,21 @@ def test_data_parallel_with_two_processes(tmp_path):
     assert ck["meta"]["training"]["processes"] == 2 and ck["meta"]["step"] == 2
 
 
+def test_a_warm_start_from_an_embedded_checkpoint_keeps_its_curve(tmp_path):
+    cache = tmp_path / "cache"
+    assert _train(tmp_path / "a", cache, "--steps", "2", "--threads", "1").returncode == 0
+    (tmp_path / "eval.json").write_text("{}")
+    embedded = tmp_path / "embedded.pt"
+    cmd = [sys.executable, "-m", "tiwm.export.embed", "--checkpoint", str(tmp_path / "a" / "last.pt")]
+    cmd += ["--evaluation", str(tmp_path / "eval.json"), "--out", str(embedded)]
+    assert subprocess.run(cmd, capture_output=True, timeout=300).returncode == 0
+    res = _train(tmp_path / "b", cache, "--steps", "1", "--threads", "1", "--init", str(embedded))
+    assert res.returncode == 0, res.stderr[-2000:]
+    init = torch.load(tmp_path / "b" / "last.pt", weights_only=True)["meta"]["training"]["init"]
+    assert init["steps"] == 2 and init["minutes"] is not None
+    assert list(init["validation_ade_m_by_step"]) == [2]
+
+
 def test_stop_line_sequences_join_the_training_data(tmp_path):
     res = _train(tmp_path / "s", tmp_path / "cache", "--steps", "1", "--threads", "1", "--stop-line-scenes", "1")
     assert res.returncode == 0, res.stderr[-2000:]

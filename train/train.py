@@ -171,11 +171,10 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
         init_model, init_meta = load_checkpoint(args.init, spec)
         model.load_state_dict(init_model.state_dict())
         hist = init_meta.get("history", [])
-        args.init_training = {
-            **(init_meta.get("training") or {}),  # the manifest keeps the whole recipe
-            "minutes": round(hist[-1]["minutes"], 1) if hist else None,
-            "validation_ade_m_by_step": {h["step"]: round(h["val_ade_m"], 3) for h in hist},
-        }
+        args.init_training = dict(init_meta.get("training") or {})  # the manifest keeps the whole recipe
+        if hist:  # an embedded checkpoint has no history: its training record already holds both
+            args.init_training["minutes"] = round(hist[-1]["minutes"], 1)
+            args.init_training["validation_ade_m_by_step"] = {h["step"]: round(h["val_ade_m"], 3) for h in hist}
     if args.resume and last.is_file():
         state = torch.load(last, map_location="cpu", weights_only=True)
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state["state_dict"].items()})
