@@ -20,6 +20,19 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be read or does not fit the model; the message says what differs."""
 
 
+def training_record(meta: dict) -> dict:
+    """A checkpoint's training recipe with its minutes and validation curve, taken from its history
+    where it has one; an embedded checkpoint has none, and its record already holds both."""
+    record = dict(meta.get("training") or {})
+    history = meta.get("history", [])
+    if history:
+        record["minutes"] = round(history[-1]["minutes"], 1)
+        record["validation_ade_m_by_step"] = {h["step"]: round(h["val_ade_m"], 3) for h in history}
+    record.setdefault("minutes", None)
+    record.setdefault("validation_ade_m_by_step", {})
+    return record
+
+
 def save_checkpoint(path: str | Path, model: TIWM, meta: dict | None = None, dtype: torch.dtype | None = None) -> None:
     state = {
         k: (v.to(dtype) if dtype is not None and v.is_floating_point() else v).detach().cpu()

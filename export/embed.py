@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from .checkpoint import load_checkpoint, save_checkpoint
+from .checkpoint import load_checkpoint, save_checkpoint, training_record
 from .weights import EMBEDDED
 
 MAX_BYTES = 30 * 2**20
@@ -26,10 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=EMBEDDED)
     args = p.parse_args(argv)
     model, meta = load_checkpoint(args.checkpoint)
-    history = meta.get("history", [])
-    training = dict(meta.get("training", {}))
-    training["minutes"] = round(history[-1]["minutes"], 1) if history else None
-    training["validation_ade_m_by_step"] = {h["step"]: round(h["val_ade_m"], 3) for h in history}
+    training = training_record(meta)
     evaluation = json.loads(args.evaluation.read_text())
     args.out.parent.mkdir(parents=True, exist_ok=True)
     save_checkpoint(args.out, model, {"training": training, "evaluation": evaluation}, dtype=torch.float16)

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from tiwm.export.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from tiwm.export.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, training_record
 from tiwm.export.model import TIWM, ModelConfig, intent_alignment_loss, trajectory_loss
 from tiwm.io.bundle.spec import DEFAULT_PRESET, PRESETS, preset
 from tiwm.io.sim.dataset import RasterSequences, synthetic_sequences
@@ -170,11 +170,7 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
     if args.init:
         init_model, init_meta = load_checkpoint(args.init, spec)
         model.load_state_dict(init_model.state_dict())
-        hist = init_meta.get("history", [])
-        args.init_training = dict(init_meta.get("training") or {})  # the manifest keeps the whole recipe
-        if hist:  # an embedded checkpoint has no history: its training record already holds both
-            args.init_training["minutes"] = round(hist[-1]["minutes"], 1)
-            args.init_training["validation_ade_m_by_step"] = {h["step"]: round(h["val_ade_m"], 3) for h in hist}
+        args.init_training = training_record(init_meta)  # the manifest keeps the whole recipe
     if args.resume and last.is_file():
         state = torch.load(last, map_location="cpu", weights_only=True)
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state["state_dict"].items()})
