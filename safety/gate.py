@@ -67,11 +67,11 @@ def _bounded(
 
     Returns (value, rate bounds held). Where the two do not meet, the absolute bounds win.
     """
+    grid = _grid(*absolute, step)
     window = None
     if rate is not None:
         lo, hi = max(absolute[0], rate[0]), min(absolute[1], rate[1])
         window = _grid(lo, hi, step)
-        grid = _grid(*absolute, step)
         if window is None and lo <= hi + 1e-12 and grid is not None:
             # the bounds meet but are narrower than one wire step: the nearest grid point holds them
             # to the wire's resolution, as a receiver checks them
@@ -79,7 +79,7 @@ def _bounded(
             window = (nearest, nearest)
     feasible = window is not None or rate is None
     if window is None:
-        window = _grid(*absolute, step) or (absolute[0], absolute[0])
+        window = grid or (absolute[0], absolute[0])
         if rate is not None:  # as close to the rate bounds as the absolute bounds allow
             value = min(max(value, rate[0]), rate[1])
     lo, hi = window
