@@ -30,7 +30,7 @@ import numpy as np
 
 from tiwm.calibration.timing import interleaved, pinned
 from tiwm.io.bundle.spec import Spec
-from tiwm.io.sim.dataset import synthetic_sequences
+from tiwm.sim.dataset import synthetic_sequences
 
 from . import e2e
 from .report import markdown, plots, soak_markdown
@@ -240,7 +240,7 @@ def engine_startup(bundle: Path) -> dict:
 def raster_benchmark(spec: Spec, reps: int) -> dict:
     """Rasterizing on one core: 64 agents, ~300 map polygons, the route (the issue's target case)."""
     from tiwm.io.scene.raster import Rasterizer
-    from tiwm.io.sim.world import generate
+    from tiwm.sim.world import generate
 
     world, samples = generate(seed=5, count=8, rate_hz=2, vehicles=48, pedestrians=16, map_polygons=300)
     rz = Rasterizer(spec)

@@ -16,10 +16,10 @@ import numpy as np
 from onnxruntime.quantization import CalibrationDataReader
 
 from tiwm.io.bundle.spec import Spec
+from tiwm.io.recording import RecordingError, read_recording
 from tiwm.io.scene.raster import Rasterizer
 from tiwm.io.scene.schema import SceneError, decode_map, decode_scene
-from tiwm.io.sim.dataset import synthetic_sequences
-from tiwm.io.sim.recording import RecordingError, read_recording
+from tiwm.sim.dataset import synthetic_sequences
 
 CALIBRATION_SEEDS_FROM = 3_000_000
 EVALUATION_SEEDS_FROM = 4_000_000

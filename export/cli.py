@@ -110,7 +110,7 @@ def _export(args) -> int:
     import onnxruntime
     import torch
 
-    from tiwm.io.sim.dataset import synthetic_sequences
+    from tiwm.sim.dataset import synthetic_sequences
 
     from . import onnx_export
     from .checkpoint import load_checkpoint

@@ -12,7 +12,7 @@ import pytest
 from tiwm import engine as engines
 from tiwm.calibration.accuracy import sqnr_db
 from tiwm.io.bundle.manifest import load_bundle
-from tiwm.io.sim.dataset import synthetic_sequences
+from tiwm.sim.dataset import synthetic_sequences
 
 HAVE_OPENVINO = engines.openvino_device()[0] is not None
 needs_openvino = pytest.mark.skipif(not HAVE_OPENVINO, reason=f"no OpenVINO EP here: {engines.openvino_device()[1]}")

@@ -15,11 +15,11 @@ from tiwm.io.can.bus import HeartbeatFigures, SenderStats
 from tiwm.io.can.protocol import Protocol
 from tiwm.io.plan import State, Status
 from tiwm.io.scene.schema import encode
-from tiwm.io.sim.world import iter_scenes
 from tiwm.io.zenoh import messages as plan_msg
 from tiwm.runtime.loop import Runtime, RuntimeConfig
 from tiwm.safety.gate import CommandGate, Resolution
 from tiwm.safety.limits import load_limits
+from tiwm.sim.world import iter_scenes
 
 
 class FakeEngine:

@@ -16,9 +16,9 @@ from tiwm.io.can.protocol import Protocol
 from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
 from tiwm.io.scene.raster import Rasterizer
 from tiwm.io.scene.schema import decode_scene
-from tiwm.io.sim.world import iter_scenes
 from tiwm.runtime.postprocess import postprocess
 from tiwm.runtime.stream import CONFIRM_SCENES
+from tiwm.sim.world import iter_scenes
 
 pytestmark = pytest.mark.system  # real processes, sessions and buses
 

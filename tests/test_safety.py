@@ -15,11 +15,11 @@ from hypothesis import strategies as st
 from tiwm.io.can.protocol import Protocol
 from tiwm.io.can.receiver import PlanReceiver
 from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
-from tiwm.io.sim.world import generate
 from tiwm.safety.control import control_target
 from tiwm.safety.gate import CHECK_GAP_CYCLES, CommandGate, ControlChecker, ControlCommand, Resolution, violations
 from tiwm.safety.limits import LimitsError, load_limits
 from tiwm.safety.plan_check import PlanPose, check_plan
+from tiwm.sim.world import generate
 
 HERE = Path(__file__).parent
 LIMITS = load_limits()

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tiwm.io.scene.schema import decode_map, decode_scene, encode
-from tiwm.io.sim.world import Simulator, generate, iter_scenes
+from tiwm.sim.world import Simulator, generate, iter_scenes
 
 
 def test_deterministic_by_seed():

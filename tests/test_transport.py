@@ -8,9 +8,8 @@ import time
 import pytest
 from helpers import endpoint, finish, spawn, spawn_router, stop, wait_for, zenoh_session
 
+from tiwm.io.recording import RecordingError, read_recording
 from tiwm.io.scene.schema import decode_map, decode_scene, encode
-from tiwm.io.sim.recording import RecordingError, read_recording
-from tiwm.io.sim.world import iter_scenes
 from tiwm.io.zenoh.transport import (
     BoundedSubscriber,
     Keys,
@@ -20,6 +19,7 @@ from tiwm.io.zenoh.transport import (
     make_config,
     open_session,
 )
+from tiwm.sim.world import iter_scenes
 
 KEYS = Keys("ego")
 
@@ -185,9 +185,9 @@ def test_record_and_replay_reproduce_the_stream(tmp_path):
 
 
 def _small_recording(path, kinds=("scene", "map")):
+    from tiwm.io.recording import RecordingWriter
     from tiwm.io.scene.schema import encode
-    from tiwm.io.sim.recording import RecordingWriter
-    from tiwm.io.sim.world import generate
+    from tiwm.sim.world import generate
 
     world, samples = generate(seed=4, count=20, rate_hz=10)
     with RecordingWriter(path, "ego", 1_700_000_000 * 10**9, kinds) as rec:

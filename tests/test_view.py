@@ -141,7 +141,7 @@ def test_view_serves_raster_scene_plan_and_control_to_a_foxglove_client(fp32_bun
     assert plan.status in ("OK", "LATE") and plan.scene_seq >= 15  # LATE: over budget on a busy machine
     assert json.loads(channels["/view/timings"]["schema"])["title"] == "tiwm.Timings"
 
-    from tiwm.io.sim.recording import read_recording
+    from tiwm.io.recording import read_recording
 
     header, records = read_recording(recording)  # the viewer's MCAP is a tiwm recording too
     kinds = {r.kind for r in records}

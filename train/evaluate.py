@@ -11,7 +11,7 @@ import numpy as np
 
 from tiwm.io.bundle.spec import Spec
 from tiwm.io.host.progress import Progress
-from tiwm.io.sim.dataset import synthetic_sequences
+from tiwm.sim.dataset import synthetic_sequences
 
 EVAL_SEEDS_FROM = 2_000_000  # disjoint from training (0..), validation (1e6..) and int8 (3e6.., 4e6..)
 EVAL_FRAMES = 16

@@ -11,7 +11,7 @@ import numpy as np
 
 from tiwm.io.scene.picture import composite
 from tiwm.io.scene.raster import ego_to_pixel
-from tiwm.io.sim.dataset import synthetic_sequences
+from tiwm.sim.dataset import synthetic_sequences
 
 
 def _draw(fig, spec, raster, planned, truth, attention, title):

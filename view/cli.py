@@ -26,10 +26,10 @@ import numpy as np
 from tiwm.io.bundle.manifest import BundleError, load_bundle
 from tiwm.io.bundle.spec import PRESETS, preset
 from tiwm.io.host.process import stop_event
+from tiwm.io.recording import FORMAT, TOPICS, schema_of
 from tiwm.io.scene.picture import composite_rgb8
 from tiwm.io.scene.raster import Rasterizer
 from tiwm.io.scene.schema import SceneError, decode_map, decode_scene, points_from_bytes
-from tiwm.io.sim.recording import FORMAT, TOPICS, schema_of
 from tiwm.io.zenoh import messages
 from tiwm.io.zenoh.transport import (
     BoundedSubscriber,

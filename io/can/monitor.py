@@ -50,7 +50,7 @@ def _summary(rx: PlanReceiver, heartbeats: int, controls: int, checker) -> dict:
 
 def _mcap_log(path: Path, rx: PlanReceiver):
     """Decoded events as JSON channels /can/plan, /can/control and /can/heartbeat, schemas from the DBC."""
-    from tiwm.io.sim.recording import JsonLog
+    from tiwm.io.recording import JsonLog
 
     def signals(names) -> dict:
         return {"type": "object", "properties": {n: {"type": "number"} for n in names}}

@@ -11,7 +11,7 @@ import numpy as np
 
 from tiwm.io.bundle.spec import Spec
 from tiwm.io.scene.raster import Rasterizer
-from tiwm.io.sim.world import generate
+from tiwm.sim.world import generate
 
 
 @dataclass

@@ -11,8 +11,8 @@ from pathlib import Path
 import zenoh
 
 from tiwm.io.host.process import stop_event
+from tiwm.io.recording import RecordingError, RecordingWriter, read_recording
 from tiwm.io.scene.schema import SceneError, decode_map, decode_scene, encode
-from tiwm.io.sim.recording import RecordingError, RecordingWriter, read_recording
 from tiwm.io.zenoh.transport import (
     Keys,
     MapServer,
@@ -132,7 +132,7 @@ def scenes_main(argv: list[str] | None = None) -> int:
             items = (((r.t_ns - t_first) / 1e9 / args.speed, payload) for r, payload in zip(scenes, payloads))
             map_payload = maps[-1]
         else:
-            from tiwm.io.sim.world import iter_scenes
+            from tiwm.sim.world import iter_scenes
 
             vehicles = max(0, args.agents - args.agents // 4)
             world, gen = iter_scenes(

@@ -1,1 +1,0 @@
-"""tiwm.io.sim: the synthetic world, training sequences, recordings, tiwm-scenes and tiwm-record."""

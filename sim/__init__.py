@@ -1,0 +1,1 @@
+"""tiwm.sim: the synthetic world, training sequences, tiwm-scenes and tiwm-record."""
