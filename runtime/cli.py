@@ -18,8 +18,8 @@ from tiwm.engine import add_engine_args
 from tiwm.engine import config_from_args as engine_config
 from tiwm.io.bundle.manifest import BundleError, load_bundle
 from tiwm.io.bundle.signing import verify_signature
-from tiwm.io.can.bus import CanSender, HeartbeatFigures, add_can_args, bus_kwargs, open_bus
-from tiwm.io.can.protocol import Protocol
+from tiwm.io.can.bus import CanSender, add_can_args, bus_kwargs, command_gate, open_bus
+from tiwm.io.can.protocol import Heartbeat, Protocol
 from tiwm.io.host.process import named, normal_scheduling, realtime, stop_event
 from tiwm.io.zenoh.transport import (
     BoundedSubscriber,
@@ -30,11 +30,10 @@ from tiwm.io.zenoh.transport import (
     config_from_args,
     open_session,
 )
-from tiwm.safety.gate import CommandGate, Resolution
 from tiwm.safety.limits import LimitsError, load_limits
 
 from .engine import Engine
-from .loop import DEFAULT_BUDGET_MS, QUEUE_CAPACITY, STAGES, Runtime, RuntimeConfig
+from .loop import DEFAULT_BUDGET_MS, QUEUE_CAPACITY, STAGES, Runtime, RuntimeConfig, reconcile
 from .maps import MapCache
 
 DEFAULT_BUNDLE = Path("build/tiwm")
@@ -211,12 +210,12 @@ def _serve(args, stop: threading.Event, log, parts: Parts) -> None:
     if scheduling is not None:
         log(f"tiwm-runtime: {realtime(args.realtime, args.cpus)}")  # the loop and what it starts: warm-up, sender
     proto = Protocol(fd=args.fd)
-    gate = CommandGate(limits, Resolution(**proto.control_resolution()))
-    figures = HeartbeatFigures()
+    gate = command_gate(proto, limits)
+    heartbeat = Heartbeat()
     parts.sender = sender = CanSender(
         proto,
         lambda: open_bus(kw),
-        figures,
+        heartbeat,
         gate,
         actuator_delay_s=limits.actuator.delay_s,
         max_plan_age_s=args.max_plan_age_ms / 1e3,
@@ -241,7 +240,7 @@ def _serve(args, stop: threading.Event, log, parts: Parts) -> None:
         scenes=scenes,
         publish=publish,
         maps=maps,
-        figures=figures,
+        heartbeat=heartbeat,
         log=log,
     )
     sender.start(bus)
@@ -257,7 +256,12 @@ def _serve(args, stop: threading.Event, log, parts: Parts) -> None:
     finally:
         parts.close()
     counters = runtime.counter_snapshot()
+    unreconciled = reconcile(counters)
     print(f"tiwm-runtime: counters {json.dumps(counters)}", flush=True)
+    if unreconciled:  # a bookkeeping defect: say so, never hide it
+        print(f"tiwm-runtime: error: counters do not reconcile: {'; '.join(unreconciled)}", file=sys.stderr, flush=True)
+    else:
+        print("tiwm-runtime: counters reconcile: every scene and every plan in exactly one bucket", flush=True)
     print(
         "tiwm-runtime: latency summary (scene arrival to plan ready, by stage)\n"
         + latency_summary(list(runtime.records)),
@@ -270,9 +274,11 @@ def _serve(args, stop: threading.Event, log, parts: Parts) -> None:
                     "budget_ms": args.budget_ms,
                     "engine": engine.describe(),
                     "counters": counters,
+                    "unreconciled": unreconciled,
                     "rejected": runtime.counters.rejected,
                     "unplanned": runtime.counters.unplanned,
                     "sender": sender.stats.to_dict(),
+                    "sends": sender.sends.to_list(),
                     "records": list(runtime.records),
                 }
             )

@@ -3,11 +3,13 @@ plan over the token ring, post-process, check, emit on CAN and Zenoh.
 
 The loop is the core: it opens nothing. Its scene source, its publishers, its map source and its
 CAN sender are handed in (tiwm.runtime.cli wires the real ones; the tests also use fakes), and it
-keeps the heartbeat's figures in a HeartbeatFigures the sender reads on its own cycle.
+keeps what the heartbeat says in a Heartbeat the sender reads on its own cycle.
 Every plan is stamped with its frame id (scene seq), frame age, latency and stage times.
 States: INIT -> WARMING -> ACTIVE, with DEGRADED, STALE and FAULT (docs/architecture.md).
-Every received scene ends in exactly one bucket:
-    received = dropped (queue overflow) + rejected (by reason) + unplanned (by reason) + planned
+Every received scene ends in exactly one bucket, and every plan handed to the sender in exactly one
+outcome (the runtime checks both at exit: reconcile()):
+    received = dropped (queue overflow) + rejected (by reason) + unplanned (by reason) + planned (+ pending)
+    planned  = plans_sent + plans_failed + plans_superseded + plans_expired + plans_withdrawn
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tiwm.io.can.bus import HeartbeatFigures
+from tiwm.io.can.protocol import Heartbeat
 from tiwm.io.plan import EngineKind, Plan, State, Status
 from tiwm.io.scene.raster import Rasterizer
 from tiwm.io.scene.schema import SceneError, decode_scene, points_to_bytes
@@ -89,7 +91,7 @@ class Stopwatch:
 class Runtime:
     """One tick per scene, from `scenes` (get, pending, prefer, received, dropped: a BoundedSubscriber),
     to `sender` (a CanSender) and `publish` (plan and status payloads: Publishers), with maps from
-    `maps` (a MapCache). `figures` is what the sender's heartbeat carries, kept current here."""
+    `maps` (a MapCache). `heartbeat` is what the sender's heartbeat carries, kept current here."""
 
     def __init__(
         self,
@@ -101,11 +103,11 @@ class Runtime:
         scenes,
         publish,
         maps,
-        figures: HeartbeatFigures,
+        heartbeat: Heartbeat,
         log=print,
     ):
         self.engine, self.sender, self.proto, self.cfg = engine, sender, protocol, config
-        self.sub, self.publish, self.maps, self.figures = scenes, publish, maps, figures
+        self.sub, self.publish, self.maps, self.heartbeat = scenes, publish, maps, heartbeat
         self.spec = engine.spec
         self.log = log
         self.bundle_hash = engine.bundle.short_hash
@@ -125,17 +127,17 @@ class Runtime:
         self._last_valid: tuple[np.ndarray, PlanPose] | None = None  # the plan check's reference
         self._started = time.monotonic()
         self._next_status = 0.0
-        figures.state, figures.bundle_hash, figures.precision = self.state, self.bundle_hash, self.precision
-        figures.limits_hash, figures.engine = config.limits.short_hash, EngineKind(engine.name.upper())
+        heartbeat.state, heartbeat.bundle_hash, heartbeat.precision = self.state, self.bundle_hash, self.precision
+        heartbeat.limits_hash, heartbeat.engine = config.limits.short_hash, EngineKind(engine.name.upper())
 
     # --- status -------------------------------------------------------------------------------
     @property
     def expected_period_s(self) -> float:
         return float(np.median(self._periods)) if self._periods else self.spec.history.stride_s
 
-    def _update_figures(self) -> None:
+    def _update_heartbeat(self) -> None:
         """The heartbeat's counts (the sender reads them on its cycle; each field is one assignment)."""
-        f, c = self.figures, self.counters
+        f, c = self.heartbeat, self.counters
         f.received, f.rejected, f.deadline_misses = self.sub.received, sum(c.rejected.values()), c.late
         f.source_conflict = bool(self.stream.conflicts(time.monotonic()))
 
@@ -153,6 +155,7 @@ class Runtime:
             "plans_failed": self.sender.stats.plans_failed,
             "plans_superseded": self.sender.stats.plans_superseded,
             "plans_expired": self.sender.stats.plans_expired,
+            "plans_withdrawn": self.sender.stats.plans_withdrawn,
             "plans_invalid": c.invalid,
             "controls_sent": self.sender.stats.controls_sent,
             "controls_clamped": self.sender.gate.commands_clamped,
@@ -194,7 +197,7 @@ class Runtime:
     def _set_state(self, state: State) -> None:
         if state != self.state:
             self.log(f"tiwm-runtime: state {self.state} -> {state}")
-            self.state = self.figures.state = state
+            self.state = self.heartbeat.state = state
             if state in (State.STALE, State.FAULT, State.WARMING):
                 self.sender.withdraw()
                 self._last_valid = None
@@ -308,7 +311,8 @@ class Runtime:
         plan = Plan(self._plan_seq, h.seq, h.capture_time_ns, status, points, self.spec.trajectory.dt_s, latency_ms)
         frames = self.proto.pack_plan(plan)
         sw.lap("pack")
-        self.sender.submit(plan, frames, ready_ns / 1e9)
+        age_at_ready_s = (time.time_ns() - h.capture_time_ns) / 1e9  # capture to now by the wall clocks
+        self.sender.submit(plan, frames, ready_ns / 1e9, age_at_ready_s)
         sw.lap("send")
         c.planned += 1
         c.late += late
@@ -361,7 +365,7 @@ class Runtime:
                 self.tick(*item)
                 if self.state == State.STALE and self.stream.last_accept_s != last:  # accepted: the stream is back
                     self._set_state(State.WARMING)
-            self._update_figures()
+            self._update_heartbeat()
             now = time.monotonic()
             last = self.stream.last_accept_s
             if last is not None and now - last >= watchdog_s and self.state != State.STALE:
@@ -373,11 +377,24 @@ class Runtime:
                 gc.collect(0)
 
     def close(self) -> None:
-        """STOPPED on the status topic (the heartbeat's figures say it too); the inputs and outputs
+        """STOPPED on the status topic (the heartbeat says it too); the inputs and outputs
         belong to whoever handed them in."""
         self._set_state(State.STOPPED)
         self.publish_status()
         gc.enable()
+
+
+def reconcile(counters: dict[str, int]) -> list[str]:
+    """The accounting identities that fail in a counter snapshot (none, when every scene and every
+    plan is in exactly one bucket)."""
+    c, out = counters, []
+    scenes = c["dropped"] + c["rejected"] + c["unplanned"] + c["planned"] + c["pending"]
+    if c["received"] != scenes:
+        out.append(f"received {c['received']} != dropped + rejected + unplanned + planned + pending {scenes}")
+    ends = sum(c[k] for k in ("plans_sent", "plans_failed", "plans_superseded", "plans_expired", "plans_withdrawn"))
+    if c["planned"] != ends:
+        out.append(f"planned {c['planned']} != sent + failed + superseded + expired + withdrawn {ends}")
+    return out
 
 
 def _empty_scene(vehicle: str):

@@ -91,16 +91,15 @@ def _bounded(
 
 @dataclass
 class CommandGate:
+    """`cycle_s` is the control target's cycle (the DBC's, tiwm.io.can.protocol.Protocol.control_cycle_s)."""
+
     limits: VehicleLimits
-    resolution: Resolution = Resolution()
-    cycle_s: float = 0.1
+    resolution: Resolution
+    cycle_s: float
     clamps: dict = field(default_factory=dict)  # by kind
     commands: int = 0
     commands_clamped: int = 0
     _last: _Last | None = None
-
-    def reset(self) -> None:
-        self._last = None
 
     def command(self, speed: float, accel: float, curvature: float, now: float) -> ControlCommand:
         lim, res = self.limits, self.resolution
@@ -204,7 +203,7 @@ class ControlChecker:
     """Checks a stream of received control targets against the limits, as panda checks every frame."""
 
     limits: VehicleLimits
-    cycle_s: float = 0.1
+    cycle_s: float
     checked: int = 0
     violations: dict = field(default_factory=dict)  # by kind
     _previous: tuple[float, ControlCommand] | None = None

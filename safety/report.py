@@ -17,9 +17,10 @@ from .plan_check import DEVIATION_BASE_S, PlanPose, check_plan
 
 
 def gate_report(
-    plans: np.ndarray, poses: np.ndarray, dt: float, limits: VehicleLimits, resolution: Resolution, cycle_s: float = 0.1
+    plans: np.ndarray, poses: np.ndarray, dt: float, limits: VehicleLimits, resolution: Resolution, cycle_s: float
 ) -> dict:
-    """plans [S, W, P, 2], poses [S, W, 4] (capture time s, x, y, yaw) of each window's newest frame."""
+    """plans [S, W, P, 2], poses [S, W, 4] (capture time s, x, y, yaw) of each window's newest frame; cycle_s the
+    control target's cycle (the DBC's)."""
     failed: dict[str, int] = {}
     clamps: dict[str, int] = {}
     invalid = commands = clamped = 0

@@ -14,14 +14,14 @@ import cantools
 import numpy as np
 import pytest
 
-from tiwm.io.can.bus import CanSender, HeartbeatFigures, bus_kwargs, open_bus
+from tiwm.io.can.bus import CanSender, bus_kwargs, command_gate, open_bus
 from tiwm.io.can.e2e import COUNTER_MODULO
 from tiwm.io.can.load import bus_load
-from tiwm.io.can.protocol import MESSAGE_SETS, Protocol, dbc_path, plan_crc
+from tiwm.io.can.protocol import MESSAGE_SETS, Heartbeat, Protocol, dbc_path, plan_crc
 from tiwm.io.can.receiver import PlanReceiver
 from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
 from tiwm.io.plan import Plan, State
-from tiwm.safety.gate import CommandGate, Resolution
+from tiwm.safety.gate import CommandGate
 from tiwm.safety.limits import load_limits
 
 HERE = Path(__file__).parent
@@ -31,6 +31,11 @@ def _plan(seq=7, n=80, seed=0, status="OK") -> Plan:
     rng = np.random.default_rng(seed)
     pts = np.cumsum(rng.normal(0, 0.3, (n, 2)) + [1.0, 0.0], axis=0)
     return Plan(seq, 1234, 1_767_225_600_123_456_789, status, pts, 0.1, 12.3)
+
+
+def _heartbeat(proto, received, plans_sent, uptime_s, gate_clamps=0, precision="INT8", limits_hash="bda8edde"):
+    hb = Heartbeat(State.ACTIVE, received, 0, 0, "deadbeef", precision, limits_hash)
+    return proto.pack_heartbeat(hb, plans_sent=plans_sent, uptime_s=uptime_s, gate_clamps=gate_clamps)
 
 
 def _feed(rx, frames):
@@ -74,7 +79,7 @@ def test_heartbeat_test_vector_is_autosar_profile_11():
     from e2e.p11 import E2E_P11_DATAID_BOTH, e2e_p11_check, e2e_p11_protect
 
     proto = Protocol(False)
-    hb = proto.pack_heartbeat("ACTIVE", 1, 0, 1, 0, "deadbeef", "FP32", 0.0)[0]
+    hb = proto.seal(_heartbeat(proto, 1, 1, 0.0, precision="FP32", limits_hash="")[0])
     # TIWM_HEARTBEAT, data ID 0x5402, counter 0, STATE=ACTIVE(2), 1 received, 0 rejected, 1 plan sent
     assert hb.data[1:].hex() == "20010000000100"
     assert hb.data.hex() == "0920010000000100"
@@ -96,10 +101,10 @@ def test_every_message_agrees_with_the_e2e_library_bit_for_bit(fd):
     proto = Protocol(fd)
     frames = []
     for i in range(40):  # more than two counter wraps for every periodic message
-        frames += proto.pack_heartbeat("ACTIVE", i, 0, i, 0, "deadbeef", "INT8", i * 0.1, i, "bda8edde")
-        frames.append(proto.pack_control(i, "OK", 5.0, 0.1, 0.01, 200.0, clamped=bool(i % 2)))
+        frames += proto.sealed(_heartbeat(proto, i, i, i * 0.1, i))
+        frames.append(proto.seal(proto.pack_control(i, "OK", 5.0, 0.1, 0.01, 200.0, clamped=bool(i % 2))))
         if i < 4:
-            frames += proto.pack_plan(_plan(i))
+            frames += proto.sealed(proto.pack_plan(_plan(i)))
     seen, last = set(), {}
     for f in frames:
         data_id = proto.data_id[f.name]
@@ -118,7 +123,7 @@ def test_every_message_agrees_with_the_e2e_library_bit_for_bit(fd):
 def test_plan_round_trip_within_quantization(fd):
     proto, rx = Protocol(fd), PlanReceiver(fd)
     plan = _plan()
-    frames = proto.pack_plan(plan)
+    frames = proto.sealed(proto.pack_plan(plan))
     assert len(frames) == (83 if not fd else 8)
     events = _feed(rx, frames)
     assert [k for k, _ in events] == ["plan"] and rx.errors == {}
@@ -136,7 +141,7 @@ def test_counter_wraps(fd):
     name = proto.roles["control"]
     counters = []
     for _ in range(40):
-        f = proto.pack_control(1, "OK", 5.0, 0.1, 0.01, 200.0)
+        f = proto.seal(proto.pack_control(1, "OK", 5.0, 0.1, 0.01, 200.0))
         counters.append(f.data[1] & 0x0F)
         assert rx.feed(f.arbitration_id, f.data)[0][0] == "control"
     assert counters[:16] == list(range(COUNTER_MODULO)) + [0] and max(counters) == 14
@@ -146,20 +151,20 @@ def test_counter_wraps(fd):
 @pytest.mark.parametrize("fd", [False, True])
 def test_corrupted_frame_is_rejected_and_plan_not_accepted(fd):
     proto, rx = Protocol(fd), PlanReceiver(fd)
-    frames = proto.pack_plan(_plan())
+    frames = proto.sealed(proto.pack_plan(_plan()))
     bad = bytearray(frames[3].data)
     bad[5] ^= 0x10
     frames[3].data = bytes(bad)
     assert _feed(rx, frames) == []
     assert rx.errors["crc"] == 1 and rx.errors["incomplete"] == 1
     # the next plan goes through
-    assert [k for k, _ in _feed(rx, proto.pack_plan(_plan(8)))] == ["plan"]
+    assert [k for k, _ in _feed(rx, proto.sealed(proto.pack_plan(_plan(8))))] == ["plan"]
 
 
 def test_replayed_old_counter_is_rejected():
     proto, rx = Protocol(False), PlanReceiver(False)
-    old = proto.pack_control(1, "OK", 5.0, 0.0, 0.0, 200.0)
-    new = proto.pack_control(2, "OK", 5.0, 0.0, 0.0, 200.0)
+    old = proto.seal(proto.pack_control(1, "OK", 5.0, 0.0, 0.0, 200.0))
+    new = proto.seal(proto.pack_control(2, "OK", 5.0, 0.0, 0.0, 200.0))
     assert rx.feed(old.arbitration_id, old.data) and rx.feed(new.arbitration_id, new.data)
     assert rx.feed(old.arbitration_id, old.data) == []  # a replay of an older frame
     assert rx.errors == {"counter": 1}
@@ -167,7 +172,7 @@ def test_replayed_old_counter_is_rejected():
 
 def test_incomplete_plan_is_counted_with_the_loss():
     proto, rx = Protocol(False), PlanReceiver(False)
-    frames = proto.pack_plan(_plan())
+    frames = proto.sealed(proto.pack_plan(_plan()))
     del frames[40]
     assert _feed(rx, frames) == []
     assert rx.errors["incomplete"] == 1 and rx.lost_frames == 1
@@ -175,10 +180,10 @@ def test_incomplete_plan_is_counted_with_the_loss():
 
 def test_forged_plan_crc_is_rejected():
     proto = Protocol(True)
-    frames = proto.pack_plan(_plan())
-    forged = proto.pack_plan(_plan(seed=5))  # counters advanced: re-frame the forged points consistently
+    frames = proto.sealed(proto.pack_plan(_plan()))
+    forged = proto.sealed(proto.pack_plan(_plan(seed=5)))  # counters advanced: re-frame the forged points consistently
     body = frames[:1] + forged[1:-1]
-    commit = proto.frame(proto.roles["commit"], {"PLAN_SEQ": 7, "PLAN_CRC": plan_crc(frames[:-1])})
+    commit = proto.seal(proto.frame(proto.roles["commit"], {"PLAN_SEQ": 7, "PLAN_CRC": plan_crc(frames[:-1])}))
     rx2 = PlanReceiver(True)
     rx2.feed(body[0].arbitration_id, body[0].data)
     for f in body[1:] + [commit]:
@@ -211,11 +216,11 @@ class _FlakyBus(can.BusABC):
 
 
 def _gate(proto: Protocol) -> CommandGate:
-    return CommandGate(load_limits(), Resolution(**proto.control_resolution()))
+    return command_gate(proto, load_limits())
 
 
 def _status():
-    return HeartbeatFigures(state=State.ACTIVE, received=1, bundle_hash="01234567")
+    return Heartbeat(state=State.ACTIVE, received=1, bundle_hash="01234567")
 
 
 def test_sender_facing_a_bus_that_raises_keeps_going_and_counts():
@@ -226,7 +231,7 @@ def test_sender_facing_a_bus_that_raises_keeps_going_and_counts():
         return buses[-1]
 
     proto = Protocol(False)
-    sender = CanSender(proto, factory, _status(), _gate(proto), cycle_s=0.02, backoff_s=(0.01, 0.05))
+    sender = CanSender(proto, factory, _status(), _gate(proto), backoff_s=(0.01, 0.05))
     sender.start()
     t0 = time.perf_counter()
     for i in range(5):
@@ -250,7 +255,7 @@ def test_sender_survives_a_closed_real_bus_and_reopens():
     kw = {"interface": "virtual", "channel": "tiwm-test-closed"}
     listener = can.Bus(**kw)
     proto = Protocol(False)
-    sender = CanSender(proto, lambda: open_bus(kw), _status(), _gate(proto), cycle_s=0.02, backoff_s=(0.01, 0.05))
+    sender = CanSender(proto, lambda: open_bus(kw), _status(), _gate(proto), backoff_s=(0.01, 0.05))
     sender.start()
     time.sleep(0.1)
     sender._bus.shutdown()  # the bus closes under the sender (interface gone)
@@ -271,7 +276,7 @@ def test_sender_survives_a_closed_real_bus_and_reopens():
 def test_expired_plan_is_never_sent():
     bus = _FlakyBus(0)
     proto = Protocol(False)
-    sender = CanSender(proto, lambda: bus, _status(), _gate(proto), cycle_s=0.02, max_plan_age_s=0.05)
+    sender = CanSender(proto, lambda: bus, _status(), _gate(proto), max_plan_age_s=0.05)
     sender.start()
     plan = _plan(1)
     sender.submit(plan, proto.pack_plan(plan), time.monotonic() - 1.0)  # ready a second ago
@@ -279,6 +284,110 @@ def test_expired_plan_is_never_sent():
     sender.stop()
     assert sender.stats.plans_expired == 1 and sender.stats.plans_sent == 0 and sender.stats.controls_sent == 0
     assert all(m.arbitration_id not in (0x190, 0x192) for m in bus.sent)
+
+
+@pytest.mark.parametrize("fd", [False, True])
+def test_packing_spends_no_counter_only_sealing_does(fd):
+    """Plans packed and never sent (superseded, withdrawn) leave no gap: a receiver with AUTOSAR's
+    MaxDeltaCounter 1 takes the next plans without a single counter error."""
+    proto, rx = Protocol(fd), PlanReceiver(fd, max_delta_counter=1)
+    proto.pack_plan(_plan(1))
+    proto.pack_plan(_plan(2))
+    frames = proto.sealed(proto.pack_plan(_plan(3))) + proto.sealed(proto.pack_plan(_plan(4)))
+    assert frames[0].data[1] & 0x0F == 0  # the first header handed to the bus has counter 0
+    assert [v.plan_seq for k, v in _feed(rx, frames) if k == "plan"] == [3, 4] and rx.errors == {}
+
+
+class _RecordingBus(can.BusABC):
+    """Each send takes `delay_s`; every `refuse_every`-th send is refused. Keeps both, in order."""
+
+    def __init__(self, delay_s: float, refuse_every: int = 0, **kw):
+        super().__init__(channel="recording", **kw)
+        self.delay_s, self.refuse_every = delay_s, refuse_every
+        self.handed: list[tuple[can.Message, bool]] = []  # (message, accepted), each stamped when handed
+
+    def send(self, msg, timeout=None):
+        time.sleep(self.delay_s)
+        refused = self.refuse_every and (len(self.handed) + 1) % self.refuse_every == 0
+        msg.timestamp = time.monotonic()
+        self.handed.append((msg, not refused))
+        if refused:
+            raise can.CanOperationError("Transmit buffer full")
+
+    def _recv_internal(self, timeout):
+        return None, False
+
+
+def _drive_sender(bus: _RecordingBus, plans: int, seed: int = 0) -> CanSender:
+    """Plans submitted faster than a slow bus sends them, with withdrawals (STALE, FAULT) between."""
+    proto = Protocol(False)
+    sender = CanSender(proto, lambda: bus, _status(), _gate(proto), backoff_s=(0.001, 0.002))
+    sender.start()
+    rng = np.random.default_rng(seed)
+    for i in range(plans):
+        plan = Plan(i, i, 1_767_225_600_000_000_000 + i * 10**8, "OK", _plan(seed=i % 7).points, 0.1, 5.0)
+        sender.submit(plan, proto.pack_plan(plan), time.monotonic())
+        if rng.random() < 0.15:
+            sender.withdraw()
+        time.sleep(float(rng.choice([0.0, 0.002, 0.03])))
+    time.sleep(0.2)
+    sender.stop()
+    return sender
+
+
+def test_every_submitted_plan_ends_in_exactly_one_count_and_no_counter_jumps():
+    bus = _RecordingBus(delay_s=0.0003)
+    sender = _drive_sender(bus, 200)
+    st = sender.stats
+    assert st.plans_ended() == 200
+    assert st.plans_sent > 20 and st.plans_superseded > 10 and st.plans_withdrawn > 5, st
+    rx = PlanReceiver(False, max_delta_counter=1)  # AUTOSAR WRONGSEQUENCE on any gap
+    plans = [v.plan_seq for m, _ in bus.handed for k, v in rx.feed(m.arbitration_id, bytes(m.data)) if k == "plan"]
+    assert rx.errors == {} and rx.lost_frames == 0
+    assert len(plans) == st.plans_sent and plans == sorted(plans)
+
+
+def test_a_refused_frame_spends_its_counter_and_nothing_else_does():
+    bus = _RecordingBus(delay_s=0.0003, refuse_every=97)
+    sender = _drive_sender(bus, 150, seed=1)
+    st = sender.stats
+    assert st.plans_ended() == 150 and st.plans_failed > 0 and st.frames_failed == sum(not ok for _, ok in bus.handed)
+    last: dict[int, int] = {}
+    for m, _ in bus.handed:  # every frame handed to the driver, sent or refused: counters step by one
+        c = m.data[1] & 0x0F
+        if m.arbitration_id in last:
+            assert c == (last[m.arbitration_id] + 1) % COUNTER_MODULO, hex(m.arbitration_id)
+        last[m.arbitration_id] = c
+    rx = PlanReceiver(False, max_delta_counter=1)
+    for m, ok in bus.handed:
+        if ok:
+            rx.feed(m.arbitration_id, bytes(m.data))
+    assert 0 < rx.errors.get("counter", 0) <= st.frames_failed  # a gap only where a frame was refused
+
+
+def test_a_control_target_follows_each_sent_plan_at_the_dbc_cycle():
+    """At 10 Hz the control target goes out right after each plan; never closer than 0.9 cycles."""
+    bus = _RecordingBus(delay_s=0.0)
+    proto = Protocol(False)
+    sender = CanSender(proto, lambda: bus, _status(), _gate(proto))
+    sender.start()
+    time.sleep(0.05)
+    for i in range(10):
+        plan = Plan(i, i, 1_767_225_600_000_000_000, "OK", _plan(seed=1).points, 0.1, 5.0)
+        sender.submit(plan, proto.pack_plan(plan), time.monotonic())
+        time.sleep(0.1)
+    sender.stop()
+    control, commit = proto.msgs[proto.roles["control"]].frame_id, proto.msgs[proto.roles["commit"]].frame_id
+    times = [(m.arbitration_id, m.timestamp) for m, _ in bus.handed]
+    controls = [t for i, t in times if i == control]
+    assert min(np.diff(controls)) >= 0.9 * proto.control_cycle_s - 0.005
+    followed = 0
+    for j, (i, _) in enumerate(times):  # the first frame after a plan's commit is its control target
+        if i == commit and j + 1 < len(times):
+            followed += times[j + 1][0] == control
+    assert followed >= 8 and sender.stats.plans_sent == 10
+    stamps = sender.sends.to_list()
+    assert [s["plan_seq"] for s in stamps] == list(range(10)) and all(s["control_ns"] >= s["handed_ns"] for s in stamps)
 
 
 def test_default_bus_is_virtual_without_config(monkeypatch, tmp_path):
@@ -302,7 +411,7 @@ def test_canmon_replays_a_recorded_log(tmp_path):
     writer = can.Logger(str(log))
     frames = proto.pack_plan(_plan(1)) + proto.pack_plan(_plan(2))
     frames.append(proto.pack_control(2, "OK", 5.0, 0.1, 0.01, 200.0, clamped=True))
-    frames += proto.pack_heartbeat("ACTIVE", 2, 0, 2, 0, "deadbeef", "INT8", 0.2, 2, "bda8edde")
+    frames = proto.sealed(frames + _heartbeat(proto, 2, 2, 0.2, 2))
     bad = bytearray(frames[90].data)
     bad[4] ^= 1
     frames[90].data = bytes(bad)
@@ -463,7 +572,7 @@ def test_compiled_packing_is_byte_identical_with_cantools(fd):
             0.1,
             float(rng.uniform(0, 3000)),
         )
-        assert [f.data for f in proto.pack_plan(plan)] == _cantools_frames(proto, plan, counters), i
+        assert [f.data for f in proto.sealed(proto.pack_plan(plan))] == _cantools_frames(proto, plan, counters), i
     for i in range(100):  # the periodic frames too
         args = (
             int(rng.integers(0, 2**40)),
@@ -473,7 +582,7 @@ def test_compiled_packing_is_byte_identical_with_cantools(fd):
             float(rng.uniform(-2, 2)),
             200.0,
         )
-        f = proto.pack_control(*args, clamped=bool(i % 2))
+        f = proto.seal(proto.pack_control(*args, clamped=bool(i % 2)))
         name = proto.roles["control"]
         c = counters.get(name, 0)
         counters[name] = (c + 1) % COUNTER_MODULO

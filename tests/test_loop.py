@@ -11,13 +11,12 @@ import numpy as np
 import pytest
 
 from tiwm.io.bundle.spec import preset
-from tiwm.io.can.bus import HeartbeatFigures, SenderStats
-from tiwm.io.can.protocol import Protocol
+from tiwm.io.can.bus import SenderStats, command_gate
+from tiwm.io.can.protocol import Heartbeat, Protocol
 from tiwm.io.plan import State, Status
 from tiwm.io.scene.schema import encode
 from tiwm.io.zenoh import messages as plan_msg
 from tiwm.runtime.loop import Runtime, RuntimeConfig
-from tiwm.safety.gate import CommandGate, Resolution
 from tiwm.safety.limits import load_limits
 from tiwm.sim.world import iter_scenes
 
@@ -57,10 +56,10 @@ class FakeScenes:
 
 class FakeSender:
     def __init__(self):
-        self.stats, self.gate = SenderStats(), CommandGate(load_limits(), Resolution())
+        self.stats, self.gate = SenderStats(), command_gate(Protocol(False), load_limits())
         self.plans, self.withdrawn, self.last_control = [], 0, {}
 
-    def submit(self, plan, frames, ready):
+    def submit(self, plan, frames, ready, age_at_ready_s=0.0):
         self.plans.append((plan, frames))
 
     def withdraw(self):
@@ -89,7 +88,7 @@ class FakeMaps:
 
 def _rig(trajectory: np.ndarray):
     world, gen = iter_scenes(seed=2, rate_hz=10, base_time_ns=time.time_ns())
-    scenes, sender, publish, figures = FakeScenes(), FakeSender(), FakePublish(), HeartbeatFigures()
+    scenes, sender, publish, heartbeat = FakeScenes(), FakeSender(), FakePublish(), Heartbeat()
     rt = Runtime(
         FakeEngine(trajectory),
         sender,
@@ -98,7 +97,7 @@ def _rig(trajectory: np.ndarray):
         scenes=scenes,
         publish=publish,
         maps=FakeMaps(world),
-        figures=figures,
+        heartbeat=heartbeat,
         log=lambda m: None,
     )
     rt.warm_up()
@@ -109,7 +108,7 @@ def _rig(trajectory: np.ndarray):
             data = payload if payload is not None else encode(next(gen))
             rt.tick(data, time.monotonic_ns(), time.time_ns(), source)
 
-    return rt, sender, publish, figures, feed
+    return rt, sender, publish, heartbeat, feed
 
 
 def _straight(speed: float) -> np.ndarray:
@@ -123,14 +122,14 @@ def _accounted(rt) -> int:
 
 
 def test_warms_up_then_plans_every_scene_once():
-    rt, sender, publish, figures, feed = _rig(_straight(5.0))
+    rt, sender, publish, heartbeat, feed = _rig(_straight(5.0))
     feed(30)
     assert rt.counters.unplanned == {"warming": 15} and rt.counters.planned == 15
     assert [p.status for p, _ in sender.plans] == [Status.OK] * 15 and len(sender.plans[0][1]) == 83
     assert [m.scene_seq for m in publish.plans] == list(range(15, 30)) and publish.plans[0].status == "OK"
-    assert rt.state == State.ACTIVE and figures.state == State.ACTIVE and _accounted(rt) == 30
-    rt._update_figures()
-    assert figures.received == 30 and figures.limits_hash == load_limits().short_hash
+    assert rt.state == State.ACTIVE and heartbeat.state == State.ACTIVE and _accounted(rt) == 30
+    rt._update_heartbeat()
+    assert heartbeat.received == 30 and heartbeat.limits_hash == load_limits().short_hash
 
 
 def test_a_plan_that_fails_the_plan_check_goes_out_flagged_invalid():
@@ -142,10 +141,10 @@ def test_a_plan_that_fails_the_plan_check_goes_out_flagged_invalid():
 
 
 def test_a_nan_plan_is_a_fault_and_withdraws_the_control_target():
-    rt, sender, _, figures, feed = _rig(np.full((80, 2), np.nan, np.float32))
+    rt, sender, _, heartbeat, feed = _rig(np.full((80, 2), np.nan, np.float32))
     feed(20)
     assert sender.plans == [] and rt.counters.unplanned == {"warming": 15, "invalid_plan": 5}
-    assert rt.state == State.FAULT and figures.state == State.FAULT and sender.withdrawn >= 1
+    assert rt.state == State.FAULT and heartbeat.state == State.FAULT and sender.withdrawn >= 1
 
 
 def test_another_source_is_rejected_undecoded_while_ours_is_alive():

@@ -21,8 +21,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tiwm.io.bundle.manifest import load_bundle
-from tiwm.io.can.bus import CanSender, HeartbeatFigures, open_bus
-from tiwm.io.can.protocol import Protocol
+from tiwm.io.can.bus import CanSender, command_gate, open_bus
+from tiwm.io.can.protocol import Heartbeat, Protocol
 from tiwm.io.can.receiver import PlanReceiver
 from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
 from tiwm.io.scene.schema import SceneError, decode_scene, encode
@@ -124,7 +124,6 @@ def test_random_bytes_never_crash_the_decoder(data):
 
 
 from tiwm.runtime.stream import CONFIRM_SCENES  # noqa: E402
-from tiwm.safety.gate import CommandGate, Resolution  # noqa: E402
 from tiwm.safety.limits import load_limits  # noqa: E402
 
 
@@ -143,9 +142,9 @@ class Rig:
         self.listener = can.Bus(interface="virtual", channel=channel)
         self.proto = Protocol(False)
         kw = {"interface": "virtual", "channel": channel}
-        gate = CommandGate(load_limits(), Resolution(**self.proto.control_resolution()))
-        figures = HeartbeatFigures()
-        self.sender = CanSender(self.proto, lambda: open_bus(kw), figures, gate, cycle_s=0.05)
+        gate = command_gate(self.proto, load_limits())
+        heartbeat = Heartbeat()
+        self.sender = CanSender(self.proto, lambda: open_bus(kw), heartbeat, gate)
         keys = Keys("ego")
         self.scenes = BoundedSubscriber(self.session, keys.scene)
         self.publish = Publishers(self.session, keys)
@@ -158,7 +157,7 @@ class Rig:
             scenes=self.scenes,
             publish=self.publish,
             maps=MapCache(self.session, keys.map),
-            figures=figures,
+            heartbeat=heartbeat,
             log=lambda m: None,
         )
         self.runtime.warm_up()
@@ -370,7 +369,7 @@ def test_live_runtime_under_bad_traffic_from_a_second_publisher_process(fp32_bun
     assert c["received"] == len(r["valid_seqs"]) + sent_bad == 120 + sent_bad
     # every received scene is in exactly one bucket; the flood overflowed the others' queue, counted as dropped
     assert c["received"] == c["dropped"] + c["rejected"] + c["unplanned"] + c["planned"] and c["pending"] == 0
-    assert c["dropped"] > 0
+    assert c["dropped"] > 0 and r["unreconciled"] == []  # ... and every plan in exactly one outcome
     # the second publisher is another source: everything it sent is foreign, rejected undecoded or dropped
     assert set(rejected) == {"foreign_source"} and rejected["foreign_source"] + c["dropped"] == sent_bad
     # the live stream has a queue of its own: none of it was dropped, every scene after warm-up planned
@@ -404,7 +403,9 @@ def test_one_stream_one_source_plans_the_live_stream(case, fp32_bundle, tmp_path
     assert r["warmed_up"] and r["live_rc"] == 0 and r["second"]["rc"] == 0 and r["runtime_rc"] == 0, r
     c = r["runtime_stats"]["counters"]
     assert c["received"] == c["dropped"] + c["rejected"] + c["unplanned"] + c["planned"] + c["pending"]
+    # read with MaxDeltaCounter 1: not one counter jump, and every plan in exactly one outcome
     assert r["can_summary"]["errors"] == {} and len(r["can_plans"]) == c["planned"]
+    assert r["runtime_stats"]["unreconciled"] == [] and c["planned"] == c["plans_sent"]
     assert c["planned"] >= 0.9 * SOURCE_CASES[case], (c, r["runtime_stats"]["rejected"])
     rejected = r["runtime_stats"]["rejected"]
     if case == "replay_flood":  # replays and flips came from other entities: foreign, never a new timeline
@@ -442,7 +443,9 @@ def test_can_bus_refusing_frames_never_stalls_planning(int8_bundle, tmp_path):
     assert c["planned"] == 240 - 15  # the loop planned every scene, outage or not
     assert ph["during"]["plans"] == ph["during"]["scenes"] == 80  # ... including every one in the outage
     # no plan lost silently: each was sent, refused by the bus, superseded or expired
-    assert c["planned"] == c["plans_sent"] + c["plans_failed"] + c["plans_superseded"] + c["plans_expired"]
+    assert r["counters"]["planned"] == sum(
+        c[k] for k in ("plans_sent", "plans_failed", "plans_superseded", "plans_expired", "plans_withdrawn")
+    )
     assert c["plans_failed"] >= 70 and c["can_frames_failed"] > 0 and c["can_reopens"] > 0
     # every plan the bus accepted arrived whole in the other process, except that the receiver's E2E
     # check sees each message's counter jump once after the outage (frames were lost: correct) and

@@ -12,11 +12,12 @@ import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
+from tiwm.io.can.bus import command_gate
 from tiwm.io.can.protocol import Protocol
 from tiwm.io.can.receiver import PlanReceiver
 from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
 from tiwm.safety.control import control_target
-from tiwm.safety.gate import CHECK_GAP_CYCLES, CommandGate, ControlChecker, ControlCommand, Resolution, violations
+from tiwm.safety.gate import CHECK_GAP_CYCLES, ControlChecker, ControlCommand, violations
 from tiwm.safety.limits import LimitsError, load_limits
 from tiwm.safety.plan_check import PlanPose, check_plan
 from tiwm.sim.world import generate
@@ -123,9 +124,7 @@ def test_the_plan_check_compares_with_the_previous_plan_at_the_same_times():
 
 # --- the gate, frame by frame ------------------------------------------------------------------------
 def _gates():
-    return {
-        fd: (Protocol(fd), CommandGate(LIMITS, Resolution(**Protocol(fd).control_resolution()))) for fd in (False, True)
-    }
+    return {fd: (Protocol(fd), command_gate(Protocol(fd), LIMITS)) for fd in (False, True)}
 
 
 _value = st.one_of(st.floats(-1e4, 1e4), st.sampled_from([0.0, -75.0, 75.0, 1e9, -1e9, math.nan, math.inf]))
@@ -148,7 +147,9 @@ def test_every_decoded_control_target_respects_the_limits_and_rates(targets):
         for speed, accel, curvature, dt in targets:
             now += dt
             cmd = gate.command(speed, accel, curvature, now)
-            frame = proto.pack_control(1, "OK", cmd.speed, cmd.accel, cmd.curvature, 200.0, clamped=bool(cmd.clamped))
+            frame = proto.seal(
+                proto.pack_control(1, "OK", cmd.speed, cmd.accel, cmd.curvature, 200.0, clamped=bool(cmd.clamped))
+            )
             ((kind, got),) = rx.feed(frame.arbitration_id, frame.data)
             assert kind == "control"
             assert got["TARGET_SPEED"] == pytest.approx(cmd.speed, abs=1e-9)
@@ -187,7 +188,7 @@ def test_the_gate_starts_afresh_only_after_a_gap_and_the_checker_agrees():
     assert gate.command(0.0, 0.0, 0.0, 0.1).speed == pytest.approx(20.0 - 3.5 * 0.1)  # rate-limited
     later = gate.command(0.0, 0.0, 0.0, 0.1 + 0.3)  # 3 cycles without a target: no predecessor
     assert later.speed == 0.0
-    checker = ControlChecker(LIMITS)
+    checker = ControlChecker(LIMITS, 0.1)
     assert checker.feed(20.0, 0.0, 0.0, 0.0) == [] and checker.feed(0.0, 0.0, 0.0, 0.1) == ["speed_rate"]
     assert checker.feed(20.0, 0.0, 0.0, 0.1 + CHECK_GAP_CYCLES * 0.1 + 0.01) == []  # across a gap: limits only
     assert violations(None, ControlCommand(40.0, -9.0, 0.5), LIMITS, 0.1, None) == ["speed", "accel", "curvature"]
@@ -225,7 +226,7 @@ def test_random_init_runtime_never_puts_a_target_beyond_the_limits_on_can(random
     plans = [e for e in events if e["event"] == "plan"]
     assert summary["errors"] == {} and summary["limit_checks"] == len(controls) >= 20
     assert summary["limit_violations"] == {}
-    checker = ControlChecker(LIMITS)
+    checker = ControlChecker(LIMITS, 0.1)
     for c in controls:  # and once more here, from the decoded values
         assert checker.feed(c["TARGET_SPEED"], c["TARGET_ACCEL"], c["TARGET_CURVATURE"], c["timestamp"]) == []
     # random weights plan the impossible: every plan goes out flagged INVALID, the gate clamps its targets

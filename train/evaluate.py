@@ -135,9 +135,9 @@ def _gate_report(plans: np.ndarray, poses: np.ndarray, dt: float, limits) -> dic
     from tiwm.safety.limits import load_limits
     from tiwm.safety.report import gate_report
 
-    return gate_report(
-        plans.astype(np.float64), poses, dt, limits or load_limits(), Resolution(**Protocol(False).control_resolution())
-    )
+    proto = Protocol(False)
+    resolution = Resolution(**proto.control_resolution())
+    return gate_report(plans.astype(np.float64), poses, dt, limits or load_limits(), resolution, proto.control_cycle_s)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -20,17 +20,17 @@ from typing import Any
 import can
 
 from tiwm.io.can.bus import add_can_args, bus_kwargs, open_bus
-from tiwm.io.can.receiver import PlanReceiver
+from tiwm.io.can.receiver import MAX_DELTA_COUNTER, PlanReceiver
 from tiwm.io.host.process import stop_event
 
 
-def _checker(path: Path | None):
+def _checker(path: Path | None, cycle_s: float):
     if path is None:
         return None
     from tiwm.safety.gate import ControlChecker
     from tiwm.safety.limits import load_limits
 
-    return ControlChecker(load_limits(path))
+    return ControlChecker(load_limits(path), cycle_s)
 
 
 def _summary(rx: PlanReceiver, heartbeats: int, controls: int, checker) -> dict:
@@ -138,14 +138,25 @@ def main(argv: list[str] | None = None) -> int:
         metavar="FILE",
         help="check every control target against these limits (tiwm.safety), count violations",
     )
+    p.add_argument(
+        "--max-delta-counter",
+        type=int,
+        default=MAX_DELTA_COUNTER,
+        metavar="N",
+        help=f"AUTOSAR MaxDeltaCounter: a counter step above N is a wrong sequence, its frame dropped "
+        f"(default {MAX_DELTA_COUNTER}; 1 makes every gap one)",
+    )
     p.add_argument("--duration", type=float, help="stop after S seconds")
     p.add_argument("--count", type=int, help="stop after N plans")
     args = p.parse_args(argv)
     stop = stop_event()
-    rx = PlanReceiver(fd=args.fd)
+    if not 1 <= args.max_delta_counter <= 14:
+        print("tiwm-canmon: error: --max-delta-counter must be 1..14 (the counter runs 0..14)", file=sys.stderr)
+        return 2
+    rx = PlanReceiver(fd=args.fd, max_delta_counter=args.max_delta_counter)
     heartbeats = controls = 0
     try:
-        checker = _checker(args.vehicle_limits)
+        checker = _checker(args.vehicle_limits, rx.proto.control_cycle_s)
     except ValueError as exc:
         print(f"tiwm-canmon: error: vehicle limits: {exc}", file=sys.stderr)
         return 2

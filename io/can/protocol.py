@@ -8,6 +8,12 @@ A plan is a header, (classic only) a source frame, the point frames and a commit
 The commit carries a CRC-32 (IEEE 802.3, zlib.crc32) over bytes 1..DLC-1 of every earlier
 frame of the plan, in send order, with the counter nibble (low 4 bits of byte 1) set to 0.
 A receiver accepts a plan only when every frame arrived intact and that CRC matches.
+
+Packing and sealing are apart. `pack_*` fill every signal but the E2E header (counter 0, CRC 0),
+so a plan can be packed on the planning loop's thread; `seal` gives a frame its message's next
+alive counter and its CRC, and is called by the sender as it hands the frame to the bus. A plan
+that is never sent consumes no counter, and the counters a receiver sees never jump except over
+a frame the bus refused (the plan CRC leaves the counter nibble out, so it is fixed at packing).
 """
 
 from __future__ import annotations
@@ -64,8 +70,24 @@ def load_database():
 @dataclass
 class Frame:
     arbitration_id: int
-    data: bytes
+    data: bytes  # unsealed (counter 0, CRC 0) until Protocol.seal
     name: str
+
+
+@dataclass
+class Heartbeat:
+    """What the heartbeat frames carry (the runtime's loop keeps most of it current; the sender adds
+    its own counts when it packs one)."""
+
+    state: State = State.INIT
+    received: int = 0
+    rejected: int = 0
+    deadline_misses: int = 0
+    bundle_hash: str = ""
+    precision: Precision = Precision.FP32
+    limits_hash: str = ""
+    source_conflict: bool = False
+    engine: EngineKind = EngineKind.CPU
 
 
 class Layout:
@@ -175,7 +197,9 @@ class Protocol:
         self.data_id = {name: int(m.dbc.attributes["E2EDataID"].value) for name, m in self.msgs.items()}
         self.codes, self.names = _value_tables(self.msgs.values())
         self.layouts = {name: Layout(m) for name, m in self.msgs.items()}
-        self.counters = {name: 0 for name in self.msgs}
+        self.counters = {name: 0 for name in self.msgs}  # the next alive counter of each message (seal)
+        self.control_cycle_s = self._cycle_s(self.roles["control"])
+        self.heartbeat_cycle_s = self._cycle_s(self.roles["heartbeat"][0])
         pts = self.msgs[self.roles["points"]]
         self.points_per_frame = sum(1 for s in pts.signals if s.name.startswith("X"))
         self._point_scale = pts.get_signal_by_name("X" if not fd else "X00").scale
@@ -187,30 +211,37 @@ class Protocol:
             *(f"{a}{j:02d}" for j in range(self.points_per_frame) for a in "XY"),
         )
 
+    def _cycle_s(self, name: str) -> float:
+        cycle_ms = self.msgs[name].cycle_time
+        if not cycle_ms:
+            raise ProtocolError(f"{name}: the DBC gives it no GenMsgCycleTime")
+        return cycle_ms / 1000.0
+
     # --- framing ----------------------------------------------------------------------------
     def frame(self, name: str, values: dict) -> Frame:
-        """One frame: values (clipped to the DBC's ranges by the callers), the counter, then the CRC."""
-        counter = self.counters[name]
-        self.counters[name] = (counter + 1) % COUNTER_MODULO
-        data = self.layouts[name].pack({**values, "COUNTER": counter})
-        e2e_protect(data, self.data_id[name])
-        return Frame(self.msgs[name].frame_id, bytes(data), name)
+        """One unsealed frame: values (clipped to the DBC's ranges by the callers), counter and CRC 0."""
+        return Frame(self.msgs[name].frame_id, bytes(self.layouts[name].pack(values)), name)
 
     def frames(self, name: str, names: tuple[str, ...], values: np.ndarray) -> list[Frame]:
-        """len(values) frames of one message in one go (the plan's point frames), each with its own
-        counter: values [n, len(names)], the counter column added here."""
-        n = len(values)
-        first = self.counters[name]
-        self.counters[name] = (first + n) % COUNTER_MODULO
-        layout, data_id, frame_id = self.layouts[name], self.data_id[name], self.msgs[name].frame_id
-        counters = ((first + np.arange(n)) % COUNTER_MODULO)[:, None]
-        buf = layout.pack_many((*names, "COUNTER"), np.hstack([values, counters]))
-        view, size, out = memoryview(buf), layout.length, []
-        for i in range(n):
-            chunk = view[i * size : (i + 1) * size]
-            e2e_protect(chunk, data_id)
-            out.append(Frame(frame_id, bytes(chunk), name))
-        return out
+        """len(values) unsealed frames of one message in one go (the plan's point frames):
+        values [n, len(names)]."""
+        layout, frame_id, size = self.layouts[name], self.msgs[name].frame_id, self.layouts[name].length
+        buf = bytes(layout.pack_many(names, values))
+        return [Frame(frame_id, buf[i * size : (i + 1) * size], name) for i in range(len(values))]
+
+    def seal(self, frame: Frame) -> Frame:
+        """The frame with its message's next alive counter and its E2E CRC: call it once per frame,
+        as the frame goes to the bus."""
+        counter = self.counters[frame.name]
+        self.counters[frame.name] = (counter + 1) % COUNTER_MODULO
+        data = bytearray(frame.data)
+        data[1] = (data[1] & 0xF0) | counter
+        e2e_protect(data, self.data_id[frame.name])
+        return Frame(frame.arbitration_id, bytes(data), frame.name)
+
+    def sealed(self, frames: list[Frame]) -> list[Frame]:
+        """Every frame sealed in order, as a bus would carry them (tools and tests)."""
+        return [self.seal(f) for f in frames]
 
     def _clipped(self, name: str, values: dict) -> dict:
         msg = self.msgs[name]
@@ -312,29 +343,16 @@ class Protocol:
             values["ACTUATOR_DELAY"] = float(actuator_delay_ms)
         return self.frame(name, self._clipped(name, values))
 
-    def pack_heartbeat(
-        self,
-        state: str,
-        received: int,
-        rejected: int,
-        plans_sent: int,
-        deadline_misses: int,
-        bundle_hash: str,
-        precision: str,
-        uptime_s: float,
-        gate_clamps: int = 0,
-        limits_hash: str = "",
-        source_conflict: bool = False,
-        engine: str = "CPU",
-    ) -> list[Frame]:
+    def pack_heartbeat(self, hb: Heartbeat, *, plans_sent: int, uptime_s: float, gate_clamps: int) -> list[Frame]:
         c = self.codes
+        received, rejected, deadline_misses = hb.received, hb.rejected, hb.deadline_misses
         common = {
-            "STATE": c["STATE"][state],
-            "BUNDLE_HASH": int(bundle_hash[:8] or "0", 16),
-            "PRECISION": c["PRECISION"][precision],
-            "LIMITS_HASH": int(limits_hash[:8] or "0", 16),
-            "SOURCE_CONFLICT": int(source_conflict),
-            "ENGINE": c["ENGINE"][engine],
+            "STATE": c["STATE"][hb.state],
+            "BUNDLE_HASH": int(hb.bundle_hash[:8] or "0", 16),
+            "PRECISION": c["PRECISION"][hb.precision],
+            "LIMITS_HASH": int(hb.limits_hash[:8] or "0", 16),
+            "SOURCE_CONFLICT": int(hb.source_conflict),
+            "ENGINE": c["ENGINE"][hb.engine],
         }
         if self.fd:
             m = 0xFFFFFFFF

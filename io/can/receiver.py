@@ -13,7 +13,8 @@ from tiwm.io.can.protocol import Frame, Protocol, plan_crc
 from tiwm.io.plan import Status
 
 MAX_BAD_COUNTERS = 5  # opendbc: a message is invalid after 5 bad counters in a row
-MAX_DELTA_COUNTER = 3  # a step of 2..3 is accepted with the loss counted; more is a wrong sequence
+MAX_DELTA_COUNTER = 3  # AUTOSAR's MaxDeltaCounter: a step of 2..3 is accepted with the loss counted; more is a
+#                        wrong sequence (1 makes every gap a wrong sequence)
 
 
 @dataclass
@@ -47,8 +48,9 @@ class PlanReceiver:
     `lost_frames` estimates frames missing from counter gaps.
     """
 
-    def __init__(self, fd: bool = False, db=None):
+    def __init__(self, fd: bool = False, db=None, max_delta_counter: int = MAX_DELTA_COUNTER):
         self.proto = Protocol(fd, db)
+        self.max_delta_counter = max_delta_counter
         self.by_id = {m.frame_id: m for m in self.proto.msgs.values()}
         self.last_counter: dict[str, int] = {}
         self.bad_counter_run: dict[str, int] = {}
@@ -75,7 +77,7 @@ class PlanReceiver:
         self.bad_counter_run[name] = run
         if run == MAX_BAD_COUNTERS:
             self._error("invalid")
-        if 1 < step <= MAX_DELTA_COUNTER:
+        if 1 < step <= self.max_delta_counter:
             self.lost_frames += step - 1
             return True  # frames were lost; this one is new
         return False  # a repeat or a jump: a replayed or out-of-sequence frame is dropped

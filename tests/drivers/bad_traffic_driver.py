@@ -32,7 +32,7 @@ def main() -> None:
     group = "239.74.163.2"
     keys = Keys("ego")
     bus = can.Bus(interface="udp_multicast", channel=group)
-    rx, done = PlanReceiver(False), threading.Event()
+    rx, done = PlanReceiver(False, max_delta_counter=1), threading.Event()  # any counter gap is an error
     can_plans: list[int] = []
     valid_seqs: list[int] = []
     map_id: list[str] = []
@@ -106,6 +106,7 @@ def main() -> None:
         can_plans=can_plans,
         can_errors=rx.errors,
         counters=runtime_stats.get("counters", {}),
+        unreconciled=runtime_stats.get("unreconciled"),
         rejected=runtime_stats.get("rejected", {}),
         records=[
             {"scene_seq": r["scene_seq"], "history_seqs": r["history_seqs"]} for r in runtime_stats.get("records", [])

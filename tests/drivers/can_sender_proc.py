@@ -8,10 +8,9 @@ import time
 
 import numpy as np
 
-from tiwm.io.can.bus import CanSender, HeartbeatFigures, open_bus
-from tiwm.io.can.protocol import Protocol
+from tiwm.io.can.bus import CanSender, command_gate, open_bus
+from tiwm.io.can.protocol import Heartbeat, Protocol
 from tiwm.io.plan import Plan, State
-from tiwm.safety.gate import CommandGate, Resolution
 from tiwm.safety.limits import load_limits
 
 
@@ -19,10 +18,8 @@ def main() -> None:
     iface, channel, fd, n = sys.argv[1], sys.argv[2], sys.argv[3] == "fd", int(sys.argv[4])
     proto = Protocol(fd)
     kw = {"interface": iface, "channel": channel, "fd": fd}
-    status = HeartbeatFigures(state=State.ACTIVE, bundle_hash="00c0ffee")
-    sender = CanSender(
-        proto, lambda: open_bus(kw), status, CommandGate(load_limits(), Resolution(**proto.control_resolution()))
-    )
+    status = Heartbeat(state=State.ACTIVE, bundle_hash="00c0ffee")
+    sender = CanSender(proto, lambda: open_bus(kw), status, command_gate(proto, load_limits()))
     sender.start()
     time.sleep(1.0)  # let the monitor join the group
     rng = np.random.default_rng(0)

@@ -91,7 +91,9 @@ def main() -> None:
     case, bundle, out_dir = sys.argv[1], sys.argv[2], Path(sys.argv[3])
     keys = Keys("ego")
     router = spawn_router(EP)
-    mon, mon_sink = _to_file([str(BIN / "tiwm-canmon"), *CAN, "--json"], out_dir / f"{case}.canmon.jsonl")
+    mon, mon_sink = _to_file(
+        [str(BIN / "tiwm-canmon"), *CAN, "--json", "--max-delta-counter", "1"], out_dir / f"{case}.canmon.jsonl"
+    )
     stats = out_dir / f"{case}.runtime.json"
     runtime, rt_sink = _to_file(
         [str(BIN / "tiwm-runtime"), "--zenoh", EP, "--model", bundle, *CAN, "--stats-json", str(stats)],

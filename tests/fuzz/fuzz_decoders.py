@@ -72,7 +72,7 @@ def seeds() -> str:
 
         proto = Protocol(False)
         plan = Plan(1, 2, 10**18, Status.OK, np.cumsum(np.ones((80, 2)), axis=0), 0.1, 5.0)
-        items = [bytes([f.arbitration_id - 0x180]) + f.data for f in proto.pack_plan(plan)[:20]]
+        items = [bytes([f.arbitration_id - 0x180]) + f.data for f in proto.sealed(proto.pack_plan(plan))[:20]]
     for i, item in enumerate(items):
         with open(os.path.join(d, f"seed{i}"), "wb") as f:
             f.write(item)
