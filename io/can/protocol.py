@@ -343,16 +343,16 @@ class Protocol:
             values["ACTUATOR_DELAY"] = float(actuator_delay_ms)
         return self.frame(name, self._clipped(name, values))
 
-    def pack_heartbeat(self, hb: Heartbeat, *, plans_sent: int, uptime_s: float, gate_clamps: int) -> list[Frame]:
+    def pack_heartbeat(self, beat: Heartbeat, *, plans_sent: int, uptime_s: float, gate_clamps: int) -> list[Frame]:
         c = self.codes
-        received, rejected, deadline_misses = hb.received, hb.rejected, hb.deadline_misses
+        received, rejected, deadline_misses = beat.received, beat.rejected, beat.deadline_misses
         common = {
-            "STATE": c["STATE"][hb.state],
-            "BUNDLE_HASH": int(hb.bundle_hash[:8] or "0", 16),
-            "PRECISION": c["PRECISION"][hb.precision],
-            "LIMITS_HASH": int(hb.limits_hash[:8] or "0", 16),
-            "SOURCE_CONFLICT": int(hb.source_conflict),
-            "ENGINE": c["ENGINE"][hb.engine],
+            "STATE": c["STATE"][beat.state],
+            "BUNDLE_HASH": int(beat.bundle_hash[:8] or "0", 16),
+            "PRECISION": c["PRECISION"][beat.precision],
+            "LIMITS_HASH": int(beat.limits_hash[:8] or "0", 16),
+            "SOURCE_CONFLICT": int(beat.source_conflict),
+            "ENGINE": c["ENGINE"][beat.engine],
         }
         if self.fd:
             m = 0xFFFFFFFF
