@@ -55,7 +55,17 @@ def schema_of(kind: str) -> tuple[str, bytes]:
 
 
 class RecordingWriter:
-    def __init__(self, path: str | Path, vehicle: str, created_ns: int, kinds: tuple[str, ...] = ("scene", "map")):
+    """A tiwm recording; `json_topics` ({topic: (schema name, JSON Schema)}) adds JSON channels beside
+    the tiwm ones (tiwm-sim's vehicle state), which readers of the recording pass over."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        vehicle: str,
+        created_ns: int,
+        kinds: tuple[str, ...] = ("scene", "map"),
+        json_topics: dict[str, tuple[str, dict]] | None = None,
+    ):
         from mcap.writer import Writer
 
         try:
@@ -73,6 +83,10 @@ class RecordingWriter:
             schema_id = self._writer.register_schema(name=name, encoding="jsonschema", data=data)
             self._channels[kind] = self._writer.register_channel(TOPICS[kind], "msgpack", schema_id)
             self._sequence[kind] = 0
+        self._json: dict[str, int] = {}
+        for topic, (name, schema) in (json_topics or {}).items():
+            schema_id = self._writer.register_schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
+            self._json[topic] = self._writer.register_channel(topic, "json", schema_id)
 
     def add(self, kind: RecordKind, t_ns: int, payload: bytes, publish_ns: int | None = None) -> None:
         """One message, `t_ns` after the recording began; `publish_ns` (wall) defaults to the log time."""
@@ -81,6 +95,12 @@ class RecordingWriter:
         self._writer.add_message(
             self._channels[kind], log_time, payload, publish_ns or log_time, sequence=self._sequence[kind]
         )
+        self.records += 1
+
+    def add_json(self, topic: str, t_ns: int, message: dict) -> None:
+        """One message on a JSON channel, `t_ns` after the recording began."""
+        log_time = self.created_ns + t_ns
+        self._writer.add_message(self._json[topic], log_time, json.dumps(message).encode(), log_time)
         self.records += 1
 
     def close(self) -> None:

@@ -277,6 +277,8 @@ def _serve(args, stop: threading.Event, log, parts: Parts) -> None:
                     "unreconciled": unreconciled,
                     "rejected": runtime.counters.rejected,
                     "unplanned": runtime.counters.unplanned,
+                    "plan_check": runtime.counters.plan_check,
+                    "gate_clamps": gate.clamps,
                     "sender": sender.stats.to_dict(),
                     "sends": sender.sends.to_list(),
                     "records": list(runtime.records),

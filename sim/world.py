@@ -37,6 +37,8 @@ DEFAULT_VEHICLE = "ego"
 IDM_A, IDM_B, IDM_T, IDM_S0, IDM_DELTA = 1.5, 2.0, 1.2, 2.5, 4
 LAT_ACCEL = 2.0  # m/s^2, caps speed on curved paths
 STOP_DWELL_S = 1.0
+SPEED_LIMIT_MPS = 13.41  # the town's legal limit on every lane (30 mph); no vehicle's desired speed exceeds it
+EGO_LENGTH_M, EGO_WIDTH_M = 5.176, 2.297  # nuPlan's ego (a Chrysler Pacifica)
 
 
 def _resample(points: np.ndarray, step: float = 1.0) -> np.ndarray:
@@ -61,6 +63,8 @@ class LanePath:
     stop_s: float  # arc length of the stop line (inf: none)
     box_s: tuple[float, float]  # arc length interval inside the intersection box
     index: int = -1
+    lane_in: tuple[int, int] = (-1, -1)  # (arm, lane) it comes from and goes to: the map's lane graph
+    lane_out: tuple[int, int] = (-1, -1)
     s: np.ndarray = field(init=False)
     heading: np.ndarray = field(init=False)
     vmax: np.ndarray = field(init=False)
@@ -89,6 +93,23 @@ class LanePath:
     def speed_limit(self, s: float) -> float:
         return float(np.interp(s, self.s, self.vmax))
 
+    def project(self, x: float, y: float, near_s: float | None = None, window_m: float = 40.0) -> tuple[float, float]:
+        """(arc length, signed lateral offset, left positive) of the point's projection on the path,
+        searched within window_m of near_s where given (a path never comes back near itself there)."""
+        i0, i1 = 0, len(self.points) - 1
+        if near_s is not None:
+            i0 = max(0, int(np.searchsorted(self.s, near_s - window_m)) - 1)
+            i1 = min(i1, int(np.searchsorted(self.s, near_s + window_m)) + 1)
+        a, b = self.points[i0:i1], self.points[i0 + 1 : i1 + 1]
+        d = b - a
+        seg2 = np.maximum((d * d).sum(axis=1), 1e-12)
+        u = np.clip(((x - a[:, 0]) * d[:, 0] + (y - a[:, 1]) * d[:, 1]) / seg2, 0.0, 1.0)
+        px, py = a[:, 0] + u * d[:, 0], a[:, 1] + u * d[:, 1]
+        j = int(np.argmin((px - x) ** 2 + (py - y) ** 2))
+        s = float(self.s[i0 + j] + u[j] * np.sqrt(seg2[j]))
+        lateral = float((d[j, 0] * (y - py[j]) - d[j, 1] * (x - px[j])) / np.sqrt(seg2[j]))
+        return s, lateral
+
 
 @dataclass
 class WorldMap:
@@ -98,6 +119,7 @@ class WorldMap:
     box_half: float
     extent: float
     conflicts: np.ndarray | None = field(default=None)  # [P, P] paths whose box segments come close
+    lane_width: float = 3.5
 
     def __post_init__(self):
         for i, p in enumerate(self.paths):
@@ -204,7 +226,7 @@ def build_map(
                 c1, c2 = p0 + d0 * chord * 0.45, p3 - d3 * chord * 0.45
                 conn = (1 - tt) ** 3 * p0 + 3 * (1 - tt) ** 2 * tt * c1 + 3 * (1 - tt) * tt**2 * c2 + tt**3 * p3
                 pts = _resample(np.concatenate([lane_in[:-1], conn, lane_out[1:]]), 1.0)
-                path = LanePath(pts, 0.0, (0.0, 0.0))
+                path = LanePath(pts, 0.0, (0.0, 0.0), lane_in=(a, i), lane_out=(b, i))
                 s_in = float(path.s[np.argmin(np.linalg.norm(pts - p0, axis=1))])
                 s_out = float(path.s[np.argmin(np.linalg.norm(pts - p3, axis=1))])
                 path.stop_s, path.box_s = s_in - (stop_at - half), (s_in, s_out)
@@ -215,6 +237,7 @@ def build_map(
         paths=paths,
         box_half=half,
         extent=arm_length + half,
+        lane_width=w,
     )
 
 
@@ -274,8 +297,15 @@ class Simulator:
         else:  # near the stop line: the stop, the wait and the start all fall inside a sequence
             ego_s = ego_path.stop_s - float(self.rng.uniform(*ego_before_stop_m))
         self.ego = _Vehicle(
-            0, ego_path, ego_s, float(self.rng.uniform(4, 10)), float(self.rng.uniform(9, 12)), 5.176, 2.297
+            0,
+            ego_path,
+            ego_s,
+            float(self.rng.uniform(4, 10)),
+            float(self.rng.uniform(9, 12)),
+            EGO_LENGTH_M,
+            EGO_WIDTH_M,
         )
+        self.external_ego: tuple[float, float, float] | None = None  # closed loop: the ego's pose comes from outside
         self.vehicles.append(self.ego)
         for _ in range(vehicles):
             self._spawn_vehicle(initial=True)
@@ -322,7 +352,7 @@ class Simulator:
 
     # --- dynamics ---------------------------------------------------------------------------
     def _obstacles(self) -> np.ndarray:
-        pts = [v.path.at(v.s)[:2] for v in self.vehicles]
+        pts = [self.pose_of(v)[:2] for v in self.vehicles]
         pts += [tuple(p.a + (p.b - p.a) * p.u) for p in self.peds]
         return np.array(pts, dtype=float).reshape(-1, 2)
 
@@ -374,6 +404,8 @@ class Simulator:
         crossing = [v for v in self.vehicles if v.state == "cross"]
         waiting = [v for v in self.vehicles if v.state == "wait"]
         for i, veh in enumerate(self.vehicles):
+            if veh is self.ego and self.external_ego is not None:
+                continue  # driven from outside (set_ego); its right-of-way state follows its pose
             gap, v_lead = self._leader_gap(i, veh, obstacles)
             v0 = min(veh.v0, veh.path.speed_limit(veh.s + max(veh.v, 2.0) * 1.5))
             if veh.state in ("approach", "wait"):
@@ -406,23 +438,60 @@ class Simulator:
         for v in done:
             self.vehicles.remove(v)
             self._spawn_vehicle(initial=False)
-        if self.ego.s >= self.ego.path.length - 1.0:  # the ego's route ends: take a new one
+        if self.external_ego is None and self.ego.s >= self.ego.path.length - 1.0:  # the route ends: a new one
             self.ego.path = self.map.paths[int(self.rng.integers(len(self.map.paths)))]
             self.ego.s, self.ego.state = 0.0, "approach"
             self.ego_epoch += 1
         self.t += SIM_DT
 
+    # --- closed loop --------------------------------------------------------------------------
+    def set_ego(self, x: float, y: float, yaw: float, speed: float) -> None:
+        """Place the ego where a vehicle model drove it: the other vehicles see it there, as a leader
+        and at the all-way stop (waiting once stopped at its line, crossing once past it)."""
+        ego = self.ego
+        ego.s, _ = ego.path.project(x, y, ego.s)
+        ego.v = speed
+        self.external_ego = (x, y, yaw)
+        front_to_line = ego.path.stop_s - (ego.s + ego.length / 2)
+        if ego.state == "approach" and front_to_line < 1.5 and speed < 0.5:
+            ego.state, ego.arrival = "wait", self.t
+        if ego.state in ("approach", "wait") and front_to_line < -0.5:
+            ego.state = "cross"  # past its stop line, stopped there or not
+        if ego.state == "cross" and ego.s > ego.path.box_s[1] + ego.length:
+            ego.state = "free"
+
+    def pose_of(self, veh: _Vehicle) -> tuple[float, float, float]:
+        if veh is self.ego and self.external_ego is not None:
+            return self.external_ego
+        return veh.path.at(veh.s)
+
     # --- observation ------------------------------------------------------------------------
     def ego_pose(self) -> tuple[float, float, float]:
-        return self.ego.path.at(self.ego.s)
+        return self.pose_of(self.ego)
 
     def observe(self, seq: int, vehicle_id: str) -> Scene:
         ex, ey, eyaw = self.ego_pose()
+        path = self.ego.path
+        near = np.abs(path.s - self.ego.s) <= 120.0
+        header = Header(
+            schema_version=SCHEMA_VERSION,
+            vehicle_id=vehicle_id,
+            seq=seq,
+            capture_time_ns=BASE_TIME_NS + int(round(self.t * 1e9)),
+            map_id=self.map.map_id,
+            map_version=1,
+        )
+        return Scene(
+            header=header, ego=Pose(ex, ey, eyaw), agents=self.agents(), route=points_to_bytes(path.points[near])
+        )
+
+    def agents(self) -> list[Agent]:
+        """Every vehicle but the ego, then every pedestrian, as a scene carries them."""
         agents = []
         for v in self.vehicles:
             if v is self.ego:
                 continue
-            x, y, yaw = v.path.at(v.s)
+            x, y, yaw = self.pose_of(v)
             agents.append(
                 Agent(
                     id=v.id,
@@ -453,17 +522,7 @@ class Simulator:
                     vy=p.speed * math.sin(yaw),
                 )
             )
-        path = self.ego.path
-        near = np.abs(path.s - self.ego.s) <= 120.0
-        header = Header(
-            schema_version=SCHEMA_VERSION,
-            vehicle_id=vehicle_id,
-            seq=seq,
-            capture_time_ns=BASE_TIME_NS + int(round(self.t * 1e9)),
-            map_id=self.map.map_id,
-            map_version=1,
-        )
-        return Scene(header=header, ego=Pose(ex, ey, eyaw), agents=agents, route=points_to_bytes(path.points[near]))
+        return agents
 
 
 def world_to_ego(points: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:

@@ -1,0 +1,274 @@
+"""tiwm-sim: closed-loop scenarios, each in its own network namespace with its own router, planner
+process and CAN bus, run by an existing engine (concurrent.futures here; Ray on a cluster, see
+docs/closed-loop.md), scored as nuPlan scores planners.
+
+    tiwm-sim --scenarios 100 --planners runtime,expert,constant_velocity,stand_still --modes NR,R
+
+On 2 cores run one runtime scenario at a time (--workers 1, the default): the runtime's latency is
+part of what is scored. Baselines take little CPU and may run several at once (--baseline-workers).
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import json
+import os
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from tiwm.io.host import netns
+from tiwm.io.host.progress import Progress
+
+from .scenario import FAULTS, PLANNERS, SEEDS_FROM, ExpertLog, Scenario, held_out
+
+DEFAULT_BUNDLE = Path("build/tiwm-int8")
+RUN_TIMEOUT_S = 300.0
+
+
+def run_one(scenario: Scenario, bundle: Path | None, out: Path, runtime_args: tuple[str, ...] = ()) -> dict:
+    """One scenario in a fresh private network namespace; its result document."""
+    args = [
+        sys.executable,
+        "-m",
+        "tiwm.sim.closed_loop",
+        "--scenario",
+        json.dumps(scenario.to_dict()),
+        "--out",
+        str(out),
+    ]
+    if bundle is not None:
+        args += ["--bundle", str(bundle)]
+    for a in runtime_args:
+        args += ["--runtime-arg", a]
+    res = netns.run_in_namespace(netns.command(args), timeout=RUN_TIMEOUT_S)
+    path = out / "result.json"
+    if res.returncode != 0 or not path.is_file():
+        return {"name": scenario.name, "scenario": scenario.to_dict(), "error": res.stderr[-3000:] or "no result"}
+    return json.loads(path.read_text())
+
+
+def run_all(
+    scenarios: list[Scenario],
+    bundle: Path | None,
+    out_dir: Path,
+    workers: int = 1,
+    baseline_workers: int = 4,
+    runtime_args: tuple[str, ...] = (),
+    progress: bool = True,
+) -> list[dict]:
+    """Every scenario, runtime scenarios `workers` at a time and baselines `baseline_workers` at a time."""
+    results: list[dict] = []
+    runtime = [s for s in scenarios if s.planner == "runtime"]
+    others = [s for s in scenarios if s.planner != "runtime"]
+    with Progress(total=len(scenarios), desc="closed-loop scenarios", enabled=progress) as bar:
+        for group, n in ((others, baseline_workers), (runtime, workers)):
+            with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, n)) as pool:
+                futures = [pool.submit(run_one, s, bundle, out_dir / s.name, runtime_args) for s in group]
+                for f in concurrent.futures.as_completed(futures):
+                    results.append(f.result())
+                    bar.update(1)
+    return results
+
+
+def configuration(r: dict) -> str:
+    """What a result belongs to in the table: planner, CAN set, mode and any sweep case."""
+    s = r["scenario"]
+    parts = [s["planner"], "FD" if s["fd"] else "classic", "R" if s["reactive"] else "NR"]
+    if s["extra_latency_s"]:
+        parts.append(f"+{s['extra_latency_s'] * 1e3:.0f} ms")
+    if s["slow_actuator"]:
+        parts.append("slow actuator")
+    if s["fault"]:
+        parts.append(s["fault"])
+    return " ".join(parts)
+
+
+def summarize(results: list[dict]) -> dict:
+    """Per configuration: the mean score (CLS) and each metric's mean, collisions, manoeuvres, states."""
+    out: dict[str, dict] = {}
+    for r in results:
+        out.setdefault(configuration(r), {"results": []})["results"].append(r)
+    for name, group in out.items():
+        ok = [r for r in group.pop("results") if "error" not in r]
+        group["scenarios"] = len(ok)
+        group["errors"] = sum(1 for r in results if configuration(r) == name and "error" in r)
+        if not ok:
+            continue
+        scores = np.array([r["score"] for r in ok])
+        group["score"] = float(scores.mean())
+        group["score_ci95"] = _bootstrap(scores)
+        group["metrics"] = {m: float(np.mean([r["metrics"][m] for r in ok])) for m in ok[0]["metrics"]}
+        group["at_fault_collisions"] = sum(sum(c["at_fault"] for c in r["collisions"]) for r in ok)
+        group["collisions"] = sum(len(r["collisions"]) for r in ok)
+        group["mrm_events"] = sum(len(r["mrm"]) for r in ok)
+        group["scenarios_with_mrm"] = sum(1 for r in ok if r["mrm"])
+        group["mrm_s"] = float(sum(r["mrm_s"] for r in ok))
+        states: dict[str, float] = {}
+        for r in ok:
+            for k, v in r["runtime_states_s"].items():
+                states[k] = states.get(k, 0.0) + v
+        group["runtime_states_s"] = {k: round(v, 1) for k, v in sorted(states.items())}
+        by_situation: dict[str, list[float]] = {}
+        for r in ok:
+            by_situation.setdefault(r["situation"], []).append(r["score"])
+        group["by_situation"] = {k: {"n": len(v), "score": float(np.mean(v))} for k, v in sorted(by_situation.items())}
+        group["comfort_failed"] = _count(k for r in ok for k in r["details"]["comfort_failed"])
+        group["receiver_errors"] = _count(k for r in ok for k, n in r["receiver"]["errors"].items() for _ in range(n))
+        group["late_world_steps"] = sum(r["late_steps"] for r in ok)
+    return out
+
+
+def _count(items) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for k in items:
+        out[k] = out.get(k, 0) + 1
+    return dict(sorted(out.items()))
+
+
+def _bootstrap(scores: np.ndarray, n: int = 2000, seed: int = 0) -> list[float]:
+    rng = np.random.default_rng(seed)
+    means = rng.choice(scores, (n, len(scores))).mean(axis=1)
+    return [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
+
+
+def plan_scenarios(args) -> list[Scenario]:
+    base = held_out(args.scenarios, args.seeds_from, duration_s=args.duration)
+    out: list[Scenario] = []
+    for mode in args.modes:
+        reactive = mode == "R"
+        for planner in args.planners:
+            sets = [False, True] if planner == "runtime" and args.fd == "both" else [args.fd == "fd"]
+            for fd in sets:
+                out += [replace(s, planner=planner, reactive=reactive, fd=fd) for s in base]
+    if args.sweep:
+        sweep_base = base[: args.sweep]
+        for latency in (0.05, 0.1):
+            out += [replace(s, planner="runtime", extra_latency_s=latency) for s in sweep_base]
+        out += [replace(s, planner="runtime", slow_actuator=True) for s in sweep_base]
+        out += [replace(s, planner="expert", slow_actuator=True) for s in sweep_base]
+    if args.faults:
+        for fault in FAULTS:
+            out += [replace(s, planner="runtime", fault=fault) for s in base[: args.faults]]
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="tiwm-sim", description=__doc__.splitlines()[0])
+    p.add_argument(
+        "--model", type=Path, default=DEFAULT_BUNDLE, help=f"the runtime's bundle (default {DEFAULT_BUNDLE})"
+    )
+    p.add_argument("--scenarios", type=int, default=100, help="held-out scenarios (default 100)")
+    p.add_argument("--seeds-from", type=int, default=SEEDS_FROM, help=f"first scenario seed (default {SEEDS_FROM})")
+    p.add_argument("--duration", type=float, default=20.0, help="scored seconds per scenario (default 20)")
+    p.add_argument(
+        "--planners",
+        type=lambda v: v.split(","),
+        default=list(PLANNERS),
+        help=f"comma-separated, of {', '.join(PLANNERS)} (default all)",
+    )
+    p.add_argument("--modes", type=lambda v: v.split(","), default=["NR", "R"], help="NR (log replay), R (reactive)")
+    p.add_argument("--fd", choices=("classic", "fd", "both"), default="classic", help="CAN set of the runtime")
+    p.add_argument("--sweep", type=int, default=0, metavar="N", help="+50/+100 ms and a slow actuator on the first N")
+    p.add_argument("--faults", type=int, default=0, metavar="N", help="each fault scenario on the first N")
+    p.add_argument("--workers", type=int, default=1, help="runtime scenarios at once (default 1: on 2 cores)")
+    p.add_argument("--baseline-workers", type=int, default=4, help="baseline scenarios at once (default 4)")
+    p.add_argument("--out", type=Path, default=Path("out/sim"), help="where each run and the summary go")
+    p.add_argument("--runtime-arg", action="append", default=[], help="passed to each tiwm-runtime")
+    p.add_argument("--quiet", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    bad = [pl for pl in args.planners if pl not in PLANNERS] + [m for m in args.modes if m not in ("NR", "R")]
+    if bad:
+        print(f"tiwm-sim: error: unknown planner or mode {bad}", file=sys.stderr)
+        return 2
+    if "runtime" in args.planners or args.sweep or args.faults:
+        if not (args.model / "manifest.json").is_file():
+            print(
+                f"tiwm-sim: error: no bundle at {args.model} (tiwm-export --int8 --out {args.model})", file=sys.stderr
+            )
+            return 2
+    why = netns.namespace_unavailable()
+    if why:
+        print(f"tiwm-sim: error: the closed loop needs a private network namespace: {why}", file=sys.stderr)
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    scenarios = plan_scenarios(args)
+    print(f"tiwm-sim: {len(scenarios)} runs of {args.scenarios} held-out scenarios -> {args.out}", flush=True)
+    results = run_all(
+        scenarios,
+        args.model.resolve(),
+        args.out.resolve(),
+        args.workers,
+        args.baseline_workers,
+        tuple(args.runtime_arg),
+        not args.quiet,
+    )
+    bases = {(s.seed, s.start, s.duration_s): s for s in scenarios if not s.fault}
+    expert_log = {key: score_log(replace(s, planner="expert")) for key, s in bases.items()}
+    summary = {
+        "configurations": summarize(results),
+        "expert_log": _log_summary(expert_log),
+        "scenarios": args.scenarios,
+        "duration_s": args.duration,
+        "wall_s": time.monotonic() - t0,
+        "cpu": _cpu_flags(),
+    }
+    (args.out / "results.json").write_text(json.dumps(results))
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
+    for name, g in sorted(summary["configurations"].items()):
+        if "score" in g:
+            errors = f", {g['errors']} failed to run" if g["errors"] else ""
+            print(
+                f"tiwm-sim: {name:<32} CLS {g['score'] * 100:5.1f}  at-fault collisions {g['at_fault_collisions']:3d}  "
+                f"MRMs {g['mrm_events']:3d}  ({g['scenarios']} scenarios{errors})",
+                flush=True,
+            )
+    return 0 if all("error" not in r for r in results) else 1
+
+
+def score_log(scenario: Scenario) -> dict:
+    """The expert's own open-loop run, scored like any other: the world's rule driver, no vehicle model."""
+    from .closed_loop import agents_of, expert_track
+    from .geometry import MapGeometry
+    from .metrics import score_scenario
+
+    log = ExpertLog.record(scenario)
+    steps = np.arange(scenario.engage_step, scenario.steps, 2)
+    ego = expert_track(log, steps, scenario)
+    score = score_scenario(
+        MapGeometry(log.world), ego, [agents_of(log.agents[k]) for k in steps], ego, log.world.paths[log.route_index]
+    )
+    return {"score": score.score, "metrics": score.metrics, "situation": log.situation(scenario)}
+
+
+def _log_summary(scored: dict) -> dict:
+    if not scored:
+        return {}
+    vals = list(scored.values())
+    return {
+        "scenarios": len(vals),
+        "score": float(np.mean([v["score"] for v in vals])),
+        "metrics": {m: float(np.mean([v["metrics"][m] for v in vals])) for m in vals[0]["metrics"]},
+    }
+
+
+def _cpu_flags() -> str:
+    try:
+        flags = next(line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags"))
+    except (OSError, StopIteration):
+        return ""
+    keep = ("avx512_vnni", "avx512_bf16", "amx_bf16", "amx_int8", "amx_tile")
+    return f"{os.cpu_count()} cores; " + " ".join(f for f in flags.split(":", 1)[1].split() if f in keep)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

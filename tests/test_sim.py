@@ -1,0 +1,263 @@
+"""The closed loop: the vehicle model and nuPlan's metrics on hand-computed cases, then tiwm-sim end
+to end (the real runtime over a real CAN bus in private network namespaces)."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("shapely")
+pytest.importorskip("scipy")
+
+from tiwm.sim import metrics as M  # noqa: E402
+from tiwm.sim.geometry import MapGeometry  # noqa: E402
+from tiwm.sim.vehicle import Target, Vehicle, VehicleParams  # noqa: E402
+from tiwm.sim.world import SPEED_LIMIT_MPS, Simulator  # noqa: E402
+
+
+# --- the vehicle model ----------------------------------------------------------------------------------
+def _drive(params: VehicleParams, targets, seconds: float, speed: float = 10.0, every: float = 0.1):
+    """The vehicle from the origin heading +x, fed target(t) every `every` s; its state each 0.01 s."""
+    v = Vehicle(params, 0.0, 0.0, 0.0, speed, 0.0)
+    rows = []
+    for k in range(int(round(seconds / 0.01))):
+        t = k * 0.01
+        if k % int(round(every / 0.01)) == 0:
+            v.command(Target(t, *targets(t)))
+        v.advance(t + 0.01)
+        rows.append((v.t, *v.pose(), v.v, v.a, v.curvature))
+    return np.array(rows)
+
+
+def test_a_held_target_holds_speed_and_heading():
+    rows = _drive(VehicleParams(), lambda t: (10.0, 0.0, 0.0), 5.0)
+    assert np.allclose(rows[:, 4], 10.0) and np.allclose(rows[:, 2], 0.0) and np.allclose(rows[:, 3], 0.0)
+    assert rows[-1, 1] == pytest.approx(50.0, abs=0.01)  # the box centre, 5 s at 10 m/s
+
+
+def test_a_curvature_target_turns_a_circle_after_the_delay_and_the_lag():
+    p = VehicleParams()
+    rows = _drive(p, lambda t: (10.0, 0.0, 0.02), 8.0)
+    before = rows[rows[:, 0] <= p.steer_delay_s - 0.01]
+    assert np.allclose(before[:, 6], 0.0)  # dead time: nothing yet
+    one_tau = rows[np.argmin(np.abs(rows[:, 0] - (p.steer_delay_s + p.steer_time_constant_s)))]
+    assert 0.55 * 0.02 < one_tau[6] < 0.70 * 0.02  # first order: 63 % after one time constant
+    assert rows[-1, 6] == pytest.approx(0.02, rel=1e-3)  # steady state: the bicycle's curvature
+    yaw_rate = np.gradient(rows[-100:, 3], rows[-100:, 0])
+    assert np.allclose(yaw_rate, 10.0 * 0.02, rtol=1e-3)  # yaw rate = v * curvature
+
+
+def test_acceleration_follows_the_target_after_its_dead_time_and_saturates():
+    p = VehicleParams()
+    rows = _drive(p, lambda t: (10.0 + 2.0 * t, 2.0, 0.0), 3.0)
+    assert np.allclose(rows[rows[:, 0] <= p.accel_delay_s - 0.01, 5], 0.0)
+    assert rows[-1, 5] == pytest.approx(2.0, abs=0.05)
+    hard = _drive(p, lambda t: (60.0, 20.0, 5.0), 3.0)
+    assert hard[:, 5].max() <= p.accel_max_mps2 + 1e-9  # accelerator saturated
+    assert hard[:, 6].max() <= math.tan(p.steer_max_rad) / p.wheelbase_m + 1e-9  # steering lock
+    steer = np.arctan(hard[:, 6] * p.wheelbase_m)
+    assert np.diff(steer).max() <= p.steer_rate_max_rad_s * 0.01 + 1e-9  # steering rate
+
+
+def test_the_minimal_risk_manoeuvre_stops_within_its_bounds_and_keeps_the_lane():
+    p = VehicleParams()
+    v = Vehicle(p, 0.0, 0.0, 0.0, 12.0, 0.0)
+    route = np.stack([np.arange(-10, 200.0), 0.3 * np.ones(210)], axis=1)  # the lane centre, 0.3 m to the left
+    v.start_mrm(route)
+    rows = []
+    for k in range(1200):
+        v.advance((k + 1) * 0.01)
+        rows.append((v.t, *v.pose(), v.v, v.a))
+    rows = np.array(rows)
+    assert rows[-1, 4] == 0.0 and rows[:, 5].min() >= -p.mrm_decel_mps2 - 1e-9
+    assert np.diff(rows[:, 5]).min() >= -p.mrm_jerk_mps3 * 0.01 - 1e-9  # the jerk bound
+    assert abs(rows[-1, 2] - 0.3) < 0.15  # on the lane centre
+    ramp = p.mrm_decel_mps2 / p.mrm_jerk_mps3  # the deceleration ramps in at the jerk bound, then holds
+    v_ramped = 12.0 - p.mrm_decel_mps2 * ramp / 2
+    expected = 12.0 * ramp - p.mrm_jerk_mps3 * ramp**3 / 6 + v_ramped**2 / (2 * p.mrm_decel_mps2)
+    assert rows[-1, 1] == pytest.approx(expected, rel=0.01)  # 38.5 m
+
+
+# --- the metrics, on a real synthetic map ------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def lane():
+    """A straight stretch of an inbound lane: (geometry, path, s0), 40 m before the stop line."""
+    world = Simulator(seed=3).map
+    geo = MapGeometry(world)
+    path = next(p for p in world.paths if np.ptp(p.heading[p.s < p.stop_s]) < 0.05)
+    return geo, path, path.stop_s - 60.0
+
+
+def _ego(path, s0: float, speeds: np.ndarray, lateral: float = 0.0, dt: float = 0.1) -> M.EgoTrack:
+    s = s0 + np.concatenate([[0.0], np.cumsum(speeds[:-1] * dt)])
+    pts = np.array([path.at(x) for x in s])
+    yaw = pts[:, 2]
+    x, y = pts[:, 0] - np.sin(yaw) * lateral, pts[:, 1] + np.cos(yaw) * lateral
+    a = np.gradient(speeds, dt)
+    return M.EgoTrack(np.arange(len(s)) * dt, x, y, yaw, speeds, a, np.zeros_like(a), 5.176, 2.297, 1.461)
+
+
+def _agent(path, s: float, speed: float, aid: int = 7, vru: bool = False) -> M.Agents:
+    x, y, yaw = path.at(s)
+    one = lambda v: np.array([v], float)  # noqa: E731
+    return M.Agents(np.array([aid]), np.array([vru]), one(x), one(y), one(yaw), one(4.5), one(2.0), one(speed))
+
+
+def test_hitting_a_standing_vehicle_ahead_is_at_fault(lane):
+    geo, path, s0 = lane
+    ego = _ego(path, s0, np.full(30, 5.0))
+    agents = [_agent(path, s0 + 12.0, 0.0) for _ in range(30)]  # 12 m ahead: met after about 1.5 s
+    found = M.collisions(ego, agents, np.ones(30, bool))
+    assert [(c.kind, c.at_fault) for c in found] == [("stopped_track", True)]  # counted once
+    assert M.at_fault_collision_score(found) == 0.0
+
+
+def test_being_hit_from_behind_while_standing_is_not_at_fault(lane):
+    geo, path, s0 = lane
+    ego = _ego(path, s0, np.zeros(30))
+    agents = [_agent(path, s0 - 12.0 + 0.5 * k, 5.0) for k in range(30)]  # closing from behind
+    found = M.collisions(ego, agents, np.ones(30, bool))
+    assert [(c.kind, c.at_fault) for c in found] == [("stopped_ego", False)]
+    assert M.at_fault_collision_score(found) == 1.0
+
+
+def test_a_moving_ego_rear_ended_by_a_faster_car_is_not_at_fault(lane):
+    geo, path, s0 = lane
+    ego = _ego(path, s0, np.full(30, 3.0))
+    agents = [_agent(path, s0 - 10.0 + 0.8 * k, 8.0) for k in range(30)]
+    found = M.collisions(ego, agents, np.ones(30, bool))
+    assert [(c.kind, c.at_fault) for c in found] == [("active_rear", False)]
+
+
+def test_leaving_the_drivable_area_by_more_than_the_tolerance(lane):
+    geo, path, s0 = lane
+    inside = _ego(path, s0, np.full(20, 5.0))
+    assert M.drivable_area_compliance(geo, inside, M.driven_route(geo, inside))[0] == 1.0
+    # the road is 4 lanes (14 m) wide and no lane centre is more than 5.25 m from its middle
+    far = _ego(path, s0, np.full(20, 5.0), lateral=15.0)
+    score, worst = M.drivable_area_compliance(geo, far, M.driven_route(geo, far))
+    assert score == 0.0 and worst > 5.0
+    edge = inside.length  # a corner just over the edge: the lane next door is still road; 2 lanes out is not
+    grazing = _ego(path, s0, np.full(20, 5.0), lateral=_to_edge(geo, inside) + 0.1)
+    assert M.drivable_area_compliance(geo, grazing, M.driven_route(geo, grazing))[0] == 1.0 and edge
+
+
+def _to_edge(geo, ego) -> float:
+    """How far left the ego can move before its left corners leave the drivable area (to 1 cm)."""
+    from shapely.geometry import Point
+
+    x, y, yaw = ego.x[0], ego.y[0], ego.yaw[0]
+    for k in range(2000):
+        d = k * 0.01
+        cx = x - math.sin(yaw) * (d + ego.width / 2)
+        cy = y + math.cos(yaw) * (d + ego.width / 2)
+        if not geo.drivable.covers(Point(cx, cy)):
+            return d
+    return 20.0
+
+
+def test_comfort_bounds_as_nuplan_sets_them(lane):
+    geo, path, s0 = lane
+    gentle = _ego(path, s0, np.linspace(8.0, 6.0, 100))  # -0.25 m/s^2
+    assert M.comfortable(M.comfort(gentle))
+    hard = _ego(path, s0, np.concatenate([np.full(40, 12.0), np.linspace(12.0, 0.0, 21)[1:], np.zeros(40)]))
+    ranges = M.comfort(hard)  # -6 m/s^2 for two seconds: beyond -4.05
+    assert not M.comfortable(ranges) and ranges["lon_acceleration"][0] < -4.05
+
+
+def test_progress_ratio_and_its_thresholds():
+    assert M.progress_ratio(10.0, 40.0) == 0.25
+    assert M.progress_ratio(1.0, 1.5) == 1.0  # both under 2 m: the expert hardly moved either
+    assert M.progress_ratio(-3.0, 40.0) == 0.0
+    assert M.progress_ratio(60.0, 40.0) == 1.0
+
+
+def test_speed_limit_compliance_integrates_the_overspeed(lane):
+    geo, path, s0 = lane
+    at = _ego(path, s0, np.full(101, SPEED_LIMIT_MPS))
+    assert M.speed_limit_compliance(at, M.driven_route(geo, at)) == 1.0
+    speeds = np.concatenate([np.full(51, SPEED_LIMIT_MPS + 2.23), np.full(50, SPEED_LIMIT_MPS)])
+    half = _ego(path, s0 - 30.0, speeds)
+    score = M.speed_limit_compliance(half, M.driven_route(geo, half))
+    assert score == pytest.approx(1.0 - 51 * 0.1 * 2.23 / (2.23 * 10.0), abs=1e-6)  # 0.49
+
+
+def test_driving_backwards_against_the_lane(lane):
+    geo, path, s0 = lane
+    backwards = _ego(path, s0, np.full(30, -3.5))  # 3.5 m back in each second
+    score, worst = M.driving_direction_compliance(backwards, M.driven_route(geo, backwards))
+    assert score == 0.5 and worst == pytest.approx(-3.5 * 1.0, abs=0.4)
+
+
+def test_time_to_collision_with_a_standing_car_ahead(lane):
+    geo, path, s0 = lane
+    ego = _ego(path, s0, np.full(5, 10.0))
+    close = [_agent(path, float(path.project(ego.x[i], ego.y[i], s0)[0]) + 12.0, 0.0) for i in range(5)]
+    ttc = M.time_to_collision(ego, close, [], np.ones(5, bool), geo)
+    assert ttc.max() <= 0.8  # 12 m minus the two half-lengths at 10 m/s
+    far = [_agent(path, s0 + 200.0, 0.0) for _ in range(5)]
+    assert np.isinf(M.time_to_collision(ego, far, [], np.ones(5, bool), geo)).all()
+
+
+def test_the_score_is_the_multipliers_times_the_weighted_average(lane):
+    geo, path, s0 = lane
+    expert = _ego(path, s0, np.full(100, 8.0))
+    same = M.score_scenario(geo, expert, [M.Agents(*[np.zeros(0)] * 8) for _ in range(100)], expert, path)
+    assert same.score == 1.0 and all(v == 1.0 for v in same.metrics.values())
+    slow = _ego(path, s0, np.full(100, 4.0))  # half the expert's progress
+    got = M.score_scenario(geo, slow, [M.Agents(*[np.zeros(0)] * 8) for _ in range(100)], expert, path)
+    ratio = got.metrics["ego_progress_along_expert_route"]
+    assert ratio == pytest.approx(0.5, abs=0.02)
+    assert got.score == pytest.approx((5 * ratio + 5 + 4 + 2) / 16)
+
+
+# --- tiwm-sim end to end ----------------------------------------------------------------------------------
+@pytest.mark.system
+def test_tiwm_sim_scores_the_runtime_and_the_expert_and_the_vehicle_stops_when_the_runtime_dies(int8_bundle, tmp_path):
+    """Three short held-out scenarios through the real runtime process and the real CAN path, each in
+    its own namespace; the expert through the same loop; and each fault: the vehicle's minimal-risk
+    manoeuvre is seen and counted, and the runtime's counters reconcile where it lived to the end."""
+    from tiwm.io.host.netns import namespace_unavailable
+
+    why = namespace_unavailable()
+    if why:
+        pytest.skip(why)
+    bundle, _ = int8_bundle
+    out = tmp_path / "sim"
+    res = subprocess.run(
+        [sys.executable, "-m", "tiwm.sim.runner", "--model", str(bundle), "--scenarios", "3", "--duration", "8"]
+        + ["--planners", "runtime,expert", "--modes", "NR", "--faults", "1", "--out", str(out), "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert res.returncode == 0, res.stderr[-4000:] + res.stdout[-2000:]
+    results = json.loads((out / "results.json").read_text())
+    summary = json.loads((out / "summary.json").read_text())["configurations"]
+    assert len(results) == 3 + 3 + 3 and all("error" not in r for r in results)
+    for r in results:
+        assert 0.0 <= r["score"] <= 1.0 and set(r["metrics"]) == set(M.MULTIPLIERS) | set(M.WEIGHTS)
+        assert r["details"]["samples"] == 80 and (out / r["name"] / "run.mcap").stat().st_size > 10_000
+        if not r["scenario"]["fault"]:
+            assert r["receiver"]["errors"] == {} and r["targets_followed"] > 60
+    runs = {r["name"]: r for r in results}
+    for r in results:
+        if r["scenario"]["planner"] == "runtime" and r["scenario"]["fault"] != "runtime_killed":
+            assert r["planner"]["rc"] == 0 and r["planner"]["unreconciled"] == []
+    assert summary["expert classic NR"]["score"] >= 0.9  # the loop itself costs the rule driver little
+    killed = next(r for r in results if r["scenario"]["fault"] == "runtime_killed")
+    assert killed["faults"] == ["killed"] and len(killed["mrm"]) == 1 and killed["mrm"][0]["end_s"] is None
+    rows = np.load(out / killed["name"] / "history.npz")["rows"]
+    after = rows[rows[:, 0] >= 3.0 + killed["mrm"][0]["start_s"]]
+    assert after[-1, 4] < 0.05 or after[-1, 4] < after[0, 4]  # braking to a stop, never onwards
+    assert after[:, 5].min() >= -VehicleParams().mrm_decel_mps2 - 1e-6 and after[:, 7].all()
+    stall = next(r for r in results if r["scenario"]["fault"] == "scene_stall")
+    assert stall["mrm"] and stall["mrm"][0]["why"] == "heartbeat STALE" and stall["runtime_states_s"].get("STALE")
+    refusal = next(r for r in results if r["scenario"]["fault"] == "can_refusal")
+    assert refusal["mrm"] and refusal["planner"]["counters"]["plans_failed"] > 0
+    assert refusal["faults"] == ["route_removed", "route_back"] and runs
