@@ -58,7 +58,8 @@ AHEAD_DEG, BEHIND_DEG = 30.0, 150.0  # idm utils: is_agent_ahead / is_agent_behi
 
 @dataclass
 class EgoTrack:
-    """The ego at 10 Hz: box centre, heading, speed, longitudinal and lateral acceleration."""
+    """The ego at 10 Hz: the rear axle's pose (the scenes' ego pose, nuPlan's too), speed, longitudinal
+    and lateral acceleration; the box centre is rear_axle_to_center ahead."""
 
     t: np.ndarray
     x: np.ndarray
@@ -70,6 +71,19 @@ class EgoTrack:
     length: float
     width: float
     rear_axle_to_center: float
+
+    def center(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.x + self.rear_axle_to_center * np.cos(self.yaw), self.y + self.rear_axle_to_center * np.sin(
+            self.yaw
+        )
+
+    def boxes(self) -> np.ndarray:
+        cx, cy = self.center()
+        return boxes(cx, cy, self.yaw, self.length, self.width)
+
+    def corners(self) -> np.ndarray:
+        cx, cy = self.center()
+        return box_corners(cx, cy, self.yaw, self.length, self.width)
 
 
 @dataclass
@@ -112,8 +126,7 @@ def _relative_angle(ex, ey, eyaw, ax, ay) -> np.ndarray:
 
 
 def _rear_axle(ego: EgoTrack, i: int) -> tuple[float, float]:
-    c = ego.rear_axle_to_center
-    return ego.x[i] - c * math.cos(ego.yaw[i]), ego.y[i] - c * math.sin(ego.yaw[i])
+    return float(ego.x[i]), float(ego.y[i])
 
 
 def _derivative(y: np.ndarray, t: np.ndarray, deriv: int = 1, poly: int = 2, window: int = 15) -> np.ndarray:
@@ -135,7 +148,7 @@ def corners_in_common_or_connected(geo: MapGeometry, ego: EgoTrack) -> np.ndarra
     """Per sample: all four corners share a lane or lane connector, or lie in two connected ones
     (route_extractor.get_common_or_connected_route_objs_of_corners); False when they straddle lanes
     or leave the lane graph."""
-    corners = box_corners(ego.x, ego.y, ego.yaw, ego.length, ego.width)
+    corners = ego.corners()
     out = np.zeros(len(ego.t), bool)
     for i, cs in enumerate(corners):
         sets = [{o.id for o in geo.objects_at(cx, cy)} for cx, cy in cs]
@@ -153,7 +166,7 @@ def driven_route(geo: MapGeometry, ego: EgoTrack) -> list[list]:
     """Per sample, the lanes or lane connectors holding the ego's centre, with the connectors of a
     pass through the intersection narrowed to the one that leads where the ego went
     (route_extractor.get_route and remove_extra_lane_connectors)."""
-    route = [geo.objects_at(x, y) for x, y in zip(ego.x, ego.y)]
+    route = [geo.objects_at(x, y) for x, y in zip(*ego.center())]
     following: set[str] = set()
     for i in range(len(route) - 1, -1, -1):
         objs = route[i]
@@ -173,12 +186,12 @@ def collisions(ego: EgoTrack, agents: list[Agents], in_lane: np.ndarray) -> list
     between lanes or off the lane graph."""
     found: list[Collision] = []
     seen: set[int] = set()
-    ego_boxes = boxes(ego.x, ego.y, ego.yaw, ego.length, ego.width)
-    corners = box_corners(ego.x, ego.y, ego.yaw, ego.length, ego.width)
+    ego_boxes, corners = ego.boxes(), ego.corners()
+    cx, cy = ego.center()
     for i, ag in enumerate(agents):
         if not len(ag.id):
             continue
-        near = np.hypot(ag.x - ego.x[i], ag.y - ego.y[i]) < (ego.length + ag.length) / 2 + ego.width
+        near = np.hypot(ag.x - cx[i], ag.y - cy[i]) < (ego.length + ag.length) / 2 + ego.width
         if not near.any():
             continue
         idx = np.nonzero(near)[0]
@@ -241,7 +254,8 @@ def time_to_collision(
         if not len(idx):
             continue
         cos, sin = math.cos(ego.yaw[i]), math.sin(ego.yaw[i])
-        ex, ey = ego.x[i] + cos * ego.v[i] * steps, ego.y[i] + sin * ego.v[i] * steps
+        cx, cy = ego.x[i] + cos * ego.rear_axle_to_center, ego.y[i] + sin * ego.rear_axle_to_center
+        ex, ey = cx + cos * ego.v[i] * steps, cy + sin * ego.v[i] * steps
         eb = boxes(ex, ey, np.full(len(steps), ego.yaw[i]), ego.length, ego.width)
         ax = ag.x[idx][None] + np.cos(ag.yaw[idx])[None] * ag.speed[idx][None] * steps[:, None]
         ay = ag.y[idx][None] + np.sin(ag.yaw[idx])[None] * ag.speed[idx][None] * steps[:, None]
@@ -256,7 +270,7 @@ def drivable_area_compliance(geo: MapGeometry, ego: EgoTrack, route: list[list])
     """(score, worst distance of a corner outside): a corner outside every lane and the drivable area,
     0.3 m or more from it (and from the centre's lane), scores 0."""
     worst = 0.0
-    corners = box_corners(ego.x, ego.y, ego.yaw, ego.length, ego.width)
+    corners = ego.corners()
     for i, cs in enumerate(corners):
         for cx, cy in cs:
             if geo.objects_at(cx, cy) or geo.in_drivable(cx, cy):
@@ -272,7 +286,7 @@ def driving_direction_compliance(ego: EgoTrack, route: list[list]) -> tuple[floa
     """(score, worst progress against the lane over 1 s): progress along the baseline of the lane the
     ego's centre is in, summed over 1 s; 2 m or more backwards halves the score, 6 m zeroes it."""
     progress, prev_id, prev_d = [], None, None
-    for x, y, objs in zip(ego.x, ego.y, route):
+    for x, y, objs in zip(*ego.center(), route):
         if not objs:
             progress.append(0.0)
             continue
@@ -349,8 +363,8 @@ def score_scenario(
     ttc = time_to_collision(ego, agents, found, in_lane, geo)
     drivable, outside_m = drivable_area_compliance(geo, ego, route)
     direction, against_m = driving_direction_compliance(ego, route)
-    ego_progress = progress_along(route_path, ego.x, ego.y)
-    expert_progress = progress_along(route_path, expert.x, expert.y)
+    ego_progress = progress_along(route_path, *ego.center())
+    expert_progress = progress_along(route_path, *expert.center())
     ratio = progress_ratio(ego_progress, expert_progress)
     ranges = comfort(ego)
     metrics = {

@@ -5,8 +5,9 @@ acceleration and a steering angle, each through a dead time (the actuator delay)
 lag, and saturates both. A low-level controller in front of it turns a control target (speed,
 acceleration and curvature, TIWM_CONTROL_TARGET) into those inputs: the target acceleration plus
 a proportional correction towards the target speed, and the steering angle whose bicycle curvature
-is the target curvature. The state is kept at the rear axle, as a bicycle model turns about it;
-`pose()` gives the box centre, which is where the scenes put the ego.
+is the target curvature. The state is the rear axle's pose, which a bicycle model turns about and
+which is the pose a scene carries (nuPlan's convention: its ego raster, ours too, draws the box
+4.049 m ahead of it and 1.127 m behind); `center()` gives the box centre.
 
 When no fresh target arrives (the caller decides: tiwm.sim.closed_loop), the vehicle runs the
 minimal-risk manoeuvre: a bounded deceleration to standstill (Autoware's emergency stop operator:
@@ -27,7 +28,7 @@ SUBSTEP_S = 0.005  # integration step: 10x finer than the world's
 @dataclass(frozen=True)
 class VehicleParams:
     wheelbase_m: float = 2.8
-    rear_axle_to_center_m: float = 1.461  # nuPlan's ego: the box centre ahead of the rear axle
+    rear_axle_to_center_m: float = 1.461  # nuPlan's ego: the box centre this far ahead of the rear axle
     # dead times: the runtime's default actuator.delay_s is 0.2 s; a vehicle whose delay differs is a
     # sensitivity case, not the default
     accel_delay_s: float = 0.2
@@ -70,10 +71,9 @@ class Vehicle:
     targets that arrived at least one dead time earlier."""
 
     def __init__(self, params: VehicleParams, x: float, y: float, yaw: float, speed: float, time_s: float):
-        """(x, y, yaw) is the box centre's pose, as a scene gives it."""
+        """(x, y, yaw) is the rear axle's pose, as a scene gives it."""
         self.p = params
-        c = params.rear_axle_to_center_m
-        self.x, self.y, self.yaw = x - c * math.cos(yaw), y - c * math.sin(yaw), yaw
+        self.x, self.y, self.yaw = x, y, yaw
         self.v, self.a, self.delta = speed, 0.0, 0.0
         self.t = time_s
         self._targets: collections.deque[Target] = collections.deque(maxlen=64)  # 6 s at 10 Hz
@@ -95,9 +95,12 @@ class Vehicle:
 
     # --- state ------------------------------------------------------------------------------------
     def pose(self) -> tuple[float, float, float]:
-        """The box centre's pose."""
+        """The rear axle's pose: what the scenes carry."""
+        return self.x, self.y, self.yaw
+
+    def center(self) -> tuple[float, float]:
         c = self.p.rear_axle_to_center_m
-        return self.x + c * math.cos(self.yaw), self.y + c * math.sin(self.yaw), self.yaw
+        return self.x + c * math.cos(self.yaw), self.y + c * math.sin(self.yaw)
 
     @property
     def curvature(self) -> float:
