@@ -125,12 +125,30 @@ def main(argv: list[str] | None = None) -> int:
         help="also serve the live view to Foxglove (tiwm-view, the `view` extra) on ws://127.0.0.1:PORT",
     )
     p.add_argument("--view-port", type=int, default=8765, metavar="PORT", help="the viewer's port (default 8765)")
+    p.add_argument(
+        "--closed-loop",
+        type=int,
+        nargs="?",
+        const=3,
+        metavar="N",
+        help="drive a simulated car instead: tiwm-sim on N held-out scenarios (default 3), the runtime and "
+        "the expert each through the CAN path and the vehicle model, scored as nuPlan scores planners",
+    )
     args = p.parse_args(argv)
     if args.fp32 and args.model == Path("build/tiwm-int8"):
         args.model = Path("build/tiwm")
     if os.environ.get(NS_MARK):
         return _run_parts(args.model, args.duration, args.rate, can_cross=True)
     _ensure_bundle(args.model, not args.fp32)
+    if args.closed_loop:
+        out = Path("build/demo-closed-loop")
+        print(
+            f"tiwm-demo: closed loop on {args.closed_loop} held-out scenarios, {args.duration:g} s each -> {out}",
+            flush=True,
+        )
+        cmd = [_tool("tiwm-sim"), "--model", str(args.model), "--scenarios", str(args.closed_loop), "--modes", "NR"]
+        cmd += ["--planners", "runtime,expert", "--duration", str(args.duration), "--out", str(out)]
+        return subprocess.run(cmd).returncode
     if args.view:
         print("tiwm-demo: with the viewer, on the host's loopback: CAN stays in-process (virtual)", flush=True)
         return _run_parts(args.model, args.duration, args.rate, can_cross=False, view_port=args.view_port)

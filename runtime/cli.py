@@ -52,6 +52,14 @@ def build_parser() -> argparse.ArgumentParser:
     add_zenoh_args(p)
     add_can_args(p)
     add_engine_args(p)
+    p.add_argument(
+        "--input",
+        choices=("zenoh", "ros2"),
+        default="zenoh",
+        help="zenoh: the tiwm scene schema on tiwm/<vehicle>/scene (default); ros2: Autoware's topics over "
+        "rmw_zenoh, and an Autoware Trajectory out (the 'ros2' extra; docs/ros2.md)",
+    )
+    _add_ros2_args(p)
     p.add_argument("--model", type=Path, default=DEFAULT_BUNDLE, help=f"bundle directory (default {DEFAULT_BUNDLE})")
     p.add_argument(
         "--trusted-key",
@@ -105,6 +113,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stats-json", type=Path, help="write every plan's stage timings and the counters at exit")
     p.add_argument("--quiet", action="store_true", help="no state-change lines")
     return p
+
+
+def _add_ros2_args(p: argparse.ArgumentParser) -> None:
+    try:
+        from tiwm.io.ros2.bridge import add_ros2_args
+    except ImportError:  # the runtime without the ros2 extra: --input ros2 says what to install
+        return
+    add_ros2_args(p)
+
+
+def _ros2_io(args, session, keys: Keys, log):
+    """Autoware's topics in, a Trajectory and diagnostics out (beside the tiwm topics and CAN)."""
+    try:
+        import lanelet2  # noqa: F401  (the ros2 extra: imported where used, checked here, at start)
+        import rosbags  # noqa: F401
+        import xxhash  # noqa: F401
+
+        from tiwm.io.ros2.autoware import Lanelet2Map
+        from tiwm.io.ros2.bridge import AutowareInput, AutowareOutput, MapsFrom, Outputs, topics_from_args
+        from tiwm.io.ros2.rmw_zenoh import Node, NodeName
+    except ImportError as exc:
+        raise ValueError(f"--input ros2 needs the ros2 extra (pip install 'tiwm-edge[ros2]'): {exc}") from None
+    lanelet = Lanelet2Map.from_file(args.lanelet2_map, args.lanelet2_origin) if args.lanelet2_map else None
+    if lanelet is not None:
+        log(f"tiwm-runtime: ros2: map {lanelet.map_id} from {args.lanelet2_map}: {len(lanelet.data.features)} features")
+    node = Node(session, NodeName(domain=args.ros2_domain), args.ros2_attachment)
+    topics = topics_from_args(args)
+    source = AutowareInput(node, topics, args.vehicle, lanelet, QUEUE_CAPACITY, log)
+    publish = Outputs(Publishers(session, keys), AutowareOutput(node, topics))
+    return source, publish, MapsFrom(source), node
 
 
 def latency_summary(records) -> str:
@@ -221,10 +259,19 @@ def _serve(args, stop: threading.Event, log, parts: Parts) -> None:
         max_plan_age_s=args.max_plan_age_ms / 1e3,
     )
     keys = Keys(args.vehicle)
-    scenes = BoundedSubscriber(parts.session, keys.scene, QUEUE_CAPACITY)
-    publish = Publishers(parts.session, keys)
-    parts.io = [scenes, publish]
-    maps = MapCache(parts.session, keys.map, log)  # fetched off the loop's thread: never stalls a tick
+    if args.input == "ros2":
+        try:
+            scenes, publish, maps, node = _ros2_io(args, parts.session, keys, log)
+        except ValueError as exc:
+            print(f"tiwm-runtime: error: ros2: {exc}", file=sys.stderr)
+            parts.rc = 2
+            return
+        parts.io = [scenes, publish, node]
+    else:
+        scenes = BoundedSubscriber(parts.session, keys.scene, QUEUE_CAPACITY)
+        publish = Publishers(parts.session, keys)
+        parts.io = [scenes, publish]
+        maps = MapCache(parts.session, keys.map, log)  # fetched off the loop's thread: never stalls a tick
     max_age = args.max_scene_age_ms / 1e3 if args.max_scene_age_ms > 0 else None
     parts.runtime = runtime = Runtime(
         engine,

@@ -162,6 +162,7 @@ class Runtime:
             "resets": c.resets,
             "faults": c.faults,
             **{f"{k}s": v for k, v in self.stream.counts.items()},
+            **self.sub.counts(),
             "can_frames_failed": self.sender.stats.frames_failed,
             "can_reopens": self.sender.stats.reopens,
             **{f"unplanned_{k}": v for k, v in c.unplanned.items()},
@@ -190,7 +191,7 @@ class Runtime:
             control=dict(self.sender.last_control),
         )
         try:
-            self.publish.status(plan_msg.encode(msg))
+            self.publish.status(msg)
         except Exception:  # a closing session must not take the loop down
             pass
 
@@ -337,7 +338,7 @@ class Runtime:
             failed_checks=[str(v) for v in failed],
         )
         try:
-            self.publish.plan(plan_msg.encode(msg))
+            self.publish.plan(msg, scene.ego)
         except Exception:  # a closing session must not take the loop down
             pass
         self.records.append(self._plan_seq, h.seq, latency_ms, late, seqs, sw.ms)

@@ -8,6 +8,7 @@ window, which keeps its meaning at walking pace.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -46,3 +47,28 @@ def control_target(points: np.ndarray, dt: float, t: float) -> tuple[float, floa
     (x1, y1), (x2, y2) = _quadratic_at(arc[near] - s0, pts[near])
     curvature = (x1 * y2 - y1 * x2) / max((x1 * x1 + y1 * y1) ** 1.5, 1e-12)
     return speed, along, float(curvature)
+
+
+def speed_profile(points: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Speed and acceleration along the plan at each of its points (t = dt, 2dt, ...), by the same
+    quadratic over +-0.5 s that control_target fits (one-sided near the ends)."""
+    pts = np.vstack([[0.0, 0.0], np.asarray(points, np.float64)])
+    d1, d2 = _derivative_operators(len(pts), round(dt, 9))
+    (vx, vy), (ax, ay) = (d1 @ pts).T, (d2 @ pts).T
+    speed = np.hypot(vx, vy)
+    along = np.where(speed > 1e-6, (ax * vx + ay * vy) / np.maximum(speed, 1e-6), 0.0)
+    return speed[1:], along[1:]
+
+
+@functools.cache
+def _derivative_operators(n: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """[n, n] matrices whose rows give the first and second derivative at each sample of a series
+    sampled every dt, from the least-squares quadratic over the samples within +-0.5 s."""
+    times = np.arange(n) * dt
+    d1, d2 = np.zeros((n, n)), np.zeros((n, n))
+    for i in range(n):
+        near = np.nonzero(np.abs(times - times[i]) <= TIME_HALF_WINDOW_S + 1e-9)[0]
+        x = times[near] - times[i]
+        pinv = np.linalg.pinv(np.stack([np.ones_like(x), x, x * x], axis=1))
+        d1[i, near], d2[i, near] = pinv[1], 2 * pinv[2]
+    return d1, d2

@@ -53,6 +53,9 @@ class FakeScenes:
     def prefer(self, source):
         self.preferred = source
 
+    def counts(self):
+        return {}
+
 
 class FakeSender:
     def __init__(self):
@@ -70,11 +73,11 @@ class FakePublish:
     def __init__(self):
         self.plans, self.statuses = [], []
 
-    def plan(self, payload):
-        self.plans.append(plan_msg.decode_plan(payload))
+    def plan(self, message, ego):
+        self.plans.append(plan_msg.decode_plan(plan_msg.encode(message)))  # as it goes on the wire
 
-    def status(self, payload):
-        self.statuses.append(plan_msg.decode_status(payload))
+    def status(self, message):
+        self.statuses.append(plan_msg.decode_status(plan_msg.encode(message)))
 
 
 class FakeMaps:

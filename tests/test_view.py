@@ -133,6 +133,11 @@ def test_view_serves_raster_scene_plan_and_control_to_a_foxglove_client(fp32_bun
     entity = plan_cls.FromString(got["/view/plan"][-1][1]).entities[0]
     assert entity.id == "plan" and len(entity.lines[0].points) == 81  # the ego origin, then 80 points
 
+    scene_cls = _protobuf_class(channels["/view/scene"])
+    lines = scene_cls.FromString(got["/view/scene"][-1][1]).entities[0].lines
+    (trail,) = [ln for ln in lines if abs(ln.color.g - 0.55) < 1e-3]  # the ego's trail: behind it, ending at it
+    assert len(trail.points) >= 3 and trail.points[0].x < -1.0 and abs(trail.points[-1].x) < 1e-6
+
     control = json.loads(got["/view/control"][-1][1])
     assert {"plan_seq", "speed_mps", "accel_mps2", "curvature_per_m", "clamped"} <= set(control)
     timings = json.loads(got["/view/timings"][-1][1])

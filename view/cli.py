@@ -14,6 +14,7 @@ MCAP from --mcap is also a tiwm recording that replays.
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import sys
 import time
@@ -46,6 +47,7 @@ from . import draw
 DEFAULT_PORT = 8765  # Foxglove's default
 SNAPSHOT_SCALE = 3  # the PNG enlarged, so the plan reads at a glance
 KEPT_RASTERS = 8  # scenes kept to draw their plan on (a plan comes one tick after its scene)
+TRAIL_S = 20.0  # the ego's trail: where it drove in the last 20 s (tiwm-sim's closed loop, or a live car)
 JSON_SCHEMAS = {  # the JSON channels' schemas, so that Foxglove names their fields
     "/view/control": {
         "type": "object",
@@ -101,6 +103,7 @@ class View:
             )
         self.rasterizer = Rasterizer(spec)
         self.maps: dict = {}
+        self.trail: collections.deque = collections.deque()  # (capture ns, x, y) of the ego, oldest first
         self.counts = {"scene": 0, "plan": 0, "status": 0, "rejected": 0}
 
     def on_scene(self, payload: bytes, wall_ns: int, session, map_key_expr: str) -> None:
@@ -129,7 +132,14 @@ class View:
         while len(self.rasters) > KEPT_RASTERS:
             self.rasters.popitem(last=False)
         self.image.log(_image(rgb, scene.header.capture_time_ns), log_time=wall_ns)
-        self.scene.log(SceneUpdate(entities=draw.scene_entities(scene, map_data)), log_time=wall_ns)
+        now = scene.header.capture_time_ns
+        if self.trail and (now < self.trail[-1][0] or self.trail[-1][0] < now - int(TRAIL_S * 1e9)):
+            self.trail.clear()  # a new stream or a clock step: a trail from elsewhere means nothing here
+        self.trail.append((now, scene.ego.x, scene.ego.y))
+        while self.trail[0][0] < now - int(TRAIL_S * 1e9):
+            self.trail.popleft()
+        trail = np.array([(x, y) for _, x, y in self.trail])
+        self.scene.log(SceneUpdate(entities=draw.scene_entities(scene, map_data, trail)), log_time=wall_ns)
         self.counts["scene"] += 1
 
     def on_plan(self, payload: bytes, wall_ns: int) -> None:

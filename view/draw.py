@@ -25,8 +25,9 @@ def to_ego(points: np.ndarray, x: float, y: float, yaw: float) -> np.ndarray:
     return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
 
 
-def scene_entities(scene: Scene, map_data: MapData | None):
-    """The agents as boxes, the lanes and the route as lines, in the ego frame of the scene."""
+def scene_entities(scene: Scene, map_data: MapData | None, trail: np.ndarray | None = None):
+    """The agents as boxes, the lanes and the route as lines, in the ego frame of the scene; `trail`
+    [N, 2] (world) the ego's own recent positions, as the closed loop drove it."""
     from foxglove.messages import Color, CubePrimitive, LinePrimitive, Point3, Pose, Quaternion, SceneEntity, Vector3
 
     e = scene.ego
@@ -67,6 +68,15 @@ def scene_entities(scene: Scene, map_data: MapData | None):
                 points=[Point3(x=float(p[0]), y=float(p[1]), z=0.05) for p in route],
                 thickness=0.3,
                 color=Color(r=0.3, g=0.9, b=0.5, a=0.8),
+            )
+        )
+    if trail is not None and len(trail) > 1:
+        past = to_ego(trail, e.x, e.y, e.yaw)
+        lines.append(
+            LinePrimitive(
+                points=[Point3(x=float(p[0]), y=float(p[1]), z=0.1) for p in past],
+                thickness=0.2,
+                color=Color(r=1.0, g=0.55, b=0.0, a=0.9),
             )
         )
     ego = CubePrimitive(

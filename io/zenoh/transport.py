@@ -123,6 +123,16 @@ def make_config(
     return conf
 
 
+def with_timestamps(conf):
+    """Every put stamped by the session's clock (HLC), as rmw_zenoh's default config has it: zenoh-ext's
+    AdvancedPublisher (transient-local topics) requires it."""
+    try:
+        conf.insert_json5("timestamping/enabled", json.dumps({"router": True, "peer": True, "client": True}))
+    except Exception as exc:
+        raise TransportError(f"invalid zenoh option: {exc}") from None
+    return conf
+
+
 def _is_loopback(endpoint: str) -> bool:
     host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0].strip("[]")
     return host in ("127.0.0.1", "localhost", "::1") or host.startswith("127.")
@@ -150,17 +160,14 @@ def source_of(sample) -> str | None:
     return f"{sid.zid}:{sid.eid}"
 
 
-class BoundedSubscriber:
-    """Callback subscriber that only appends to bounded queues: Zenoh's thread never blocks.
+class SourceQueues:
+    """Bounded queues of received payloads, one for the preferred source (the stream the runtime is
+    bound to) and one for all others; get() serves the preferred one first, so a flood from another
+    publisher can neither evict nor delay the live stream. put() never blocks (it runs on Zenoh's
+    thread); when the consumer falls behind, a queue's oldest item is dropped and counted, so
+    received == consumed + dropped + still queued, exactly."""
 
-    Samples from the preferred source (the stream the runtime is bound to) and from all others
-    wait in separate queues of `capacity`, and get() serves the preferred one first, so a flood
-    on the key from another publisher can neither evict nor delay the live stream. When the
-    consumer falls behind, a queue's oldest sample is dropped and counted, so
-    received == consumed + dropped + still queued, exactly.
-    """
-
-    def __init__(self, session, key: str, capacity: int = 8):
+    def __init__(self, capacity: int = 8):
         self._preferred_q: collections.deque = collections.deque()
         self._other_q: collections.deque = collections.deque()
         self._capacity = capacity
@@ -169,11 +176,9 @@ class BoundedSubscriber:
         self.preferred: str | None = None  # a source key as source_of() gives it ("anonymous" for None)
         self.received = 0
         self.dropped = 0
-        self._sub = session.declare_subscriber(key, self._on_sample)
 
-    def _on_sample(self, sample) -> None:
-        source = source_of(sample)
-        item = (sample.payload.to_bytes(), time.monotonic_ns(), time.time_ns(), source)
+    def put(self, payload: bytes, source: str | None) -> None:
+        item = (payload, time.monotonic_ns(), time.time_ns(), source)
         with self._lock:
             self.received += 1
             preferred = self.preferred is not None and (source or "anonymous") == self.preferred
@@ -208,6 +213,21 @@ class BoundedSubscriber:
         with self._lock:
             return len(self._preferred_q) + len(self._other_q)
 
+    def counts(self) -> dict[str, int]:
+        """Counts of the input's own, beside received and dropped, for the status topic (none here)."""
+        return {}
+
+
+class BoundedSubscriber(SourceQueues):
+    """A callback subscriber on `key` that only appends to SourceQueues: Zenoh's thread never blocks."""
+
+    def __init__(self, session, key: str, capacity: int = 8):
+        super().__init__(capacity)
+        self._sub = session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample) -> None:
+        self.put(sample.payload.to_bytes(), source_of(sample))
+
     def close(self) -> None:
         try:
             self._sub.undeclare()
@@ -216,17 +236,22 @@ class BoundedSubscriber:
 
 
 class Publishers:
-    """The runtime's outputs: plans on tiwm/<vehicle>/plan and status on tiwm/<vehicle>/status."""
+    """The runtime's outputs: plans on tiwm/<vehicle>/plan and status on tiwm/<vehicle>/status (msgpack)."""
 
     def __init__(self, session, keys: Keys):
         self._plan = session.declare_publisher(keys.plan)
         self._status = session.declare_publisher(keys.status)
 
-    def plan(self, payload: bytes) -> None:
-        self._plan.put(payload)
+    def plan(self, message, ego) -> None:
+        """A PlanMessage (tiwm.io.zenoh.messages); `ego` (the scene's pose) is for outputs in the map frame."""
+        from tiwm.io.zenoh.messages import encode
 
-    def status(self, payload: bytes) -> None:
-        self._status.put(payload)
+        self._plan.put(encode(message))
+
+    def status(self, message) -> None:
+        from tiwm.io.zenoh.messages import encode
+
+        self._status.put(encode(message))
 
     def close(self) -> None:
         for pub in (self._plan, self._status):

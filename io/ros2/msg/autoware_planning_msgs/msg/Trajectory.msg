@@ -1,0 +1,2 @@
+std_msgs/Header header
+autoware_planning_msgs/TrajectoryPoint[] points
