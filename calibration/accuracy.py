@@ -14,7 +14,7 @@ from tiwm import engine as engines
 from .data import FrameSet, RasterReader, TokenReader
 
 
-def session(path: str | Path, threads: int = 2, engine: engines.Resolved | None = None) -> ort.InferenceSession:
+def session(path: str | Path, threads: int = 2, engine: engines.Engine | None = None) -> ort.InferenceSession:
     """A session on `engine`; None is ONNX Runtime's CPU EP, the fp32 reference."""
     return engines.session(path, engine or engines.reference(threads))
 
@@ -83,8 +83,8 @@ def evaluate(
     int8: dict[str, Path],
     ev: FrameSet,
     threads: int = 2,
-    engine: engines.Resolved | None = None,
-    planner_engine: engines.Resolved | None = None,
+    engine: engines.Engine | None = None,
+    planner_engine: engines.Engine | None = None,
 ) -> dict:
     """The accuracy report: per-graph SQNR, token cosine, trajectory drift, on held-out frames; the
     fp32 graphs on the reference (ONNX Runtime's CPU EP), the others on `engine` (the one that will

@@ -76,7 +76,7 @@ def quantize(
 ) -> dict:
     """Write int8 encoder/planner into `out`; returns the manifest's quantization section.
 
-    `engine` (tiwm.engine.Resolved; None: ONNX Runtime's CPU EP) is the engine that will run the
+    `engine` (tiwm.engine.Engine; None: ONNX Runtime's CPU EP) is the engine that will run the
     bundle: the planner's choice, the drift gate and the speed check are measured on it, always
     against the fp32 graphs on ONNX Runtime's CPU EP."""
     with _progress("calibration scenes", 0) as bar:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tiwm.engine import add_engine_args
+from tiwm.engine import EngineError, add_engine_args
 from tiwm.engine import config_from_args as engine_config
 from tiwm.io.bundle.manifest import BundleError, load_bundle
 from tiwm.io.bundle.signing import verify_signature
@@ -32,15 +32,42 @@ from tiwm.io.zenoh.transport import (
 )
 from tiwm.safety.limits import LimitsError, load_limits
 
-from .engine import Engine
 from .loop import DEFAULT_BUDGET_MS, QUEUE_CAPACITY, STAGES, Runtime, RuntimeConfig, reconcile
 from .maps import MapCache
+from .model import Model
 
 DEFAULT_BUNDLE = Path("build/tiwm")
 STOP_DEADLINE_S = 2.0  # SIGINT/SIGTERM end the process within this, in every state
 SERVE_JOIN_S = 0.8  # the serving thread's time to stop by itself; the rest is for a bounded close
 CLOSE_STEP_S = 0.35  # each part's close (status, final heartbeat, Zenoh session)
 DEFAULT_REALTIME_PRIORITY = 0  # off: SCHED_FIFO measured worse, the GIL inverts priorities (docs/benchmark.md)
+
+
+def _number(kind, low: float, high: float | None = None, low_open: bool = True):
+    """An argparse type: a number in (low, high] (or [low, high]), else one line that says so."""
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if value < low or (low_open and value == low) or (high is not None and value > high):
+            bound = f"{'>' if low_open else '>='} {low:g}" + (f" and <= {high:g}" if high is not None else "")
+            raise argparse.ArgumentTypeError(f"{text} must be {bound}")
+        return value
+
+    return parse
+
+
+def _cpu_list(text: str) -> list[int]:
+    try:
+        cpus = [int(c) for c in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of CPU numbers") from None
+    available = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set(range(os.cpu_count() or 1))
+    if not cpus or any(c not in available for c in cpus):
+        raise argparse.ArgumentTypeError(f"CPUs {text} are not all of this process's {sorted(available)}")
+    return cpus
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -69,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--budget-ms",
-        type=float,
+        type=_number(float, 0.0),
         default=DEFAULT_BUDGET_MS,
         help=f"latency budget from scene arrival to plan ready (default {DEFAULT_BUDGET_MS:g} ms)",
     )
@@ -82,21 +109,23 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--max-plan-age-ms",
-        type=float,
+        type=_number(float, 0.0),
         default=1000.0,
         help="never send a control target from a plan older than this (default 1000 ms)",
     )
-    p.add_argument("--max-rate", type=float, default=20.0, help="highest scene rate the ring is sized for (Hz)")
+    p.add_argument(
+        "--max-rate", type=_number(float, 0.0), default=20.0, help="highest scene rate the ring is sized for (Hz)"
+    )
     p.add_argument(
         "--max-scene-age-ms",
-        type=float,
+        type=_number(float, 0.0, low_open=False),
         default=1000.0,
         help="reject a scene captured longer ago than this by the wall clock as stale (default 1000 ms; "
         "0 disables it, e.g. to replay a recording with its original capture times)",
     )
     p.add_argument(
         "--realtime",
-        type=int,
+        type=_number(int, 0, 99, low_open=False),
         default=DEFAULT_REALTIME_PRIORITY,
         metavar="PRIORITY",
         help="run the loop, the inference threads and the CAN sender under SCHED_FIFO at this priority "
@@ -105,11 +134,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--cpus",
-        type=lambda v: [int(c) for c in v.split(",")],
+        type=_cpu_list,
         metavar="LIST",
         help="pin the loop, inference and CAN threads to these CPUs (e.g. 0,1); default: all",
     )
-    p.add_argument("--duration", type=float, help="stop after S seconds (default: until SIGINT/SIGTERM)")
+    p.add_argument("--duration", type=_number(float, 0.0), help="stop after S seconds (default: until SIGINT/SIGTERM)")
     p.add_argument("--stats-json", type=Path, help="write every plan's stage timings and the counters at exit")
     p.add_argument("--quiet", action="store_true", help="no state-change lines")
     return p
@@ -207,54 +236,48 @@ def _open_first_bus(kw: dict):
         can_log.setLevel(level)
 
 
-def _serve(args, stop: threading.Event, log, parts: Parts) -> None:
-    log("tiwm-runtime: state INIT")
-    scheduling = (
-        realtime(args.realtime, args.cpus) if args.realtime or args.cpus else None
-    )  # before the engine's threads
+class StartError(Exception):
+    """A foreseeable mistake in what the runtime was given: one line and exit code 2."""
+
+
+def _open(args, log, parts: Parts) -> Runtime:
+    """Everything the loop is handed, opened and checked; StartError says what is wrong."""
     try:
         bundle = load_bundle(args.model)
         if args.trusted_key:
             verify_signature(bundle.root, args.trusted_key)
-        engine = Engine(bundle, engine_config(args))
     except BundleError as exc:
-        print(f"tiwm-runtime: error: refusing bundle: {exc}", file=sys.stderr)
-        parts.rc = 2
-        return
+        raise StartError(f"refusing bundle: {exc}") from None
+    try:
+        model = Model(bundle, engine_config(args))
+    except EngineError as exc:
+        raise StartError(f"engine: {exc}") from None
+    except BundleError as exc:
+        raise StartError(f"refusing bundle: {exc}") from None
     try:
         limits = load_limits(args.vehicle_limits)
     except LimitsError as exc:
-        print(f"tiwm-runtime: error: vehicle limits: {exc}", file=sys.stderr)
-        parts.rc = 2
-        return
+        raise StartError(f"vehicle limits: {exc}") from None
     kw = bus_kwargs(args)
     bus, why = _open_first_bus(kw)
     if bus is None:
-        print(
-            f"tiwm-runtime: error: CAN: cannot open interface {kw.get('interface', '(configured)')!r} channel "
-            f"{kw.get('channel', '(configured)')!r}: {why}",
-            file=sys.stderr,
+        raise StartError(
+            f"CAN: cannot open interface {kw.get('interface', '(configured)')!r} channel "
+            f"{kw.get('channel', '(configured)')!r}: {why}"
         )
-        parts.rc = 2
-        return
     try:
         normal_scheduling()  # Zenoh's own threads keep the default scheduler
         parts.session = open_session(config_from_args(args))
     except TransportError as exc:
         bus.shutdown()
-        print(f"tiwm-runtime: error: {exc}", file=sys.stderr)
-        parts.rc = 2
-        return
-    if scheduling is not None:
-        log(f"tiwm-runtime: {realtime(args.realtime, args.cpus)}")  # the loop and what it starts: warm-up, sender
+        raise StartError(str(exc)) from None
     proto = Protocol(fd=args.fd)
-    gate = command_gate(proto, limits)
     heartbeat = Heartbeat()
     parts.sender = sender = CanSender(
         proto,
         lambda: open_bus(kw),
         heartbeat,
-        gate,
+        command_gate(proto, limits),
         actuator_delay_s=limits.actuator.delay_s,
         max_plan_age_s=args.max_plan_age_ms / 1e3,
     )
@@ -263,9 +286,8 @@ def _serve(args, stop: threading.Event, log, parts: Parts) -> None:
         try:
             scenes, publish, maps, node = _ros2_io(args, parts.session, keys, log)
         except ValueError as exc:
-            print(f"tiwm-runtime: error: ros2: {exc}", file=sys.stderr)
-            parts.rc = 2
-            return
+            bus.shutdown()
+            raise StartError(f"ros2: {exc}") from None
         parts.io = [scenes, publish, node]
     else:
         scenes = BoundedSubscriber(parts.session, keys.scene, QUEUE_CAPACITY)
@@ -273,35 +295,50 @@ def _serve(args, stop: threading.Event, log, parts: Parts) -> None:
         parts.io = [scenes, publish]
         maps = MapCache(parts.session, keys.map, log)  # fetched off the loop's thread: never stalls a tick
     max_age = args.max_scene_age_ms / 1e3 if args.max_scene_age_ms > 0 else None
-    parts.runtime = runtime = Runtime(
-        engine,
-        sender,
-        proto,
-        RuntimeConfig(
-            vehicle=args.vehicle,
-            budget_ms=args.budget_ms,
-            max_rate_hz=args.max_rate,
-            limits=limits,
-            max_scene_age_s=max_age,
-        ),
-        scenes=scenes,
-        publish=publish,
-        maps=maps,
-        heartbeat=heartbeat,
-        log=log,
+    config = RuntimeConfig(
+        vehicle=args.vehicle,
+        budget_ms=args.budget_ms,
+        max_rate_hz=args.max_rate,
+        limits=limits,
+        max_scene_age_s=max_age,
+    )
+    parts.runtime = Runtime(
+        model, sender, proto, config, scenes=scenes, publish=publish, maps=maps, heartbeat=heartbeat, log=log
     )
     sender.start(bus)
-    log(f"tiwm-runtime: {engine.describe()}")
+    log(f"tiwm-runtime: {model.describe()}")
     log(
         f"tiwm-runtime: bundle {bundle.root} ({bundle.precision}, {bundle.short_hash}"
         f"{', signature valid' if args.trusted_key else ''}), "
         f"CAN {kw.get('interface', 'configured')} {'FD' if args.fd else 'classic'}, budget {args.budget_ms:g} ms, "
         f"vehicle limits {limits.name!r} ({limits.short_hash})"
     )
+    return parts.runtime
+
+
+def _serve(args, stop: threading.Event, log, parts: Parts) -> None:
+    log("tiwm-runtime: state INIT")
+    scheduling = realtime(args.realtime, args.cpus) if args.realtime or args.cpus else None  # before any thread
+    try:
+        runtime = _open(args, log, parts)
+    except StartError as exc:  # the one boundary: what the user gave is wrong, say so in a line
+        print(f"tiwm-runtime: error: {exc}", file=sys.stderr)
+        parts.rc = 2
+        return
+    if scheduling is not None:
+        log(f"tiwm-runtime: {scheduling}")  # the loop and what it starts (warm-up, sender) inherit it
     try:
         runtime.run(stop)
     finally:
         parts.close()
+    _report(args, runtime, parts)
+    parts.rc = 0
+
+
+def _report(args, runtime: Runtime, parts: Parts) -> None:
+    """The counters, whether they reconcile, the latency by stage, and --stats-json."""
+    sender = parts.sender
+    assert sender is not None
     counters = runtime.counter_snapshot()
     unreconciled = reconcile(counters)
     print(f"tiwm-runtime: counters {json.dumps(counters)}", flush=True)
@@ -319,20 +356,19 @@ def _serve(args, stop: threading.Event, log, parts: Parts) -> None:
             json.dumps(
                 {
                     "budget_ms": args.budget_ms,
-                    "engine": engine.describe(),
+                    "engine": runtime.model.describe(),
                     "counters": counters,
                     "unreconciled": unreconciled,
                     "rejected": runtime.counters.rejected,
                     "unplanned": runtime.counters.unplanned,
                     "plan_check": runtime.counters.plan_check,
-                    "gate_clamps": gate.clamps,
+                    "gate_clamps": sender.gate.clamps,
                     "sender": sender.stats.to_dict(),
                     "sends": sender.sends.to_list(),
                     "records": list(runtime.records),
                 }
             )
         )
-    parts.rc = 0
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -22,10 +22,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tiwm.io.can.protocol import Heartbeat
-from tiwm.io.plan import EngineKind, Plan, State, Status
+from tiwm.io.can.protocol import Heartbeat, Protocol
+from tiwm.io.plan import EngineKind, Plan, Precision, State, Status
 from tiwm.io.scene.raster import Rasterizer
-from tiwm.io.scene.schema import SceneError, decode_scene, points_to_bytes
+from tiwm.io.scene.schema import Header, Pose, Scene, SceneError, decode_scene, points_to_bytes
 from tiwm.io.zenoh import messages as plan_msg
 from tiwm.safety.limits import VehicleLimits, load_limits
 from tiwm.safety.plan_check import DEVIATION_BASE_S, PlanPose, check_plan
@@ -33,6 +33,8 @@ from tiwm.safety.plan_check import DEVIATION_BASE_S, PlanPose, check_plan
 from .postprocess import InvalidPlan, postprocess
 from .records import PlanRecords
 from .ring import TokenRing
+from .seams import MapSource, Outputs, PlanModel, SceneSource, Sender
+from .state import SERVES_NO_PLAN, Event, next_state
 from .stream import NEW_TIMELINE, LiveStream
 
 STAGES = ("decode", "raster", "encode", "plan", "post", "check", "pack", "send")
@@ -89,29 +91,29 @@ class Stopwatch:
 
 
 class Runtime:
-    """One tick per scene, from `scenes` (get, pending, prefer, received, dropped: a BoundedSubscriber),
-    to `sender` (a CanSender) and `publish` (plan and status payloads: Publishers), with maps from
-    `maps` (a MapCache). `heartbeat` is what the sender's heartbeat carries, kept current here."""
+    """One tick per scene from `scenes`, to `sender` (CAN) and `publish` (plan and status), with maps
+    from `maps`; `heartbeat` is what the sender's heartbeat carries, kept current here. The seams'
+    faces are in tiwm.runtime.seams."""
 
     def __init__(
         self,
-        engine,
-        sender,
-        protocol,
+        model: PlanModel,
+        sender: Sender,
+        protocol: Protocol,
         config: RuntimeConfig,
         *,
-        scenes,
-        publish,
-        maps,
+        scenes: SceneSource,
+        publish: Outputs,
+        maps: MapSource,
         heartbeat: Heartbeat,
         log=print,
     ):
-        self.engine, self.sender, self.proto, self.cfg = engine, sender, protocol, config
+        self.model, self.sender, self.proto, self.cfg = model, sender, protocol, config
         self.sub, self.publish, self.maps, self.heartbeat = scenes, publish, maps, heartbeat
-        self.spec = engine.spec
+        self.spec = model.spec
         self.log = log
-        self.bundle_hash = engine.bundle.short_hash
-        self.precision = engine.precision
+        self.bundle_hash = model.bundle.short_hash
+        self.precision = model.precision
         h, t = self.spec.history, self.spec.tokens
         self.ring = TokenRing(h.frames, h.stride_s, h.tolerance_s, t.count, t.dim, config.max_rate_hz)
         self.rasterizer = Rasterizer(self.spec)
@@ -127,8 +129,9 @@ class Runtime:
         self._last_valid: tuple[np.ndarray, PlanPose] | None = None  # the plan check's reference
         self._started = time.monotonic()
         self._next_status = 0.0
-        heartbeat.state, heartbeat.bundle_hash, heartbeat.precision = self.state, self.bundle_hash, self.precision
-        heartbeat.limits_hash, heartbeat.engine = config.limits.short_hash, EngineKind(engine.name.upper())
+        heartbeat.state, heartbeat.bundle_hash = self.state, self.bundle_hash
+        heartbeat.precision = Precision(self.precision)
+        heartbeat.limits_hash, heartbeat.engine = config.limits.short_hash, EngineKind(model.name.upper())
 
     # --- status -------------------------------------------------------------------------------
     @property
@@ -159,6 +162,7 @@ class Runtime:
             "plans_invalid": c.invalid,
             "controls_sent": self.sender.stats.controls_sent,
             "controls_clamped": self.sender.gate.commands_clamped,
+            "outliers_replaced": c.outliers_replaced,
             "resets": c.resets,
             "faults": c.faults,
             **{f"{k}s": v for k, v in self.stream.counts.items()},
@@ -186,8 +190,8 @@ class Runtime:
             limits_hash=self.cfg.limits.short_hash,
             source=self.stream.source or "",
             source_conflicts=self.stream.conflicts(time.monotonic()),
-            engine=self.engine.name,
-            engine_detail=self.engine.describe(),
+            engine=self.model.name,
+            engine_detail=self.model.describe(),
             control=dict(self.sender.last_control),
         )
         try:
@@ -195,11 +199,14 @@ class Runtime:
         except Exception:  # a closing session must not take the loop down
             pass
 
-    def _set_state(self, state: State) -> None:
+    def _on(self, event: Event) -> None:
+        """The state machine (tiwm.runtime.state) takes the event; a state that serves no plan stops
+        the sender's control targets from the last one."""
+        state = next_state(self.state, event)
         if state != self.state:
             self.log(f"tiwm-runtime: state {self.state} -> {state}")
             self.state = self.heartbeat.state = state
-            if state in (State.STALE, State.FAULT, State.WARMING):
+            if state in SERVES_NO_PLAN:
                 self.sender.withdraw()
                 self._last_valid = None
 
@@ -207,15 +214,33 @@ class Runtime:
         self.counters.faults += 1
         self.counters.skip(reason)
         self.log(f"tiwm-runtime: {message}")
-        self._set_state(State.FAULT)
+        self._on(Event.FAULT)
 
-    # --- one tick -------------------------------------------------------------------------------
+    # --- one tick: named phases, each of which may end it ------------------------------------------
     def tick(self, payload: bytes, arrival_ns: int, arrival_wall_ns: int, source: str | None = None) -> None:
-        c, sw = self.counters, Stopwatch()
-        arrival_s, period = arrival_ns / 1e9, self.expected_period_s
+        """One scene: admitted, timed against the stream, encoded into the ring, planned, checked, emitted."""
+        sw = Stopwatch()
+        scene = self._admit(payload, arrival_ns / 1e9, arrival_wall_ns, source)
+        if scene is None or not self._time(scene.header):
+            return
+        sw.lap("decode")
+        found = self._encode(scene, sw)
+        if found is None:
+            return
+        history, seqs = found
+        planned = self._plan(history, sw)
+        if planned is None:
+            return
+        points, headings, replaced = planned
+        failed = self._check(scene, points, sw)
+        self._emit(scene, points, headings, replaced, failed, arrival_ns, seqs, sw)
+
+    def _admit(self, payload: bytes, arrival_s: float, arrival_wall_ns: int, source: str | None) -> Scene | None:
+        """Decoded, validated, of this vehicle, its map in hand, and on the stream we are bound to."""
+        c, period = self.counters, self.expected_period_s
         if self.stream.foreign(source, arrival_s, period):  # another publisher while ours is alive: not decoded
             c.reject("foreign_source")
-            return
+            return None
         try:
             scene = decode_scene(payload)
             if scene.header.vehicle_id != self.cfg.vehicle:
@@ -232,8 +257,7 @@ class Runtime:
             timeline = self.stream.admit(scene.header, source, arrival_s, arrival_wall_ns, period)
         except SceneError as exc:
             c.reject(exc.reason)
-            return
-        h = scene.header
+            return None
         if timeline in NEW_TIMELINE:  # bound anew, or a timeline the old one gave way to: history is void
             self.sub.prefer(self.stream.source)
             if self._last_capture_ns is not None:
@@ -242,13 +266,18 @@ class Runtime:
             self._periods.clear()
             self._last_capture_ns = None
             self._last_valid = None
+        return scene
+
+    def _time(self, h: Header) -> bool:
+        """The stream's timing: decimate what comes faster than the ring is sized for; learn the period,
+        the drops and the gaps (a long one resets the ring). False: the scene is not encoded."""
+        c, period = self.counters, self.expected_period_s
         if (
             self._last_capture_ns is not None
             and 0 < h.capture_time_ns - self._last_capture_ns < RATE_LIMIT_SHARE * 1e9 / self.cfg.max_rate_hz
         ):
-            c.skip("rate_limited")  # faster than the ring is sized for: decimate, keep CPU bounded
-            return
-        # --- the stream's timing: period, drops, gaps -------------------------------------------
+            c.skip("rate_limited")  # keep CPU bounded under a flood
+            return False
         if self._last_capture_ns is not None:
             gap_s = (h.capture_time_ns - self._last_capture_ns) / 1e9
             if gap_s > RESET_PERIODS * period:
@@ -264,52 +293,70 @@ class Runtime:
                 if missed == 0:
                     self._periods.append(gap_s)
         self._last_capture_ns = h.capture_time_ns
-        sw.lap("decode")
-        # --- rasterize the newest frame in its own ego frame, encode it once, ring it -------------
+        return True
+
+    def _encode(self, scene: Scene, sw: Stopwatch) -> tuple[np.ndarray, list[int]] | None:
+        """Rasterize the newest frame in its own ego frame, encode it once, ring it; the strided
+        history when it is complete."""
+        h = scene.header
         self.rasterizer.rasterize(scene, out=self.bev)
         sw.lap("raster")
         try:
-            tokens = self.engine.encode(self.bev)
+            tokens = self.model.encode(self.bev)
         except Exception as exc:  # ORT failure: count, fault, keep serving
-            return self._fault("inference_error", f"encoder failed: {exc}")
+            self._fault("inference_error", f"encoder failed: {exc}")
+            return None
         self.ring.push(h.capture_time_ns, h.seq, tokens)
         sw.lap("encode")
-        # --- plan only over a complete strided history -------------------------------------------
         history, seqs = self.ring.history(h.capture_time_ns)
         if history is None:
-            needed = (self.spec.history.frames - 1) * self.spec.history.stride_s - self.spec.history.tolerance_s
-            warming = self.ring.span_s() < needed
-            c.skip("warming" if warming else "history_gap")
-            self._set_state(State.WARMING if warming else State.DEGRADED)
-            return
+            hist = self.spec.history
+            warming = self.ring.span_s() < (hist.frames - 1) * hist.stride_s - hist.tolerance_s
+            self.counters.skip("warming" if warming else "history_gap")
+            self._on(Event.HISTORY_SHORT if warming else Event.HISTORY_GAP)
+            return None
+        return history, seqs
+
+    def _plan(self, history: np.ndarray, sw: Stopwatch) -> tuple[np.ndarray, np.ndarray, int] | None:
+        """Plan over the history and post-process it; None (and FAULT) when either fails."""
         try:
-            raw = self.engine.plan(history)
+            raw = self.model.plan(history)
             sw.lap("plan")
-            points, headings, replaced = postprocess(raw)
+            planned = postprocess(raw)
         except InvalidPlan as exc:
-            return self._fault("invalid_plan", f"plan rejected: {exc}")
+            self._fault("invalid_plan", f"plan rejected: {exc}")
+            return None
         except Exception as exc:  # ORT failure: count, fault, keep serving
-            return self._fault("inference_error", f"planner failed: {exc}")
+            self._fault("inference_error", f"planner failed: {exc}")
+            return None
         sw.lap("post")
-        # --- the plan's own physics: a plan that fails is sent flagged INVALID, never as OK -------
-        dt = self.spec.trajectory.dt_s
+        return planned
+
+    def _check(self, scene: Scene, points: np.ndarray, sw: Stopwatch) -> list:
+        """The plan's own physics (a plan that fails is sent flagged INVALID, never as OK)."""
+        h, c = scene.header, self.counters
         pose = PlanPose(h.capture_time_ns, scene.ego.x, scene.ego.y, scene.ego.yaw)
         reference = self._last_valid
         if reference is not None and h.capture_time_ns - reference[1].capture_time_ns > DEVIATION_BASE_S * 1e9:
             reference = None
-        failed = check_plan(points, dt, self.cfg.limits.plan_check, pose, reference)
+        failed = check_plan(points, self.spec.trajectory.dt_s, self.cfg.limits.plan_check, pose, reference)
         for v in failed:
             c.plan_check[v.check] = c.plan_check.get(v.check, 0) + 1
         if not failed:
             self._last_valid = (points, pose)
         sw.lap("check")
+        return failed
+
+    def _emit(self, scene, points, headings, replaced: int, failed: list, arrival_ns: int, seqs, sw: Stopwatch):
+        """Stamp the plan, pack it and hand it to the CAN sender, then publish it and keep its record."""
+        c, h, dt = self.counters, scene.header, self.spec.trajectory.dt_s
         ready_ns = time.monotonic_ns()
         latency_ms = (ready_ns - arrival_ns) / 1e6
         late = latency_ms > self.cfg.budget_ms
-        conflict = bool(self.stream.conflicts(arrival_s))  # a second publisher on the key: say so
+        conflict = bool(self.stream.conflicts(arrival_ns / 1e9))  # a second publisher on the key: say so
         degraded = self.drop_ratio > DEGRADE_DROP_RATIO or bool(failed) or conflict
         status = Status.INVALID if failed else Status.LATE if late else Status.DEGRADED if degraded else Status.OK
-        plan = Plan(self._plan_seq, h.seq, h.capture_time_ns, status, points, self.spec.trajectory.dt_s, latency_ms)
+        plan = Plan(self._plan_seq, h.seq, h.capture_time_ns, status, points, dt, latency_ms)
         frames = self.proto.pack_plan(plan)
         sw.lap("pack")
         age_at_ready_s = (time.time_ns() - h.capture_time_ns) / 1e9  # capture to now by the wall clocks
@@ -319,8 +366,7 @@ class Runtime:
         c.late += late
         c.invalid += bool(failed)
         c.outliers_replaced += replaced
-        self._set_state(State.DEGRADED if degraded else State.ACTIVE)
-        frame_age_ms = (time.time_ns() - h.capture_time_ns) / 1e6
+        self._on(Event.PLANNED_DEGRADED if degraded else Event.PLANNED)
         msg = plan_msg.PlanMessage(
             version=plan_msg.PLAN_VERSION,
             plan_seq=self._plan_seq,
@@ -329,9 +375,9 @@ class Runtime:
             status=status,
             points=points_to_bytes(points),
             headings=np.asarray(headings, "<f4").tobytes(),
-            point_dt=self.spec.trajectory.dt_s,
+            point_dt=dt,
             latency_ms=latency_ms,
-            frame_age_ms=frame_age_ms,
+            frame_age_ms=(time.time_ns() - h.capture_time_ns) / 1e6,
             stages_ms={k: round(v, 4) for k, v in sw.ms.items()},
             outliers_replaced=replaced,
             bundle_hash=self.bundle_hash,
@@ -346,13 +392,13 @@ class Runtime:
 
     # --- the loop -----------------------------------------------------------------------------
     def warm_up(self, stop: threading.Event | None = None) -> None:
-        self.engine.warm_up(self.cfg.warmup_runs, stop)
+        self.model.warm_up(self.cfg.warmup_runs, stop)
         self.rasterizer.rasterize(_empty_scene(self.cfg.vehicle), out=self.bev)
         if self.cfg.freeze_gc:
             gc.collect()
             gc.freeze()  # everything allocated so far is permanent: keep it out of collections
             gc.disable()  # collect young objects when idle instead (below), never mid-tick
-        self._set_state(State.WARMING)
+        self._on(Event.WARMED_UP)
 
     def run(self, stop: threading.Event) -> None:
         self.warm_up(stop)
@@ -364,13 +410,13 @@ class Runtime:
             item = self.sub.get(timeout=max(0.0, deadline - now))
             if item is not None:
                 self.tick(*item)
-                if self.state == State.STALE and self.stream.last_accept_s != last:  # accepted: the stream is back
-                    self._set_state(State.WARMING)
+                if self.stream.last_accept_s != last:  # accepted: a stream that was silent is back
+                    self._on(Event.RESUMED)
             self._update_heartbeat()
             now = time.monotonic()
             last = self.stream.last_accept_s
-            if last is not None and now - last >= watchdog_s and self.state != State.STALE:
-                self._set_state(State.STALE)
+            if last is not None and now - last >= watchdog_s:
+                self._on(Event.SILENT)
             if now >= self._next_status:
                 self.publish_status()
                 self._next_status = now + STATUS_PERIOD_S
@@ -380,7 +426,7 @@ class Runtime:
     def close(self) -> None:
         """STOPPED on the status topic (the heartbeat says it too); the inputs and outputs
         belong to whoever handed them in."""
-        self._set_state(State.STOPPED)
+        self._on(Event.STOPPED)
         self.publish_status()
         gc.enable()
 
@@ -398,7 +444,5 @@ def reconcile(counters: dict[str, int]) -> list[str]:
     return out
 
 
-def _empty_scene(vehicle: str):
-    from tiwm.io.scene.schema import Header, Pose, Scene
-
+def _empty_scene(vehicle: str) -> Scene:
     return Scene(Header(1, vehicle, 0, 1, "warmup", 0), Pose(0.0, 0.0, 0.0), [], b"")

@@ -91,15 +91,15 @@ def test_openvino_int8_agrees_with_the_cpu_ep_on_the_same_graph(int8_bundle, ras
 
 @needs_openvino
 def test_compiled_graphs_are_cached_by_bundle_hash(int8_bundle, tmp_path):
-    from tiwm.runtime.engine import Engine
+    from tiwm.runtime.model import Model
 
     bundle, _ = int8_bundle
     b = load_bundle(bundle)
-    cold = Engine(b, engines.EngineConfig(engine="openvino", cache_dir=tmp_path))
+    cold = Model(b, engines.EngineConfig(engine="openvino", cache_dir=tmp_path))
     assert cold.cache_warm == {"encoder": False, "planner": False}
     for role in ("encoder", "planner"):  # one folder per float precision (a bf16 planner keeps its own)
         assert any(f.is_file() for f in (tmp_path / b.short_hash / role).rglob("*"))
-    warm = Engine(b, engines.EngineConfig(engine="openvino", cache_dir=tmp_path))
+    warm = Model(b, engines.EngineConfig(engine="openvino", cache_dir=tmp_path))
     assert warm.cache_warm == {"encoder": True, "planner": True} and "cache warm" in warm.describe()
     assert warm.precision == "INT8" and warm.name == "openvino"
 

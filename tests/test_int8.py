@@ -51,9 +51,9 @@ def test_int8_bundle_has_the_fp32_io_contract(int8_bundle):
     assert q.manifest["files"]["encoder.onnx"]["precision"] == "int8"
     ops = {n.op_type for n in __import__("onnx").load(str(out / "encoder.onnx")).graph.node}
     assert {"QuantizeLinear", "DequantizeLinear"} <= ops
-    from tiwm.runtime.engine import Engine
+    from tiwm.runtime.model import Model
 
-    eng = Engine(q)
+    eng = Model(q)
     tokens = eng.encode(np.zeros(q.spec.raster_shape, np.float32))
     assert tokens.shape == (16, 256)
     assert eng.plan(np.zeros((4, 16, 256), np.float32)).shape == (80, 2)

@@ -54,6 +54,31 @@ def test_a_bad_limits_file_is_one_line_and_exit_code_2(random_fp32_bundle, tmp_p
     assert rc == 2 and err.strip().count("\n") == 0 and "vehicle limits" in err and "name" in err, err
 
 
+@pytest.mark.parametrize(
+    "args, says",
+    [
+        (("--budget-ms", "-5"), "argument --budget-ms: -5 must be > 0"),
+        (("--max-plan-age-ms", "0"), "argument --max-plan-age-ms: 0 must be > 0"),
+        (("--realtime", "120"), "argument --realtime: 120 must be >= 0 and <= 99"),
+        (("--cpus", "0,99"), "argument --cpus: CPUs 0,99 are not all of this process's"),
+        (("--max-rate", "fast"), "argument --max-rate: 'fast' is not a number"),
+    ],
+)
+def test_values_are_checked_at_start(random_fp32_bundle, args, says):
+    rc, err, _ = _refused_at_start(*args, bundle=random_fp32_bundle)
+    assert rc == 2 and says in err.strip().splitlines()[-1], err
+    assert "Traceback" not in err
+
+
+def test_a_zenoh_endpoint_without_its_protocol_is_one_line_that_says_what_one_looks_like(random_fp32_bundle):
+    proc = spawn("tiwm-runtime", "--zenoh", "127.0.0.1:7447", "--model", str(random_fp32_bundle))
+    _, err = proc.communicate(timeout=60)
+    lines = [x for x in err.splitlines() if x.strip()]
+    assert proc.returncode == 2 and len(lines) == 1, err
+    assert "'127.0.0.1:7447' is not a Zenoh endpoint" in lines[0] and "tcp/127.0.0.1:7447" in lines[0]
+    assert ".rs:" not in err and "Json5Err" not in err
+
+
 @pytest.fixture(scope="module")
 def stuck_bundle(random_fp32_bundle, tmp_path_factory):
     """The random-init bundle with an encoder whose every call runs for minutes (an ONNX Loop of

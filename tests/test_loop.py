@@ -21,7 +21,7 @@ from tiwm.safety.limits import load_limits
 from tiwm.sim.world import iter_scenes
 
 
-class FakeEngine:
+class FakeModel:
     name, precision = "cpu", "FP32"
 
     def __init__(self, trajectory: np.ndarray):
@@ -39,7 +39,7 @@ class FakeEngine:
         pass
 
     def describe(self):
-        return "fake engine"
+        return "fake model"
 
 
 class FakeScenes:
@@ -93,10 +93,10 @@ def _rig(trajectory: np.ndarray):
     world, gen = iter_scenes(seed=2, rate_hz=10, base_time_ns=time.time_ns())
     scenes, sender, publish, heartbeat = FakeScenes(), FakeSender(), FakePublish(), Heartbeat()
     rt = Runtime(
-        FakeEngine(trajectory),
+        FakeModel(trajectory),
         sender,
         Protocol(False),
-        RuntimeConfig(vehicle="ego", freeze_gc=False),
+        RuntimeConfig(vehicle="ego", budget_ms=1e6, freeze_gc=False),  # lateness has tests of its own
         scenes=scenes,
         publish=publish,
         maps=FakeMaps(world),

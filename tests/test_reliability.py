@@ -132,9 +132,9 @@ class Rig:
     """A Runtime wired to real parts; scenes are fed straight into its tick()."""
 
     def __init__(self, bundle_dir, channel: str, budget_ms: float = 1000.0):
-        from tiwm.runtime.engine import Engine
         from tiwm.runtime.loop import Runtime, RuntimeConfig
         from tiwm.runtime.maps import MapCache
+        from tiwm.runtime.model import Model
 
         self.session = open_session(make_config(mode="peer", listen=["tcp/127.0.0.1:0"]))
         self.world, self.gen = iter_scenes(seed=3, rate_hz=10, base_time_ns=10**18)
@@ -149,7 +149,7 @@ class Rig:
         self.scenes = BoundedSubscriber(self.session, keys.scene)
         self.publish = Publishers(self.session, keys)
         self.runtime = Runtime(
-            Engine(load_bundle(bundle_dir)),
+            Model(load_bundle(bundle_dir)),
             self.sender,
             self.proto,
             # scenes from 2001: the timeline rules here, the wall-clock bound has tests of its own

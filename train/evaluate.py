@@ -50,7 +50,7 @@ def situations(gt: np.ndarray, dt_s: float) -> dict[str, np.ndarray]:
 
 
 def _bundle_predictions(bundle_dir: Path, bev: np.ndarray, engine=None) -> np.ndarray:
-    """Every window's plan from a bundle on `engine` (tiwm.engine.Resolved; None: ONNX Runtime's CPU EP)."""
+    """Every window's plan from a bundle on `engine` (tiwm.engine.Engine; None: ONNX Runtime's CPU EP)."""
     from tiwm import engine as engines
     from tiwm.io.bundle.manifest import load_bundle
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import re
 import threading
 import time
 from dataclasses import dataclass
@@ -80,6 +81,25 @@ def add_zenoh_args(parser: argparse.ArgumentParser, endpoint_help: str = "connec
     )
 
 
+ENDPOINT = re.compile(r"^[a-z][a-z0-9-]*/[^/\s].*$")  # <protocol>/<address>[?<metadata>][#<config>]
+ENDPOINT_HELP = "an endpoint is <protocol>/<address>, e.g. tcp/127.0.0.1:7447 or tls/router.local:7447"
+
+
+def check_endpoints(endpoints: list[str] | None, flag: str = "--zenoh") -> None:
+    for e in endpoints or []:
+        if not ENDPOINT.match(e):
+            raise TransportError(f"{flag} {e!r} is not a Zenoh endpoint: {ENDPOINT_HELP}")
+
+
+def zenoh_message(exc: Exception) -> str:
+    """Zenoh's error text without its Rust wrappers and source locations."""
+    text = str(exc)
+    found = re.search(r'msg: "(.*?)(?: at [^"]*\.rs:\d+\.)?"', text)
+    if found:
+        text = found.group(1)
+    return re.sub(r" at \S+\.rs:\d+\.?", "", text).strip()
+
+
 def make_config(
     endpoints: list[str] | None = None,
     mode: str | None = None,
@@ -89,13 +109,15 @@ def make_config(
 ):
     import zenoh
 
+    check_endpoints(endpoints)
+    check_endpoints(listen, "--listen")
     if config_file is not None:
         if not Path(config_file).is_file():
             raise TransportError(f"zenoh config {config_file} does not exist")
         try:
             conf = zenoh.Config.from_file(str(config_file))
         except Exception as exc:  # zenoh raises its own ZError
-            raise TransportError(f"zenoh config {config_file} is invalid: {exc}") from None
+            raise TransportError(f"zenoh config {config_file} is invalid: {zenoh_message(exc)}") from None
     else:
         conf = zenoh.Config()
     try:
@@ -119,7 +141,7 @@ def make_config(
             # reconnect quickly after a router restart (zenoh's default backs off to 4 s)
             conf.insert_json5("connect/retry", json.dumps(RECONNECT))
     except Exception as exc:
-        raise TransportError(f"invalid zenoh option: {exc}") from None
+        raise TransportError(f"invalid zenoh option: {zenoh_message(exc)}") from None
     return conf
 
 
@@ -129,7 +151,7 @@ def with_timestamps(conf):
     try:
         conf.insert_json5("timestamping/enabled", json.dumps({"router": True, "peer": True, "client": True}))
     except Exception as exc:
-        raise TransportError(f"invalid zenoh option: {exc}") from None
+        raise TransportError(f"invalid zenoh option: {zenoh_message(exc)}") from None
     return conf
 
 
@@ -148,7 +170,7 @@ def open_session(conf):
     try:
         return zenoh.open(conf)
     except Exception as exc:
-        raise TransportError(f"cannot open a zenoh session: {exc}") from None
+        raise TransportError(f"cannot open a zenoh session: {zenoh_message(exc)}") from None
 
 
 def source_of(sample) -> str | None:

@@ -1,4 +1,4 @@
-"""A bundle's encoder and planner on the chosen engine (tiwm.engine), checked against its spec."""
+"""A bundle's model: its encoder and planner sessions on the chosen engine (tiwm.engine), checked against its spec."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import onnxruntime as ort
 
-from tiwm.engine import EngineConfig, EngineError, resolve, timed_session
+from tiwm.engine import Engine, EngineConfig, EngineError, resolve, timed_session
 from tiwm.io.bundle.manifest import GRAPHS, Bundle, BundleError
 from tiwm.io.bundle.spec import MAP_LAYERS, Spec
 
@@ -43,16 +43,13 @@ def _expect_shape(
             )
 
 
-class Engine:
-    """encode(bev [C, H, W]) -> tokens [N, D]; plan(tokens [F, N, D]) -> trajectory [P, 2]."""
+class Model:
+    """encode(bev [C, H, W]) -> tokens [N, D]; plan(tokens [F, N, D]) -> trajectory [P, 2], on `engine`."""
 
     def __init__(self, bundle: Bundle, config: EngineConfig = EngineConfig()):
         self.bundle, self.spec = bundle, bundle.spec
         check_servable(self.spec)
-        try:
-            self.resolved = resolve(config)
-        except EngineError as exc:
-            raise BundleError(str(exc)) from None
+        self.engine: Engine = resolve(config)  # an EngineError says why the engine asked for cannot run
         self.sessions, self.compile_s, self.cache_warm = {}, {}, {}
         for role in ("encoder", "planner"):
             self.sessions[role], self.compile_s[role], self.cache_warm[role] = self._session(role)
@@ -93,14 +90,14 @@ class Engine:
 
     @property
     def name(self) -> str:
-        return self.resolved.name
+        return self.engine.name
 
     @property
     def precision(self) -> str:
         """What the encoder computes in, as the heartbeat's PRECISION names it."""
         if self.bundle.precision == "int8":
             return "INT8"
-        return "BF16" if self.resolved.precision == "bf16" else "FP32"
+        return "BF16" if self.engine.precision == "bf16" else "FP32"
 
     def describe(self) -> str:
         compile_s = (
@@ -115,19 +112,18 @@ class Engine:
         if planner == "bf16" and self.name != "openvino":
             planner = "bf16 graph run in fp32 (the CPU EP has no bf16 mode)"
         return (
-            f"engine {self.resolved.describe()}, encoder {self.precision}, planner {planner}; "
-            f"sessions built: {compile_s}"
+            f"engine {self.engine.describe()}, encoder {self.precision}, planner {planner}; sessions built: {compile_s}"
         )
 
     def _session(self, role: str):
-        engine = self.resolved
+        engine = self.engine
         # a planner exported as bf16 (its fp32 graph measured fastest in bf16 on OpenVINO) runs so there
         if role == "planner" and self._role_precision(role) == "bf16" and engine.name == "openvino":
             engine = dataclasses.replace(engine, precision="bf16")
         try:
             return timed_session(self.bundle.path(role), engine, f"{self.bundle.short_hash}/{role}")
-        except EngineError as exc:
-            raise BundleError(str(exc)) from None
+        except EngineError:
+            raise
         except Exception as exc:  # ORT raises its own types for a graph it cannot load
             raise BundleError(f"{GRAPHS[role][0]} cannot be loaded by ONNX Runtime: {exc}") from None
 
