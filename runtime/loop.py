@@ -37,7 +37,7 @@ from .seams import MapSource, Outputs, PlanModel, SceneSource, Sender
 from .state import SERVES_NO_PLAN, Event, next_state
 from .stream import NEW_TIMELINE, LiveStream
 
-STAGES = ("decode", "raster", "encode", "plan", "post", "check", "pack", "send")
+STAGES = plan_msg.STAGES
 DEFAULT_BUDGET_MS = 15.0  # above the default engine's worst tick measured on 2 cores (13.7 ms; docs/benchmark.md)
 STALE_PERIODS = 3  # watchdog: no accepted scene for this many expected periods -> STALE
 RESET_PERIODS = 3  # a capture-time gap longer than this many periods resets the ring

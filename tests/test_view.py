@@ -31,8 +31,9 @@ def _protobuf_class(channel: dict):
     return message_factory.GetMessageClass(pool.FindMessageTypeByName(channel["schemaName"]))
 
 
-def _watch(port: int, topics: set[str], want: int, timeout: float) -> tuple[dict, dict[str, list]]:
-    """Connect as Foxglove does, subscribe to `topics`, collect until each has `want` messages."""
+def _watch(port: int, topics: set[str], want: int, timeout: float, advertised: set | None = None):
+    """Connect as Foxglove does, subscribe to `topics`, collect until each has `want` messages;
+    (channels by topic, messages by topic); `advertised` collects every topic the server offered."""
     from websockets.sync.client import connect
 
     channels: dict[str, dict] = {}
@@ -49,6 +50,8 @@ def _watch(port: int, topics: set[str], want: int, timeout: float) -> tuple[dict
             if isinstance(frame, str):
                 msg = json.loads(frame)
                 if msg["op"] == "advertise":
+                    if advertised is not None:
+                        advertised.update(c["topic"] for c in msg["channels"])
                     new = [c for c in msg["channels"] if c["topic"] in topics and c["topic"] not in channels]
                     for c in new:
                         channels[c["topic"]] = c
@@ -103,9 +106,9 @@ def test_view_serves_raster_scene_plan_and_control_to_a_foxglove_client(fp32_bun
             "/view/control",
             "/view/timings",
             "/view/status",
-            "/tiwm/plan",
         }
-        channels, got = _watch(port, topics, want=3, timeout=60)
+        advertised: set[str] = set()
+        channels, got = _watch(port, topics, want=3, timeout=60, advertised=advertised)
         assert finish(scenes, 30)[0] == 0
     finally:
         results = [stop(p, 20) for p in reversed(procs)]
@@ -142,15 +145,17 @@ def test_view_serves_raster_scene_plan_and_control_to_a_foxglove_client(fp32_bun
     assert {"plan_seq", "speed_mps", "accel_mps2", "curvature_per_m", "clamped"} <= set(control)
     timings = json.loads(got["/view/timings"][-1][1])
     assert timings["latency_ms"] > 0 and {"encode_ms", "plan_ms"} <= set(timings)
-    plan = decode_plan(got["/tiwm/plan"][-1][1])  # the runtime's own message, byte for byte
-    assert plan.status in ("OK", "LATE") and plan.scene_seq >= 15  # LATE: over budget on a busy machine
     assert json.loads(channels["/view/timings"]["schema"])["title"] == "tiwm.Timings"
+    # the runtime's own msgpack channels: not offered to an app that cannot decode them, but recorded
+    assert advertised >= topics and not any(t.startswith("/tiwm/") for t in advertised), advertised
 
     from tiwm.io.recording import read_recording
 
     header, records = read_recording(recording)  # the viewer's MCAP is a tiwm recording too
     kinds = {r.kind for r in records}
     assert header.vehicle == "ego" and {"scene", "map", "plan", "status"} <= kinds
+    plan = decode_plan([r.payload for r in records if r.kind == "plan"][-1])  # the runtime's message, byte for byte
+    assert plan.status in ("OK", "LATE") and plan.scene_seq >= 15  # LATE: over budget on a busy machine
     assert sum(r.kind == "scene" for r in records) >= 10
 
 

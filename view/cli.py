@@ -32,6 +32,7 @@ from tiwm.io.scene.picture import composite_rgb8
 from tiwm.io.scene.raster import Rasterizer
 from tiwm.io.scene.schema import SceneError, decode_map, decode_scene, points_from_bytes
 from tiwm.io.zenoh import messages
+from tiwm.io.zenoh.messages import STAGES
 from tiwm.io.zenoh.transport import (
     BoundedSubscriber,
     Keys,
@@ -48,7 +49,18 @@ DEFAULT_PORT = 8765  # Foxglove's default
 SNAPSHOT_SCALE = 3  # the PNG enlarged, so the plan reads at a glance
 KEPT_RASTERS = 8  # scenes kept to draw their plan on (a plan comes one tick after its scene)
 TRAIL_S = 20.0  # the ego's trail: where it drove in the last 20 s (tiwm-sim's closed loop, or a live car)
-JSON_SCHEMAS = {  # the JSON channels' schemas, so that Foxglove names their fields
+# the status counters and rejection reasons Foxglove lists by name (others still arrive, unnamed)
+STATUS_COUNTERS = (
+    "received", "dropped", "pending", "rejected", "unplanned", "planned", "late", "plans_sent", "plans_failed",
+    "plans_superseded", "plans_expired", "plans_withdrawn", "plans_invalid", "controls_sent", "controls_clamped",
+    "outliers_replaced", "resets", "faults", "binds", "rebinds", "resyncs", "restarts", "can_frames_failed",
+    "can_reopens",
+)  # fmt: skip
+REJECTION_REASONS = (
+    "type", "version", "msgpack", "size", "count", "nonfinite", "range", "order", "vehicle", "map_unavailable",
+    "foreign_source", "replay", "sequence", "stale",
+)  # fmt: skip
+JSON_SCHEMAS = {  # the JSON channels' schemas, with items and properties, which Foxglove's parser needs
     "/view/control": {
         "type": "object",
         "title": "tiwm.ControlTarget",
@@ -68,12 +80,26 @@ JSON_SCHEMAS = {  # the JSON channels' schemas, so that Foxglove names their fie
             "state": {"type": "string"},
             "engine": {"type": "string"},
             "source": {"type": "string"},
-            "source_conflicts": {"type": "array"},
-            "counters": {"type": "object"},
-            "rejected": {"type": "object"},
+            "source_conflicts": {"type": "array", "items": {"type": "string"}},
+            "counters": {
+                "type": "object",
+                "properties": {name: {"type": "integer"} for name in STATUS_COUNTERS},
+                "additionalProperties": {"type": "integer"},
+            },
+            "rejected": {
+                "type": "object",
+                "properties": {name: {"type": "integer"} for name in REJECTION_REASONS},
+                "additionalProperties": {"type": "integer"},
+            },
         },
     },
-    "/view/timings": {"type": "object", "title": "tiwm.Timings", "additionalProperties": {"type": "number"}},
+    "/view/timings": {
+        "type": "object",
+        "title": "tiwm.Timings",
+        "properties": {
+            name: {"type": "number"} for name in ("latency_ms", "frame_age_ms", *(f"{s}_ms" for s in STAGES))
+        },
+    },
 }
 
 
@@ -187,6 +213,14 @@ class View:
         self.counts["status"] += 1
 
 
+def _not_raw(channel) -> bool:
+    """The WebSocket server's filter: the view's channels, not the msgpack ones (an app could not decode them)."""
+    return channel.topic not in RAW_TOPICS
+
+
+RAW_TOPICS = frozenset(TOPICS.values())
+
+
 def _image(rgb: np.ndarray, capture_ns: int):
     from foxglove.messages import RawImage, Timestamp
 
@@ -217,6 +251,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--spec", choices=sorted(PRESETS), default="tiwm", help="raster preset without --model")
     p.add_argument("--duration", type=float, help="stop after S seconds")
     p.add_argument("--snapshot", type=Path, metavar="PNG", help="at exit, save the last planned raster as a PNG")
+    p.add_argument(
+        "--raw-channels",
+        action="store_true",
+        help="also offer the runtime's own msgpack channels (/tiwm/*) to WebSocket clients; Foxglove cannot "
+        "decode msgpack, so by default they go to the --mcap recording only, byte for byte",
+    )
     args = p.parse_args(argv)
     stop = stop_event()
     try:
@@ -233,7 +273,13 @@ def main(argv: list[str] | None = None) -> int:
     ctx = foxglove.Context()
     writer = None
     try:
-        server = foxglove.start_server(name="tiwm-view", host=args.host, port=args.port, context=ctx)
+        server = foxglove.start_server(
+            name="tiwm-view",
+            host=args.host,
+            port=args.port,
+            context=ctx,
+            channel_filter=None if args.raw_channels else _not_raw,
+        )
         if args.mcap:
             writer = foxglove.open_mcap(str(args.mcap), allow_overwrite=True, context=ctx)
             writer.write_metadata(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import msgspec
 
 PLAN_VERSION = 2
+STAGES = ("decode", "raster", "encode", "plan", "post", "check", "pack", "send")  # a plan's stages_ms, in order
 
 
 class PlanMessage(msgspec.Struct, forbid_unknown_fields=True):
