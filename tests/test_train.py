@@ -160,3 +160,36 @@ def test_chunked_rasterization_equals_one_pass(monkeypatch):
     np.testing.assert_array_equal(whole.frames, chunked.frames)
     np.testing.assert_array_equal(whole.futures, chunked.futures)
     np.testing.assert_array_equal(whole.valid, chunked.valid)
+
+
+def test_the_step_speedups_change_how_fast_not_what():
+    """Mirroring the uint8 frames and scaling once gives the float path's batch bit for bit; the
+    channels_last model gives the NCHW model's trajectories within float rounding."""
+    import numpy as np
+
+    from tiwm.export.model import TIWM, ModelConfig
+    from tiwm.io.bundle.spec import preset
+    from tiwm.sim.dataset import RasterSequences
+    from tiwm.train.train import StepOptions, make_batch, windows_forward
+
+    rng = np.random.default_rng(0)
+    spec = preset("tiwm")
+    data = RasterSequences(
+        rng.integers(0, 256, (3, 5, *spec.raster_shape), dtype=np.uint8),
+        rng.normal(size=(3, 5, spec.trajectory.points, 2)).astype(np.float32),
+        np.ones((3, 5), bool),
+        [0, 1, 2],
+    )
+    idx = np.array([2, 0])
+    batches = [
+        make_batch(data, idx, 4, True, torch.Generator().manual_seed(7), opts)
+        for opts in (StepOptions.baseline(), StepOptions())
+    ]
+    for old, new in zip(*batches):
+        assert torch.equal(old, new)
+    torch.manual_seed(0)
+    model = TIWM(spec, ModelConfig()).eval()
+    with torch.no_grad():
+        nchw = windows_forward(model, batches[0][0], 4)
+        nhwc = windows_forward(model.to(memory_format=torch.channels_last), batches[0][0], 4)
+    assert torch.allclose(nchw, nhwc, atol=1e-4)

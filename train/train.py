@@ -13,6 +13,7 @@ import math
 import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -65,14 +66,68 @@ def load_or_make(spec, seeds: list[int], length: int, cache: Path | None, desc: 
     return seqs
 
 
+@dataclass(frozen=True)
+class StepOptions:
+    """How a training step runs; each measured on its own in tiwm.train.step_bench (docs/demo-model.md).
+    None of them changes what is computed, only how fast: the losses agree within bf16's rounding."""
+
+    channels_last: bool = True  # the model and its input in NHWC: oneDNN's convolutions want it
+    fused_adamw: bool = True  # one fused AdamW kernel over all parameters instead of a loop of ops
+    mirror_uint8: bool = True  # mirror the uint8 frames, then scale once in place (a quarter of the bytes)
+    no_mmap: bool = True  # glibc keeps the large activations on its heap: no page faults each step
+
+    @classmethod
+    def baseline(cls) -> StepOptions:
+        return cls(False, False, False, False)
+
+
+M_MMAP_MAX = -4  # glibc mallopt(3)
+GLIBC_MMAP_MAX_DEFAULT = 65536
+
+
+def set_mmap(enabled: bool) -> None:
+    """glibc's mmap threshold for large blocks (MALLOC_MMAP_MAX_, set from inside the process)."""
+    import ctypes
+
+    try:
+        ctypes.CDLL(None).mallopt(M_MMAP_MAX, GLIBC_MMAP_MAX_DEFAULT if enabled else 0)
+    except (OSError, AttributeError):  # not glibc: nothing to tune
+        pass
+
+
 def as_float(frames: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(frames).float() / 255.0
+
+
+def make_batch(data: RasterSequences, idx, frames: int, augment: bool, gen: torch.Generator, opts: StepOptions):
+    """(bev [B, T, C, H, W] float in 0..1, future [B, W, P, 2], valid [B, W]) for sequences idx."""
+    fut = torch.from_numpy(data.futures[idx, frames - 1 :])
+    valid = torch.from_numpy(data.valid[idx, frames - 1 :])
+    if opts.mirror_uint8:
+        raw = torch.from_numpy(data.frames[idx])
+        if augment:
+            raw, fut = _augment_mirror(raw, fut, gen)
+        bev = raw.float().div_(255.0)
+    else:
+        bev = as_float(data.frames[idx])
+        if augment:
+            bev, fut = _augment_mirror(bev, fut, gen)
+    return bev, fut, valid
+
+
+def _model_layout(model: TIWM, x: torch.Tensor) -> torch.Tensor:
+    """x in the memory format the encoder's first convolution was put in."""
+    conv = next(p for p in model.encoder.parameters() if p.dim() == 4)
+    if conv.is_contiguous(memory_format=torch.channels_last) and not conv.is_contiguous():
+        return x.contiguous(memory_format=torch.channels_last)
+    return x
 
 
 def windows_forward(model: TIWM, bev: torch.Tensor, frames: int, return_all: bool = False):
     """bev [B, T, C, H, W] -> trajectories of every window [B, T-F+1, P, 2] (each frame encoded once)."""
     b, t = bev.shape[:2]
-    tokens = model.encoder(bev.flatten(0, 1)).view(b, t, model.spec.tokens.count, model.spec.tokens.dim)
+    x = _model_layout(model, bev.flatten(0, 1))
+    tokens = model.encoder(x).view(b, t, model.spec.tokens.count, model.spec.tokens.dim)
     wins = torch.stack([tokens[:, k - frames + 1 : k + 1] for k in range(frames - 1, t)], dim=1)  # [B, W, F, N, D]
     out = model.planner.forward_all(wins.flatten(0, 1))
     traj = out["trajectory"].view(b, t - frames + 1, -1, 2)
@@ -142,6 +197,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ddp", type=int, default=1, help="data-parallel processes (torch.distributed, gloo/nccl)")
     p.add_argument("--threads", type=int, default=0, help="torch threads per process (0: cores / processes)")
     p.add_argument("--max-minutes", type=float, help="stop (and checkpoint) after this wall time")
+    p.add_argument(
+        "--no-speedups", action="store_true", help="the step as before the measured speed-ups (NCHW, unfused AdamW)"
+    )
     return p
 
 
@@ -149,6 +207,24 @@ def _setup_ddp(rank: int, world: int) -> None:
     os.environ.setdefault("MASTER_ADDR", "127.0.0.1")
     os.environ.setdefault("MASTER_PORT", "29511")
     dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo", rank=rank, world_size=world)
+
+
+def train_step(model: TIWM, opt, batch, autocast: bool, intent_weight: float = 0.0) -> torch.Tensor:
+    """One optimizer step on (bev, future, valid); the loss before it."""
+    bev, fut, valid = batch
+    f = model.spec.history.frames
+    model.train()
+    with torch.autocast(bev.device.type, dtype=torch.bfloat16, enabled=autocast):
+        traj, out, tokens = windows_forward(model, bev, f, return_all=True)
+    loss = trajectory_loss(traj.float()[valid], fut[valid])
+    if intent_weight > 0 and tokens.shape[1] > f:
+        intent = out["intent"].view(traj.shape[0], traj.shape[1], *out["intent"].shape[1:])[:, :-1]
+        loss = loss + intent_alignment_loss(intent.float(), tokens[:, f:].float().detach(), intent_weight)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+    opt.step()
+    return loss
 
 
 def train(args, rank: int = 0, world: int = 1) -> dict:
@@ -164,8 +240,14 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
     spec = preset(args.spec)
     args.out.mkdir(parents=True, exist_ok=True)
     last = args.out / "last.pt"
+    opts = StepOptions.baseline() if args.no_speedups else StepOptions()
+    set_mmap(not opts.no_mmap)
     model = TIWM(spec, ModelConfig()).to(device)
-    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    if opts.channels_last:
+        model = model.to(memory_format=torch.channels_last)
+    opt = torch.optim.AdamW(
+        model.parameters(), lr=args.lr, weight_decay=args.weight_decay, fused=opts.fused_adamw or None
+    )
     step, history, args.init_training = 0, [], None
     if args.init:
         init_model, init_meta = load_checkpoint(args.init, spec)
@@ -212,25 +294,10 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
     bar = Progress(total=args.steps, initial=step, desc="tiwm-train", enabled=rank == 0)
     while step < args.steps:
         idx = rng.choice(shard, size=args.batch, replace=False)
-        bev = as_float(data.frames[idx])
-        fut = torch.from_numpy(data.futures[idx, f - 1 :])
-        valid = torch.from_numpy(data.valid[idx, f - 1 :])
-        if args.augment:
-            bev, fut = _augment_mirror(bev, fut, gen)
-        bev, fut, valid = bev.to(device), fut.to(device), valid.to(device)
+        batch = [t.to(device) for t in make_batch(data, idx, f, args.augment, gen, opts)]
         for g in opt.param_groups:
             g["lr"] = args.lr * sched(step)
-        net.train()
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
-            traj, out, tokens = windows_forward(model if world == 1 else net.module, bev, f, return_all=True)  # type: ignore[arg-type]
-        loss = trajectory_loss(traj.float()[valid], fut[valid])
-        if args.intent_loss > 0 and tokens.shape[1] > f:
-            intent = out["intent"].view(traj.shape[0], traj.shape[1], *out["intent"].shape[1:])[:, :-1]
-            loss = loss + intent_alignment_loss(intent.float(), tokens[:, f:].float().detach(), args.intent_loss)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
-        opt.step()
+        loss = train_step(model if world == 1 else net.module, opt, batch, autocast, args.intent_loss)  # type: ignore[arg-type]
         step += 1
         if rank == 0 and (step % args.val_every == 0 or step == args.steps):
             val_ade = evaluate_model(model, val, device, autocast)["ade_m"]
