@@ -21,9 +21,10 @@ def test_demo_plans_every_scene_after_warm_up_and_the_monitor_decodes_them(fp32_
     lines = {
         line.split(" {", 1)[0]: json.loads("{" + line.split(" {", 1)[1])
         for line in out.splitlines()
-        if line.startswith(("tiwm-runtime: counters", "tiwm-canmon: summary"))
+        if line.startswith(("tiwm-runtime: counters {", "tiwm-canmon: summary {"))
     }
     counters, monitor = lines["tiwm-runtime: counters"], lines["tiwm-canmon: summary"]
+    assert "tiwm-runtime: counters reconcile: every scene and every plan in exactly one bucket" in out
     assert counters["received"] == 80 and counters["planned"] == 80 - 15 and counters["rejected"] == 0
     assert monitor["plans"] == counters["plans_sent"] == 65 and monitor["errors"] == {}
     assert monitor["lost_frames"] == 0 and monitor["heartbeats"] > 0

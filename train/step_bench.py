@@ -49,7 +49,7 @@ def run_variant(opts: StepOptions, data, batches: list, warmup: int, autocast: b
     torch.manual_seed(SEED)
     model = TIWM(preset(DEFAULT_PRESET), ModelConfig())
     if opts.channels_last:
-        model = model.to(memory_format=torch.channels_last)
+        model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # torch's stubs omit it
     opt = torch.optim.AdamW(model.parameters(), lr=5e-4, weight_decay=1e-4, fused=opts.fused_adamw or None)
     frames = model.spec.history.frames
     times, losses = [], []

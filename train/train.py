@@ -244,7 +244,7 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
     set_mmap(not opts.no_mmap)
     model = TIWM(spec, ModelConfig()).to(device)
     if opts.channels_last:
-        model = model.to(memory_format=torch.channels_last)
+        model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # torch's stubs omit it
     opt = torch.optim.AdamW(
         model.parameters(), lr=args.lr, weight_decay=args.weight_decay, fused=opts.fused_adamw or None
     )
