@@ -21,6 +21,7 @@ from tiwm.io.bundle.signing import verify_signature
 from tiwm.io.can.bus import CanSender, add_can_args, bus_kwargs, command_gate, open_bus
 from tiwm.io.can.protocol import Heartbeat, Protocol
 from tiwm.io.host.process import named, normal_scheduling, realtime, stop_event
+from tiwm.io.host.supervisor import Supervisor
 from tiwm.io.zenoh.transport import (
     BoundedSubscriber,
     Keys,
@@ -302,8 +303,18 @@ def _open(args, log, parts: Parts) -> Runtime:
         limits=limits,
         max_scene_age_s=max_age,
     )
+    supervisor = Supervisor()  # systemd's READY, watchdog and STOPPING where NOTIFY_SOCKET is set
     parts.runtime = Runtime(
-        model, sender, proto, config, scenes=scenes, publish=publish, maps=maps, heartbeat=heartbeat, log=log
+        model,
+        sender,
+        proto,
+        config,
+        scenes=scenes,
+        publish=publish,
+        maps=maps,
+        heartbeat=heartbeat,
+        supervisor=supervisor,
+        log=log,
     )
     sender.start(bus)
     log(f"tiwm-runtime: {model.describe()}")

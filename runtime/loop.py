@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tiwm.io.can.protocol import Heartbeat, Protocol
+from tiwm.io.host.supervisor import Supervisor
 from tiwm.io.plan import EngineKind, Plan, Precision, State, Status
 from tiwm.io.scene.raster import Rasterizer
 from tiwm.io.scene.schema import Header, Pose, Scene, SceneError, decode_scene, points_to_bytes
@@ -92,8 +93,9 @@ class Stopwatch:
 
 class Runtime:
     """One tick per scene from `scenes`, to `sender` (CAN) and `publish` (plan and status), with maps
-    from `maps`; `heartbeat` is what the sender's heartbeat carries, kept current here. The seams'
-    faces are in tiwm.runtime.seams."""
+    from `maps`; `heartbeat` is what the sender's heartbeat carries, kept current here; `supervisor`
+    hears READY, the watchdog's beats and STOPPING (tiwm.io.host.supervisor). The seams' faces are in
+    tiwm.runtime.seams."""
 
     def __init__(
         self,
@@ -106,10 +108,12 @@ class Runtime:
         publish: Outputs,
         maps: MapSource,
         heartbeat: Heartbeat,
+        supervisor: Supervisor | None = None,
         log=print,
     ):
         self.model, self.sender, self.proto, self.cfg = model, sender, protocol, config
         self.sub, self.publish, self.maps, self.heartbeat = scenes, publish, maps, heartbeat
+        self.supervisor = supervisor or Supervisor(supervised=False)  # systemd's notifications; none by default
         self.spec = model.spec
         self.log = log
         self.bundle_hash = model.bundle.short_hash
@@ -401,12 +405,18 @@ class Runtime:
         self._on(Event.WARMED_UP)
 
     def run(self, stop: threading.Event) -> None:
+        """Warm up, tell the supervisor (systemd) we are ready, then one tick per scene; the supervisor's
+        watchdog is fed from here, between ticks, so a tick that never ends stops feeding it."""
         self.warm_up(stop)
+        self.supervisor.ready(f"warm: {self.model.describe()}")
         while not stop.is_set():
             now = time.monotonic()
-            last = self.stream.last_accept_s  # the watchdog starts with the first accepted scene
+            self.supervisor.beat(now)
+            last = self.stream.last_accept_s  # the stream's watchdog starts with the first accepted scene
             watchdog_s = STALE_PERIODS * self.expected_period_s
-            deadline = self._next_status if last is None else min(self._next_status, last + watchdog_s)
+            deadline = min(self._next_status, self.supervisor.next_beat())
+            if last is not None:
+                deadline = min(deadline, last + watchdog_s)
             item = self.sub.get(timeout=max(0.0, deadline - now))
             if item is not None:
                 self.tick(*item)
@@ -426,6 +436,7 @@ class Runtime:
     def close(self) -> None:
         """STOPPED on the status topic (the heartbeat says it too); the inputs and outputs
         belong to whoever handed them in."""
+        self.supervisor.stopping()
         self._on(Event.STOPPED)
         self.publish_status()
         gc.enable()

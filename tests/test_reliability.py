@@ -362,7 +362,7 @@ def test_live_runtime_under_bad_traffic_from_a_second_publisher_process(fp32_bun
     stream plays: the runtime stays bound to the valid stream, whose every scene is planned."""
     r = _run_driver("bad_traffic_driver", fp32_bundle, tmp_path)
     bad, c, rejected = r["bad_publisher"], r["counters"], r["rejected"]
-    assert bad["rc"] == 0 and r["valid_publisher"]["rc"] == 0 and r["runtime_rc"] == 0, r
+    assert r["active"] and bad["rc"] == 0 and r["valid_publisher"]["rc"] == 0 and r["runtime_rc"] == 0, r
     sent_bad = sum(bad["sent"].values()) + bad["flood"]
     assert {"msgpack", "size", "nonfinite", "range", "version", "map_unavailable"} <= set(bad["sent"])
     # nothing lost on the way: every payload either publisher put reached the runtime

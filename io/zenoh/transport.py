@@ -137,6 +137,10 @@ def make_config(
             conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
         if config_file is None or scouting:
             conf.insert_json5("scouting/multicast/enabled", "true" if scouting else "false")
+        if config_file is None:
+            # Zenoh's shared memory needs POSIX shm segments that a non-root service user may not
+            # create (EPERM at session open under systemd's User=); our traffic goes over TCP anyway.
+            conf.insert_json5("transport/shared_memory/enabled", "false")
         if config_file is None and mode != "router":
             # reconnect quickly after a router restart (zenoh's default backs off to 4 s)
             conf.insert_json5("connect/retry", json.dumps(RECONNECT))

@@ -83,7 +83,8 @@ def main() -> None:
             "--wait",
             "10",
         )
-        wait_for(lambda: len(valid_seqs) >= 20, 30)  # the bad publisher joins once the runtime is ACTIVE
+        # the bad publisher joins once the runtime is ACTIVE on the valid stream (a slow machine warms up longer)
+        result["active"] = wait_for(lambda: "ACTIVE" in states and len(valid_seqs) >= 20, 60)
         bad = spawn(sys.executable, str(Path(__file__).parent / "bad_publisher.py"), ep, str(BAD_SECONDS))
         rc, bad_out, bad_err = finish(bad, BAD_SECONDS + 60)
         result["bad_publisher"] = {"rc": rc, "stderr": bad_err[-2000:], **(json.loads(bad_out) if rc == 0 else {})}
