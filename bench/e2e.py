@@ -1,8 +1,11 @@
 """End-to-end harness: a real tiwm-router and tiwm-runtime in their own processes; this process
-puts scenes on Zenoh and receives the runtime's CAN frames on udp_multicast, so each plan's
-latency runs from the Zenoh put of its scene to the arrival of its last CAN frame here: the
-kernel's receive timestamp of the commit frame (SO_TIMESTAMPNS), so that this process's own
-decoding, slower than the wire, is not counted.
+puts scenes on Zenoh and receives the runtime's CAN frames on udp_multicast. Three figures per plan:
+- the compute path, from the Zenoh put of its scene to its last frame handed to the bus driver (and
+  to the first control target made from it), stamped by the runtime's sender;
+- the bus time that a real bus adds to that, from the DBC and the bit rates with stuffing bounds
+  (udp_multicast has none: tiwm.io.can.load);
+- end to end, to the arrival of its last CAN frame here: the kernel's receive timestamp of the
+  commit frame (SO_TIMESTAMPNS), so that this process's own decoding is not counted.
 
 udp_multicast must never leave the machine: run this inside a private network namespace
 (`python -m tiwm.bench.e2e` re-executes itself under `unshare -n` when it can).
@@ -26,6 +29,7 @@ from pathlib import Path
 import can
 import numpy as np
 
+from tiwm.io.can.load import plan_bus_time_ms
 from tiwm.io.can.receiver import PlanReceiver
 from tiwm.io.host import netns
 from tiwm.io.host.netns import wait_listening
@@ -192,6 +196,7 @@ def run(
                 sc.header.capture_time_ns = base_ns + round(i * 1e9 / rate_hz)
             payloads = [encode(sc) for sc in scenes]
             cpu0, t0 = _cpu_seconds(runtime.pid), time.monotonic() + (base_ns - time.time_ns()) / 1e9
+            harness0 = time.process_time()
             view_cpu0 = _cpu_seconds(view.pid) if view else 0.0
             threads0 = _thread_cpu_seconds(runtime.pid)
             for i, payload in enumerate(payloads):
@@ -207,6 +212,7 @@ def run(
                 if progress:
                     progress(1)
             time.sleep(1.0)
+            harness1 = time.process_time()
             cpu1 = _cpu_seconds(runtime.pid)
             view_cpu1 = _cpu_seconds(view.pid) if view else 0.0
             threads1 = _thread_cpu_seconds(runtime.pid)
@@ -234,6 +240,17 @@ def run(
         shutil.rmtree(tmp, ignore_errors=True)
     e2e = {seq: (arrivals[seq] - puts[seq]) / 1e6 for seq in arrivals if seq in puts}
     records = stats.get("records", [])
+    # the compute path: the scene's put to its plan's last frame handed to the bus driver, and to the
+    # first control target made from it (the runtime stamps both, on this machine's wall clock)
+    scene_of = {r["plan_seq"]: r["scene_seq"] for r in records}
+    handed, control = {}, {}
+    for s in stats.get("sends", []):
+        seq = scene_of.get(s["plan_seq"])
+        if seq in puts:
+            handed[seq] = (s["handed_ns"] - puts[seq]) / 1e6
+            if s["control_ns"]:
+                control[seq] = (s["control_ns"] - puts[seq]) / 1e6
+    fd = "--fd" in runtime_args
     planned = stats.get("counters", {}).get("planned", 0)
     minutes: dict[int, list[float]] = {}
     for seq, ms in e2e.items():
@@ -261,6 +278,10 @@ def run(
         "agents_in_scenes": {"min": min(agents_seen), "max": max(agents_seen)},
         "map_polygons_in_map": len(world.features),
         "plans_received": len(e2e),
+        "fd": fd,
+        "compute_path_ms": percentiles(handed.values()),
+        "control_path_ms": percentiles(control.values()),
+        "bus_time_ms": plan_bus_time_ms(fd),
         "end_to_end_ms": percentiles(e2e.values()),
         "runtime_latency_ms": percentiles(r["latency_ms"] for r in records),
         "stages_ms": {
@@ -276,6 +297,7 @@ def run(
         "peak_rss_mb": status.get("VmHWM", 0) / 2**20,
         "cpu_ms_per_tick": (cpu1 - cpu0) * 1e3 / max(1, count),
         "viewer_cpu_ms_per_tick": (view_cpu1 - view_cpu0) * 1e3 / max(1, count) if viewer else None,
+        "harness_cpu_ms_per_tick": (harness1 - harness0) * 1e3 / max(1, count),
         "cpu_ms_per_tick_by_thread": dict(
             sorted(
                 ((k, round((v - threads0.get(k, 0.0)) * 1e3 / max(1, count), 2)) for k, v in threads1.items()),
@@ -290,6 +312,7 @@ def run(
         "planned": planned,
         "runtime_stderr": err[-2000:],
         "e2e_samples_ms": [round(v, 3) for v in e2e.values()],
+        "compute_path_samples_ms": [round(v, 3) for v in handed.values()],
     }
 
 

@@ -92,17 +92,34 @@ def markdown(r: dict) -> str:
                 )
         for label, key in (
             ("arrival to plan ready", "runtime_latency_ms"),
-            ("Zenoh put to last CAN frame (other process)", "end_to_end_ms"),
+            ("compute path: Zenoh put to last frame handed to the CAN driver", "compute_path_ms"),
+            ("Zenoh put to the first control target from the plan", "control_path_ms"),
+            ("Zenoh put to last CAN frame received (other process, udp_multicast)", "end_to_end_ms"),
         ):
-            v = main[key]
-            lines.append(
-                f"| **{label}** | {_f(v['p50'])} | {_f(v['p90'])} | {_f(v['p99'])} | {_f(v['p99.9'])} | "
-                f"{_f(v['max'])} |"
-            )
+            v = main.get(key, {})
+            if v.get("n"):
+                lines.append(
+                    f"| **{label}** | {_f(v['p50'])} | {_f(v['p90'])} | {_f(v['p99'])} | {_f(v['p99.9'])} | "
+                    f"{_f(v['max'])} |"
+                )
+        lines += ["", "**Bus time of one plan**, which a real bus adds to the compute path (tiwm.io.can.load):"]
+        for name, run in (("classic", main), ("CAN FD", r["end_to_end"].get("main-fd"))):
+            if run and "bus_time_ms" in run:
+                b = run["bus_time_ms"]
+                rate = "500 kbit/s arbitration, 2 Mbit/s data" if run.get("fd") else "500 kbit/s"
+                cp = run["compute_path_ms"]
+                lines.append(
+                    f"- {name} ({rate}): {b['frames']} frames, {b['min_ms']:.1f} ms unstuffed to {b['max_ms']:.1f} ms "
+                    f"with worst-case stuffing; compute path p50 / p99 {_f(cp.get('p50'))} / {_f(cp.get('p99'))} ms "
+                    f"over {cp.get('n', 0)} plans, so the last frame is on a real bus by p50 "
+                    f"{_f((cp.get('p50') or 0) + b['min_ms'])}-{_f((cp.get('p50') or 0) + b['max_ms'])} ms."
+                )
         lines += [
             "",
             f"Deadline misses: {main['deadline_misses']} of {main['planned']} against "
             f"{main['budget_ms']:g} ms; peak RSS {main['peak_rss_mb']:.0f} MB; "
+            f"harness CPU {main.get('harness_cpu_ms_per_tick', 0):.1f} ms per tick (the scene publisher and the "
+            "CAN receiver, on the same 2 cores); "
             f"CPU {main['cpu_ms_per_tick']:.1f} ms per tick ("
             + ", ".join(f"{k} {v:.1f}" for k, v in main.get("cpu_ms_per_tick_by_thread", {}).items() if v >= 0.05)
             + f"); CAN errors {main['can_errors'] or 'none'}.",

@@ -343,6 +343,7 @@ def run_suite(args) -> int:
     quick = args.quick
     rounds = args.rounds or (10 if quick else 300)
     seconds = args.seconds or (5.0 if quick else 30.0)
+    main_seconds = args.main_seconds or (5.0 if quick else 300.0)  # 3,000 plans: p99 on 30 samples
     args.out.mkdir(parents=True, exist_ok=True)
     for needed in (args.fp32, args.int8):
         if not (needed / "manifest.json").is_file():
@@ -395,8 +396,22 @@ def run_suite(args) -> int:
         result["notes"]["end_to_end"] = f"skipped: {why}"
     else:
         engine_args = ("--engine", args.engine)
-        runs = [("main", dict(rate_hz=10.0, seconds=seconds, agents=64, map_polygons=300, runtime_args=engine_args))]
-        if not quick:  # with real-time scheduling; the CPU EP with and without spinning; as deployed
+        runs = [
+            ("main", dict(rate_hz=10.0, seconds=main_seconds, agents=64, map_polygons=300, runtime_args=engine_args))
+        ]
+        if not quick:  # the FD set; with real-time scheduling; the CPU EP with and without spinning; as deployed
+            runs += [
+                (
+                    "main-fd",
+                    dict(
+                        rate_hz=10.0,
+                        seconds=main_seconds,
+                        agents=64,
+                        map_polygons=300,
+                        runtime_args=(*engine_args, "--fd"),
+                    ),
+                )
+            ]
             runs += [
                 (
                     "main-realtime",
@@ -484,7 +499,7 @@ def run_suite(args) -> int:
         main_run = result["end_to_end"]["main"]
         scaling: dict[str, dict] = {"agents": {}, "map_polygons": {}, "rate_hz": {}}
         for name, r in result["end_to_end"].items():
-            if name in ("main-realtime", "main-cpu", "main-cpu-spin", "main-viewer", "can-outage"):
+            if name in ("main-fd", "main-realtime", "main-cpu", "main-cpu-spin", "main-viewer", "can-outage"):
                 continue
             if name == "main":
                 scaling["agents"][64] = scaling["map_polygons"][300] = scaling["rate_hz"][10.0] = r["end_to_end_ms"]
@@ -535,11 +550,14 @@ def run_soak(args) -> int:
     return 0
 
 
-GOALS = {  # issue 14: the product must be the fastest way to run TIWM on this machine
-    "end_to_end_p99_ms": ("<=", 12.0),
-    "end_to_end_p50_ms": ("<=", 8.0),
+GOALS = {
+    # the compute path, Zenoh put to the last frame handed to the CAN driver (a real bus adds its bus
+    # time, reported beside it; end to end through udp_multicast stays a figure, not a goal)
+    "compute_path_p50_ms": ("<=", 6.0),
+    "compute_path_p99_ms": ("<=", 9.0),
     "speedup_vs_torch_full_p50": (">=", 20.0),
-    "in_loop_inference_vs_alone_p50": ("<=", 1.15),
+    "tick_vs_bare_openvino_p50": ("<=", 0.85),  # the product's tick against bare OpenVINO on the same files
+    "in_loop_inference_vs_alone_p50": ("<=", 1.1),
     "encoder_share_of_int8_matmul": (">=", 0.40),
 }
 
@@ -549,9 +567,11 @@ def goals(result: dict, main_run: dict) -> dict:
     product = result["variants"][result["product"]]
     stages = main_run["stages_ms"]
     in_loop = (stages["encode"].get("p50", 0) + stages["plan"].get("p50", 0)) if stages["encode"].get("n") else None
+    bare = [v["p50"] for k, v in result["variants"].items() if k.startswith("bare-openvino")]
     values = {
-        "end_to_end_p99_ms": main_run["end_to_end_ms"].get("p99"),
-        "end_to_end_p50_ms": main_run["end_to_end_ms"].get("p50"),
+        "compute_path_p50_ms": main_run.get("compute_path_ms", {}).get("p50"),
+        "compute_path_p99_ms": main_run.get("compute_path_ms", {}).get("p99"),
+        "tick_vs_bare_openvino_p50": product["p50"] / min(bare) if bare else None,
         "speedup_vs_torch_full_p50": product.get("speedup_vs_torch_full_p50"),
         "in_loop_inference_vs_alone_p50": in_loop / product["p50"] if in_loop else None,
         "encoder_share_of_int8_matmul": result["efficiency"]["encoders"].get(result["product"], {}).get("efficiency"),
@@ -604,6 +624,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="a smoke run in well under 90 s")
     p.add_argument("--rounds", type=int, default=None, help="interleaved rounds per variant")
     p.add_argument("--seconds", type=float, default=None, help="end-to-end run length at 10 Hz (s)")
+    p.add_argument(
+        "--main-seconds", type=float, default=None, help="the main runs' length, classic and FD (default 300 s)"
+    )
     p.add_argument("--soak", type=float, default=0.0, metavar="MIN", help="also soak N minutes at 10 Hz")
     p.add_argument("--soak-only", action="store_true", help="run only the soak (the hour run: --soak 60 --soak-only)")
     p.add_argument(

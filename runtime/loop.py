@@ -47,6 +47,8 @@ DROP_EMA_ALPHA = 0.1
 STATUS_PERIOD_S = 0.1
 RATE_LIMIT_SHARE = 0.9  # scenes closer than 0.9 / max_rate to the last encoded one are not encoded
 QUEUE_CAPACITY = 8  # scenes waiting per source queue of the subscriber
+HANDOVER_WAIT_S = 0.05  # the most the loop waits for a plan's frames to reach the bus driver (a classic
+#                        plan on a real 500 kbit/s bus takes about 20 ms) before it publishes anyway
 
 
 @dataclass
@@ -365,6 +367,7 @@ class Runtime:
         sw.lap("pack")
         age_at_ready_s = (time.time_ns() - h.capture_time_ns) / 1e9  # capture to now by the wall clocks
         self.sender.submit(plan, frames, ready_ns / 1e9, age_at_ready_s)
+        self.sender.wait_handed(HANDOVER_WAIT_S)  # the sender sends with the interpreter to itself
         sw.lap("send")
         c.planned += 1
         c.late += late

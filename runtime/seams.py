@@ -49,7 +49,8 @@ class Outputs(Protocol):
 
 
 class Sender(Protocol):
-    """The CAN side (tiwm.io.can.bus.CanSender): never blocks the loop."""
+    """The CAN side (tiwm.io.can.bus.CanSender): submit() never blocks the loop; wait_handed() does, boundedly,
+    while the plan's frames go to the bus driver."""
 
     @property
     def stats(self) -> SenderStats: ...
@@ -61,6 +62,8 @@ class Sender(Protocol):
     def last_control(self) -> dict: ...
 
     def submit(self, plan: Plan, frames: list[Frame], ready_monotonic: float, age_at_ready_s: float = 0.0) -> None: ...
+
+    def wait_handed(self, timeout_s: float) -> bool: ...
 
     def withdraw(self) -> None: ...
 

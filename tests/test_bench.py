@@ -72,14 +72,19 @@ def test_quick_run_writes_valid_json_with_every_variant(int8_bundle, tmp_path):
         }
         assert main["can_errors"] == {} and (tmp_path / "stages.png").is_file()
         assert set(r["goals"]) == {
-            "end_to_end_p99_ms",
-            "end_to_end_p50_ms",
+            "compute_path_p50_ms",
+            "compute_path_p99_ms",
             "speedup_vs_torch_full_p50",
+            "tick_vs_bare_openvino_p50",
             "in_loop_inference_vs_alone_p50",
             "encoder_share_of_int8_matmul",
         }
-        for g in r["goals"].values():  # each measured, met or missed by a stated distance
-            assert g["value"] is not None and (g["met"] or g["distance"] > 0)
+        for name, g in r["goals"].items():  # each measured, met or missed by a stated distance
+            if name == "tick_vs_bare_openvino_p50" and not have_ov:
+                continue  # no peer to compare against
+            assert g["value"] is not None and (g["met"] or g["distance"] > 0), name
+        assert main["compute_path_ms"]["n"] > 0 and main["compute_path_ms"]["p50"] > 0
+        assert main["bus_time_ms"]["frames"] == 83 and main["bus_time_ms"]["min_ms"] > 18
         assert main["engine"].startswith("engine openvino" if have_ov else "engine cpu")
     else:
         assert "end_to_end" in r["notes"]

@@ -16,7 +16,7 @@ import pytest
 
 from tiwm.io.can.bus import CanSender, bus_kwargs, command_gate, open_bus
 from tiwm.io.can.e2e import COUNTER_MODULO
-from tiwm.io.can.load import bus_load
+from tiwm.io.can.load import bus_load, plan_bus_time_ms
 from tiwm.io.can.protocol import MESSAGE_SETS, Heartbeat, Protocol, dbc_path, plan_crc
 from tiwm.io.can.receiver import PlanReceiver
 from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
@@ -196,6 +196,15 @@ def test_bus_load_figures():
     fd = bus_load(True, 10)
     assert classic["frames_per_plan"] == 83 and fd["frames_per_plan"] == 8
     assert 0.15 < classic["load"] < 0.3 and fd["load"] < classic["load"] / 4
+
+
+def test_a_plans_bus_time_between_no_stuffing_and_the_worst():
+    """Classic: 83 frames of 8 bytes, 111 bits each unstuffed (18.4 ms at 500 kbit/s), 135 at worst
+    (Davis et al.: 8n + 47 + floor((34 + 8n - 1) / 4)); FD at 500 k / 2 M between 2.3 and 2.8 ms."""
+    classic, fd = plan_bus_time_ms(False), plan_bus_time_ms(True)
+    assert classic["frames"] == 83 and classic["min_ms"] == pytest.approx(83 * 111 / 500)
+    assert classic["max_ms"] == pytest.approx(83 * 135 / 500)
+    assert fd["frames"] == 8 and 2.2 < fd["min_ms"] < fd["max_ms"] < 2.9
 
 
 class _FlakyBus(can.BusABC):
@@ -603,3 +612,24 @@ def test_compiled_packing_is_byte_identical_with_cantools(fd):
 
         e2e_p11_protect(ref, proto.data_id[name], increment_counter=False)
         assert f.data == bytes(ref)
+
+
+def test_wait_handed_returns_once_the_plan_is_on_the_bus_driver():
+    """The loop's wait: back as soon as the sender has handed every frame over (or dropped the plan),
+    and never longer than its timeout when the bus is slow."""
+    bus = _RecordingBus(delay_s=0.002)  # 2 ms a frame: a classic plan takes over 100 ms
+    proto = Protocol(False)
+    sender = CanSender(proto, lambda: bus, _status(), _gate(proto))
+    sender.start()
+    time.sleep(0.05)
+    plan = Plan(0, 0, 1_767_225_600_000_000_000, "OK", _plan(seed=1).points, 0.1, 5.0)
+    sender.submit(plan, proto.pack_plan(plan), time.monotonic())
+    assert not sender.wait_handed(0.01)  # still sending: the wait gave up
+    assert sender.wait_handed(2.0)
+    header = proto.msgs[proto.roles["header"]].frame_id
+    commit = proto.msgs[proto.roles["commit"]].frame_id
+    ids = [m.arbitration_id for m, _ in bus.handed]
+    assert header in ids and commit in ids and sender.stats.plans_sent == 1
+    sender.withdraw()
+    assert sender.wait_handed(0.0)  # nothing in flight
+    sender.stop()

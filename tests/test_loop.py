@@ -65,6 +65,9 @@ class FakeSender:
     def submit(self, plan, frames, ready, age_at_ready_s=0.0):
         self.plans.append((plan, frames))
 
+    def wait_handed(self, timeout_s):
+        return True  # handed at once: it keeps them
+
     def withdraw(self):
         self.withdrawn += 1
 

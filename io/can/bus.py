@@ -196,6 +196,7 @@ class CanSender:
         self._backoff = backoff_s[0]
         self._cond = threading.Condition()
         self._pending: _PendingPlan | None = None
+        self._in_flight = False  # a submitted plan not yet handed over (or dropped): wait_handed() waits on it
         self._latest: _PendingPlan | None = None  # the last plan sent: source of control targets
         self._stop = threading.Event()
         self._thread = threading.Thread(target=named(self._run, "tiwm-can-tx"), name="tiwm-can-tx", daemon=True)
@@ -218,7 +219,15 @@ class CanSender:
                 self.stats.plans_superseded += 1
             age = max(age_at_ready_s, plan.latency_ms / 1e3)
             self._pending = _PendingPlan(plan, frames, ready_monotonic, age)
-            self._cond.notify()
+            self._in_flight = True
+            self._cond.notify_all()
+
+    def wait_handed(self, timeout_s: float) -> bool:
+        """Block until the plan submitted last has been handed to the bus driver (or refused, expired,
+        withdrawn), at most timeout_s. The loop calls it before its Zenoh publishing, so that the sender
+        thread has the interpreter to itself while it sends the plan's frames."""
+        with self._cond:
+            return self._cond.wait_for(lambda: not self._in_flight, timeout_s)
 
     def withdraw(self) -> None:
         """Stop control targets from the latest plan, and drop (and count) one not yet sent: the
@@ -228,6 +237,8 @@ class CanSender:
             if self._pending is not None:
                 self.stats.plans_withdrawn += 1
                 self._pending = None
+            self._in_flight = False
+            self._cond.notify_all()
 
     def stop(self, final_status: bool = True) -> None:
         self._stop.set()
@@ -365,8 +376,13 @@ class CanSender:
                     self._cond.wait(timeout)
                 pending, self._pending = self._pending, None
             try:
-                if pending is not None and self._send_plan(pending):
-                    next_control = max(time.monotonic(), last_control + min_gap)  # its target, at once or soon
+                if pending is not None:
+                    sent = self._send_plan(pending)
+                    with self._cond:
+                        self._in_flight = self._pending is not None  # a newer plan came meanwhile
+                        self._cond.notify_all()
+                    if sent:
+                        next_control = max(time.monotonic(), last_control + min_gap)  # its target, at once or soon
                 now = time.monotonic()
                 if now >= next_heartbeat:
                     self._send_heartbeat()
