@@ -66,3 +66,131 @@ def draw_run(run_dir: Path, out_png: Path) -> None:
     label = f"{result['name']}  CLS {result['score'] * 100:.0f}  t={t_mark:.1f} s"
     cv2.putText(img, label, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.imwrite(str(out_png), img)
+
+
+SHORT = {  # the metrics' columns
+    "no_ego_at_fault_collisions": "no at-fault collision",
+    "drivable_area_compliance": "drivable area",
+    "ego_is_making_progress": "making progress",
+    "driving_direction_compliance": "direction",
+    "ego_progress_along_expert_route": "progress",
+    "time_to_collision_within_bound": "TTC",
+    "speed_limit_compliance": "speed limit",
+    "ego_is_comfortable": "comfortable",
+}
+
+
+def markdown(summary: dict) -> str:
+    """The summary's tables: each configuration's score (CLS x 100, nuPlan's scale) with its 95 %
+    bootstrap interval, each metric's mean, collisions, minimal-risk manoeuvres and the runtime's states."""
+    configs = {k: v for k, v in sorted(summary["configurations"].items()) if "score" in v}
+    lines = [
+        f"| configuration | scenarios | CLS | 95 % CI | {' | '.join(SHORT.values())} | at-fault collisions | MRMs |",
+        "|---|" + "---|" * (len(SHORT) + 5),
+    ]
+    for name, g in configs.items():
+        lo, hi = g["score_ci95"]
+        metrics = " | ".join(f"{g['metrics'][m]:.2f}" for m in SHORT)
+        errors = f" ({g['errors']} failed to run)" if g["errors"] else ""
+        lines.append(
+            f"| {name} | {g['scenarios']}{errors} | **{g['score'] * 100:.1f}** | {lo * 100:.1f}-{hi * 100:.1f} | "
+            f"{metrics} | {g['at_fault_collisions']} | {g['mrm_events']} in {g['scenarios_with_mrm']} |"
+        )
+    log = summary.get("expert_log")
+    if log:
+        metrics = " | ".join(f"{log['metrics'][m]:.2f}" for m in SHORT)
+        lines.append(
+            f"| expert log (open loop, no vehicle model) | {log['scenarios']} | {log['score'] * 100:.1f} | "
+            f"| {metrics} | | |"
+        )
+    lines += [
+        "",
+        "| configuration | " + " | ".join(_situations(configs)) + " | runtime states (s) |",
+        "|---|" + "---|" * (len(_situations(configs)) + 1),
+    ]
+    for name, g in configs.items():
+        cells = [
+            f"{g['by_situation'][s]['score'] * 100:.1f} ({g['by_situation'][s]['n']})" if s in g["by_situation"] else ""
+            for s in _situations(configs)
+        ]
+        states = ", ".join(f"{k} {v:g}" for k, v in g["runtime_states_s"].items())
+        lines.append(f"| {name} | {' | '.join(cells)} | {states} |")
+    return "\n".join(lines) + "\n"
+
+
+def _situations(configs: dict) -> list[str]:
+    return sorted({s for g in configs.values() for s in g["by_situation"]})
+
+
+def main(argv: list[str] | None = None) -> int:
+    """python -m tiwm.sim.report SUMMARY.json [RUN_DIR OUT.png ...]: the tables, and pictures of runs."""
+    import sys
+
+    args = sys.argv[1:] if argv is None else argv
+    print(markdown(json.loads(Path(args[0]).read_text())))
+    for run_dir, png in zip(args[1::2], args[2::2]):
+        draw_run(Path(run_dir), Path(png))
+    return 0
+
+
+MULTIPLIER_CAUSE = {
+    "no_ego_at_fault_collisions": "model: an at-fault collision",
+    "drivable_area_compliance": "model: leaves the drivable area",
+    "ego_is_making_progress": "model: does not pull away (under 20 % of the expert's progress)",
+    "driving_direction_compliance": "model: drives against the lane",
+}
+LATE_SHARE = 0.1  # a run with more than a tenth of its plans over the budget
+
+
+def classify(result: dict, expert: dict | None) -> str | None:
+    """Why a runtime run failed a multiplier metric (None when it failed none), the first that holds:
+    the expert failed one of them too in the same scenario (the world or the vehicle model), minimal-risk stops
+    after plans the plan check flagged INVALID (the gate's side), plans over the budget (latency),
+    else the model's own plans."""
+    failed = [m for m in MULTIPLIER_CAUSE if result["metrics"][m] < 1.0]
+    if not failed:
+        return None
+    if expert is not None and any(expert["metrics"][m] < 1.0 for m in failed):
+        return "shared with the expert: the world or the vehicle model"
+    counters = result["planner"].get("counters") or {}
+    if result["mrm"] and counters.get("plans_invalid", 0):
+        return "plan check: INVALID plans ignored by the car, minimal-risk stops"
+    if counters.get("planned") and counters.get("late", 0) > LATE_SHARE * counters["planned"]:
+        return "latency: over a tenth of the plans late"
+    return MULTIPLIER_CAUSE[failed[0]]
+
+
+def failures(run_dir: Path, configuration: str = "runtime classic") -> dict:
+    """The runtime's failed runs in run_dir by cause, with what each cause is measured by: plans flagged
+    INVALID, minimal-risk stops, late plans and clamped control targets, in failed and passed runs."""
+    results = {json.loads(p.read_text())["name"]: json.loads(p.read_text()) for p in run_dir.glob("*/result.json")}
+    planner, cset = configuration.split()
+    out: dict = {"causes": {}, "runs": {}}
+    groups: dict[str, list[dict]] = {"failed": [], "passed": []}
+    for name, r in sorted(results.items()):
+        s = r["scenario"]
+        sensitivity = s["fault"] or s["extra_latency_s"] or s["slow_actuator"]
+        if s["planner"] != planner or s["fd"] != (cset == "FD") or sensitivity:
+            continue
+        expert = results.get(name.replace(f"-{planner}-", "-expert-"))
+        cause = classify(r, expert)
+        groups["passed" if cause is None else "failed"].append(r)
+        if cause is not None:
+            out["causes"][cause] = out["causes"].get(cause, 0) + 1
+            out["runs"][name] = {"cause": cause, "score": r["score"]}
+    for key, runs in groups.items():
+        c = [r["planner"].get("counters") or {} for r in runs]
+        planned = sum(x.get("planned", 0) for x in c) or 1
+        controls = sum(x.get("controls_sent", 0) for x in c) or 1
+        out[key] = {
+            "runs": len(runs),
+            "invalid_share": sum(x.get("plans_invalid", 0) for x in c) / planned,
+            "late_share": sum(x.get("late", 0) for x in c) / planned,
+            "clamped_share": sum(x.get("controls_clamped", 0) for x in c) / controls,
+            "mrm_per_run": sum(len(r["mrm"]) for r in runs) / max(1, len(runs)),
+        }
+    return out
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -16,6 +16,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -60,14 +61,20 @@ def run_all(
     baseline_workers: int = 4,
     runtime_args: tuple[str, ...] = (),
     progress: bool = True,
+    executor: Callable[[int], concurrent.futures.Executor] = lambda n: concurrent.futures.ThreadPoolExecutor(n),
 ) -> list[dict]:
-    """Every scenario, runtime scenarios `workers` at a time and baselines `baseline_workers` at a time."""
+    """Every scenario, runtime scenarios `workers` at a time and baselines `baseline_workers` at a time.
+
+    `executor(n)` makes the engine that runs them: any concurrent.futures.Executor (threads here, each
+    waiting on its scenario's own process; a cluster's, such as Dask's client.get_executor(), where
+    every worker can make network namespaces). run_one is the unit of work: one scenario, its own
+    namespace, router, runtime process and buses, its files under out_dir."""
     results: list[dict] = []
     runtime = [s for s in scenarios if s.planner == "runtime"]
     others = [s for s in scenarios if s.planner != "runtime"]
     with Progress(total=len(scenarios), desc="closed-loop scenarios", enabled=progress) as bar:
         for group, n in ((others, baseline_workers), (runtime, workers)):
-            with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, n)) as pool:
+            with executor(max(1, n)) as pool:
                 futures = [pool.submit(run_one, s, bundle, out_dir / s.name, runtime_args) for s in group]
                 for f in concurrent.futures.as_completed(futures):
                     results.append(f.result())

@@ -60,6 +60,10 @@ def test_the_readme_is_a_hub():
         "docs/scene-schema.md",
         "docs/safety.md",
         "docs/cli.md",
+        "docs/closed-loop.md",
+        "docs/ros2.md",
+        "docs/deploy.md",
+        "docs/view.md",
     ):
         assert f"]({page})" in text, page
 
