@@ -238,10 +238,12 @@ TIWM_ZENOH=tcp/127.0.0.1:7447
 TIWM_CAN=-i virtual -c vcan0
 TIWM_ARGS=--engine cpu --realtime 10 --cpus 0
 """
-# What only this test changes: the test's Python lives under /root (ProtectHome would hide it) and a
-# hung process's core is not wanted.
+# What only this test changes: the test's Python lives under /root (ProtectHome would hide it), its
+# checkout and venv may live under /tmp (PrivateTmp would hide them: a CI clone), and a hung process's
+# core is not wanted.
 RUNTIME_DROPIN = """[Service]
 ProtectHome=no
+PrivateTmp=no
 LimitCORE=0
 """
 
@@ -423,8 +425,8 @@ def test_aarch64_installs_picks_the_cpu_ep_and_packs_the_same_frames_as_x86(int8
     assert arm["reference_frames"] == x86["frames"]  # the packer and autosar-e2e's CRCs agree bit for bit
     assert arm["scene_seq"] == x86["scene_seq"]
     drift = np.abs(np.array(arm["points"]) - np.array(x86["points"])).max()
-    # int8 kernels differ per ISA: 0.024 m against x86 with VNNI, 0.104 m against AVX2 (its u8s8 kernels
-    # saturate in 16 bits); a wrong graph or wrong weights are metres off
+    # ONNX Runtime's int8 kernels differ per ISA: 0.024 m measured against an x86 with VNNI, 0.104 m against
+    # one with AVX2 only (16-bit intermediates); a wrong graph or wrong weights are metres off
     assert drift < ARCH_DRIFT_M, drift
     print(
         f"aarch64: imports {arm['imported_s']:.0f} s, loaded {arm['loaded_s']:.0f} s, total {arm['total_s']:.0f} s; "
