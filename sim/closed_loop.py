@@ -541,14 +541,18 @@ def expert_track(log: ExpertLog, steps: np.ndarray, scenario: Scenario) -> EgoTr
     )
 
 
-def main(argv: list[str] | None = None) -> int:
-    """One scenario inside the caller's private network namespace (tiwm-sim starts this)."""
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m tiwm.sim.closed_loop")
     p.add_argument("--scenario", required=True, help="the Scenario as JSON")
     p.add_argument("--bundle", type=Path)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--runtime-arg", action="append", default=[], help="passed to tiwm-runtime")
-    a = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """One scenario inside the caller's private network namespace (tiwm-sim starts this)."""
+    a = build_parser().parse_args(argv)
     scenario = Scenario.from_dict(json.loads(a.scenario))
     result = run(scenario, a.bundle, a.out, tuple(a.runtime_arg))
     print(json.dumps({"name": result["name"], "score": result["score"]}), flush=True)

@@ -33,6 +33,18 @@ RUN_TIMEOUT_S = 300.0
 
 def run_one(scenario: Scenario, bundle: Path | None, out: Path, runtime_args: tuple[str, ...] = ()) -> dict:
     """One scenario in a fresh private network namespace; its result document."""
+    args = scenario_command(scenario, bundle, out, runtime_args)
+    res = netns.run_in_namespace(netns.command(args), timeout=RUN_TIMEOUT_S)
+    path = out / "result.json"
+    if res.returncode != 0 or not path.is_file():
+        return {"name": scenario.name, "scenario": scenario.to_dict(), "error": res.stderr[-3000:] or "no result"}
+    return json.loads(path.read_text())
+
+
+def scenario_command(
+    scenario: Scenario, bundle: Path | None, out: Path, runtime_args: tuple[str, ...] = ()
+) -> list[str]:
+    """The command line of python -m tiwm.sim.closed_loop for one scenario."""
     args = [
         sys.executable,
         "-m",
@@ -44,13 +56,7 @@ def run_one(scenario: Scenario, bundle: Path | None, out: Path, runtime_args: tu
     ]
     if bundle is not None:
         args += ["--bundle", str(bundle)]
-    for a in runtime_args:
-        args += ["--runtime-arg", a]
-    res = netns.run_in_namespace(netns.command(args), timeout=RUN_TIMEOUT_S)
-    path = out / "result.json"
-    if res.returncode != 0 or not path.is_file():
-        return {"name": scenario.name, "scenario": scenario.to_dict(), "error": res.stderr[-3000:] or "no result"}
-    return json.loads(path.read_text())
+    return args + [f"--runtime-arg={a}" for a in runtime_args]  # '=': the values are options themselves
 
 
 def run_all(

@@ -218,6 +218,17 @@ def test_the_score_is_the_multipliers_times_the_weighted_average(lane):
 
 # --- tiwm-sim end to end ----------------------------------------------------------------------------------
 @pytest.mark.system
+def test_runtime_args_reach_the_scenario_process_even_when_they_look_like_options(tmp_path):
+    """tiwm-sim --runtime-arg=--budget-ms=50 once made every scenario process fail on its arguments."""
+    from tiwm.sim.closed_loop import build_parser
+    from tiwm.sim.runner import scenario_command
+    from tiwm.sim.scenario import held_out
+
+    cmd = scenario_command(held_out(1)[0], tmp_path / "b", tmp_path / "out", ("--budget-ms=50", "--fd"))
+    parsed = build_parser().parse_args(cmd[3:])  # after python -m tiwm.sim.closed_loop
+    assert parsed.runtime_arg == ["--budget-ms=50", "--fd"] and parsed.bundle == tmp_path / "b"
+
+
 def test_tiwm_sim_scores_the_runtime_and_the_expert_and_the_vehicle_stops_when_the_runtime_dies(int8_bundle, tmp_path):
     """Three short held-out scenarios through the real runtime process and the real CAN path, each in
     its own namespace; the expert through the same loop; and each fault: the vehicle's minimal-risk
