@@ -13,6 +13,7 @@ import numpy as np
 from tiwm.io.scene.schema import points_from_bytes
 
 from .geometry import box_corners
+from .metrics import MULTIPLIERS
 from .scenario import ExpertLog, Scenario
 
 PX_PER_M = 6.0
@@ -103,23 +104,20 @@ def markdown(summary: dict) -> str:
             f"| expert log (open loop, no vehicle model) | {log['scenarios']} | {log['score'] * 100:.1f} | "
             f"| {metrics} | | |"
         )
+    situations = sorted({s for g in configs.values() for s in g["by_situation"]})
     lines += [
         "",
-        "| configuration | " + " | ".join(_situations(configs)) + " | runtime states (s) |",
-        "|---|" + "---|" * (len(_situations(configs)) + 1),
+        "| configuration | " + " | ".join(situations) + " | runtime states (s) |",
+        "|---|" + "---|" * (len(situations) + 1),
     ]
     for name, g in configs.items():
         cells = [
             f"{g['by_situation'][s]['score'] * 100:.1f} ({g['by_situation'][s]['n']})" if s in g["by_situation"] else ""
-            for s in _situations(configs)
+            for s in situations
         ]
         states = ", ".join(f"{k} {v:g}" for k, v in g["runtime_states_s"].items())
         lines.append(f"| {name} | {' | '.join(cells)} | {states} |")
     return "\n".join(lines) + "\n"
-
-
-def _situations(configs: dict) -> list[str]:
-    return sorted({s for g in configs.values() for s in g["by_situation"]})
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -133,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-MULTIPLIER_CAUSE = {
+MULTIPLIER_CAUSE = {  # each of metrics.MULTIPLIERS
     "no_ego_at_fault_collisions": "model: an at-fault collision",
     "drivable_area_compliance": "model: leaves the drivable area",
     "ego_is_making_progress": "model: does not pull away (under 20 % of the expert's progress)",
@@ -147,7 +145,7 @@ def classify(result: dict, expert: dict | None) -> str | None:
     the expert failed one of them too in the same scenario (the world or the vehicle model), minimal-risk stops
     after plans the plan check flagged INVALID (the gate's side), plans over the budget (latency),
     else the model's own plans."""
-    failed = [m for m in MULTIPLIER_CAUSE if result["metrics"][m] < 1.0]
+    failed = [m for m in MULTIPLIERS if result["metrics"][m] < 1.0]
     if not failed:
         return None
     if expert is not None and any(expert["metrics"][m] < 1.0 for m in failed):
@@ -163,7 +161,7 @@ def classify(result: dict, expert: dict | None) -> str | None:
 def failures(run_dir: Path, configuration: str = "runtime classic") -> dict:
     """The runtime's failed runs in run_dir by cause, with what each cause is measured by: plans flagged
     INVALID, minimal-risk stops, late plans and clamped control targets, in failed and passed runs."""
-    results = {json.loads(p.read_text())["name"]: json.loads(p.read_text()) for p in run_dir.glob("*/result.json")}
+    results = {r["name"]: r for r in (json.loads(p.read_text()) for p in run_dir.glob("*/result.json"))}
     planner, cset = configuration.split()
     out: dict = {"causes": {}, "runs": {}}
     groups: dict[str, list[dict]] = {"failed": [], "passed": []}

@@ -4,12 +4,13 @@ in systemd-nspawn (an overlay over /, so the host is never written), and a bundl
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 import subprocess
 import sys
 from pathlib import Path
+
+from tiwm.io.bundle.manifest import MANIFEST, sha256_file, write_manifest
 
 NSPAWN_BOOT_TIMEOUT_S = 240.0
 
@@ -163,9 +164,9 @@ def wedging_bundle(source: Path, out: Path) -> Path:
     graph.output.append(tokens)
     onnx.checker.check_model(model)
     onnx.save(model, str(path))
-    manifest = json.loads((out / "manifest.json").read_text())
-    manifest["files"]["encoder.onnx"]["sha256"] = hashlib.sha256(path.read_bytes()).hexdigest()
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    manifest = json.loads((out / MANIFEST).read_text())
+    manifest["files"]["encoder.onnx"]["sha256"] = sha256_file(path)
+    write_manifest(out, manifest)
     return out
 
 

@@ -28,9 +28,8 @@ def frame_time_s(dlc: int, fd: bool, bitrate: int, data_bitrate: int, stuffed: b
     return nominal / bitrate + data_phase / data_bitrate
 
 
-def plan_frames(fd: bool, points: int = 80, db=None) -> list[str]:
+def plan_frames(proto: Protocol, points: int = 80) -> list[str]:
     """The messages one plan goes out as, in order."""
-    proto = Protocol(fd, db)
     r = proto.roles
     names = [r["header"]] + ([r["source"]] if r["source"] else [])
     return names + [r["points"]] * math.ceil(points / proto.points_per_frame) + [r["commit"]]
@@ -41,7 +40,7 @@ def plan_bus_time_ms(
 ) -> dict[str, float]:
     """The time one plan occupies the bus, back to back: the bounds without and with worst-case stuffing."""
     proto = Protocol(fd, db)
-    names = plan_frames(fd, points, db)
+    names = plan_frames(proto, points)
 
     def total(stuffed: bool) -> float:
         return 1e3 * sum(frame_time_s(proto.msgs[n].length, fd, bitrate, data_bitrate, stuffed) for n in names)
@@ -59,7 +58,7 @@ def bus_load(
     for name in (*r["heartbeat"], r["control"]):
         cycle = proto.msgs[name].cycle_time
         busy += (1000.0 / cycle) * frame_time_s(proto.msgs[name].length, fd, bitrate, data_bitrate)
-    frames = plan_frames(fd, points, db)
+    frames = plan_frames(proto, points)
     plan_s = sum(frame_time_s(proto.msgs[n].length, fd, bitrate, data_bitrate) for n in frames)
     busy += replan_hz * plan_s
     return {

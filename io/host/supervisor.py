@@ -25,7 +25,6 @@ class Supervisor:
         self.interval_s: float | None = (
             int(usec) / 2e6 if self.enabled and watched else None
         )  # half, as sd_notify advises
-        self.beats = 0
         self._next = 0.0
         self._notifier = None
         if self.enabled:
@@ -44,15 +43,11 @@ class Supervisor:
         """Feed the watchdog if it is due (call it from the loop, often)."""
         if self.interval_s is not None and now >= self._next:
             self._send("WATCHDOG=1")
-            self.beats += 1
             self._next = now + self.interval_s
 
     def next_beat(self) -> float:
         """When the loop must call beat() next (infinity when there is no watchdog)."""
         return self._next if self.interval_s is not None else float("inf")
-
-    def status(self, text: str) -> None:
-        self._send(f"STATUS={text}")
 
     def stopping(self) -> None:
         self._send("STOPPING=1")
