@@ -201,10 +201,16 @@ def _set_multicast_route(present: bool) -> None:
     subprocess.run(["ip", "route", "add" if present else "del", MULTICAST_ROUTE, "dev", "lo"], check=True)
 
 
-def run(scenario: Scenario, bundle: Path | None, out_dir: Path, runtime_args: tuple[str, ...] = ()) -> dict:
+def run(
+    scenario: Scenario,
+    bundle: Path | None,
+    out_dir: Path,
+    runtime_args: tuple[str, ...] = (),
+    logs: Path | None = None,
+) -> dict:
     """The scenario, start to end; the score and everything behind it (also written to out_dir)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    log = ExpertLog.record(scenario)
+    log = ExpertLog.cached(scenario, logs)
     geo = MapGeometry(log.world)
     world = World(scenario, log)
     params = VehicleParams().slower() if scenario.slow_actuator else VehicleParams()
@@ -547,6 +553,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bundle", type=Path)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--runtime-arg", action="append", default=[], help="passed to tiwm-runtime")
+    p.add_argument("--logs", type=Path, help="where the run keeps its expert logs (ExpertLog.cached)")
     return p
 
 
@@ -554,7 +561,7 @@ def main(argv: list[str] | None = None) -> int:
     """One scenario inside the caller's private network namespace (tiwm-sim starts this)."""
     a = build_parser().parse_args(argv)
     scenario = Scenario.from_dict(json.loads(a.scenario))
-    result = run(scenario, a.bundle, a.out, tuple(a.runtime_arg))
+    result = run(scenario, a.bundle, a.out, tuple(a.runtime_arg), a.logs)
     print(json.dumps({"name": result["name"], "score": result["score"]}), flush=True)
     if not os.environ.get("TIWM_SIM_KEEP"):
         shutil.rmtree(a.out / "tmp", ignore_errors=True)

@@ -31,7 +31,7 @@ def draw_run(run_dir: Path, out_png: Path) -> None:
     scenario = Scenario.from_dict(result["scenario"])
     history = np.load(run_dir / "history.npz")
     rows, expert = history["rows"], history["expert"]
-    log = ExpertLog.record(scenario)
+    log = ExpertLog.cached(scenario, run_dir.parent / "logs")
     engaged = rows[:, 8] > 0.5
     xy = rows[:, 1:3]
     lo = np.minimum(xy.min(axis=0), expert[:, :2].min(axis=0)) - MARGIN_M

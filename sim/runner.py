@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import hashlib
 import json
 import os
 import sys
@@ -31,9 +32,11 @@ DEFAULT_BUNDLE = Path("build/tiwm-int8")
 RUN_TIMEOUT_S = 300.0
 
 
-def run_one(scenario: Scenario, bundle: Path | None, out: Path, runtime_args: tuple[str, ...] = ()) -> dict:
+def run_one(
+    scenario: Scenario, bundle: Path | None, out: Path, runtime_args: tuple[str, ...] = (), logs: Path | None = None
+) -> dict:
     """One scenario in a fresh private network namespace; its result document."""
-    args = scenario_command(scenario, bundle, out, runtime_args)
+    args = scenario_command(scenario, bundle, out, runtime_args, logs)
     res = netns.run_in_namespace(netns.command(args), timeout=RUN_TIMEOUT_S)
     path = out / "result.json"
     if res.returncode != 0 or not path.is_file():
@@ -42,7 +45,7 @@ def run_one(scenario: Scenario, bundle: Path | None, out: Path, runtime_args: tu
 
 
 def scenario_command(
-    scenario: Scenario, bundle: Path | None, out: Path, runtime_args: tuple[str, ...] = ()
+    scenario: Scenario, bundle: Path | None, out: Path, runtime_args: tuple[str, ...] = (), logs: Path | None = None
 ) -> list[str]:
     """The command line of python -m tiwm.sim.closed_loop for one scenario."""
     args = [
@@ -56,6 +59,8 @@ def scenario_command(
     ]
     if bundle is not None:
         args += ["--bundle", str(bundle)]
+    if logs is not None:
+        args += ["--logs", str(logs)]
     return args + [f"--runtime-arg={a}" for a in runtime_args]  # '=': the values are options themselves
 
 
@@ -68,20 +73,24 @@ def run_all(
     runtime_args: tuple[str, ...] = (),
     progress: bool = True,
     executor: Callable[[int], concurrent.futures.Executor] = lambda n: concurrent.futures.ThreadPoolExecutor(n),
+    logs: Path | None = None,
+    done: dict[str, dict] | None = None,
 ) -> list[dict]:
     """Every scenario, runtime scenarios `workers` at a time and baselines `baseline_workers` at a time.
 
     `executor(n)` makes the engine that runs them: any concurrent.futures.Executor (threads here, each
     waiting on its scenario's own process; a cluster's, such as Dask's client.get_executor(), where
     every worker can make network namespaces). run_one is the unit of work: one scenario, its own
-    namespace, router, runtime process and buses, its files under out_dir."""
-    results: list[dict] = []
-    runtime = [s for s in scenarios if s.planner == "runtime"]
-    others = [s for s in scenarios if s.planner != "runtime"]
-    with Progress(total=len(scenarios), desc="closed-loop scenarios", enabled=progress) as bar:
+    namespace, router, runtime process and buses, its files under out_dir. `done` holds results kept
+    from an earlier, interrupted run (by name); those scenarios do not run again."""
+    done = done or {}
+    results: list[dict] = [done[s.name] for s in scenarios if s.name in done]
+    runtime = [s for s in scenarios if s.planner == "runtime" and s.name not in done]
+    others = [s for s in scenarios if s.planner != "runtime" and s.name not in done]
+    with Progress(total=len(scenarios), desc="closed-loop scenarios", enabled=progress, initial=len(results)) as bar:
         for group, n in ((others, baseline_workers), (runtime, workers)):
             with executor(max(1, n)) as pool:
-                futures = [pool.submit(run_one, s, bundle, out_dir / s.name, runtime_args) for s in group]
+                futures = [pool.submit(run_one, s, bundle, out_dir / s.name, runtime_args, logs) for s in group]
                 for f in concurrent.futures.as_completed(futures):
                     results.append(f.result())
                     bar.update(1)
@@ -149,8 +158,8 @@ def _bootstrap(scores: np.ndarray, n: int = 2000, seed: int = 0) -> list[float]:
     return [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
 
 
-def plan_scenarios(args) -> list[Scenario]:
-    base = held_out(args.scenarios, args.seeds_from, duration_s=args.duration)
+def plan_scenarios(args, logs: Path | None = None) -> list[Scenario]:
+    base = held_out(args.scenarios, args.seeds_from, duration_s=args.duration, logs=logs)
     out: list[Scenario] = []
     for mode in args.modes:
         reactive = mode == "R"
@@ -192,6 +201,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--baseline-workers", type=int, default=4, help="baseline scenarios at once (default 4)")
     p.add_argument("--out", type=Path, default=Path("out/sim"), help="where each run and the summary go")
     p.add_argument("--runtime-arg", action="append", default=[], help="passed to each tiwm-runtime")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the results already in --out of the same model and runtime arguments; run only the rest",
+    )
     p.add_argument("--quiet", action="store_true")
     return p
 
@@ -213,9 +227,22 @@ def main(argv: list[str] | None = None) -> int:
         print(f"tiwm-sim: error: the closed loop needs a private network namespace: {why}", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
+    config = run_config(args)
+    config_path = args.out / "config.json"
+    done: dict[str, dict] = {}
+    if args.resume and config_path.is_file():
+        earlier = json.loads(config_path.read_text())
+        if earlier != config:
+            print(f"tiwm-sim: error: cannot resume {args.out}: it ran {earlier}, this is {config}", file=sys.stderr)
+            return 2
+        done = kept_results(args.out)
+    config_path.write_text(json.dumps(config, indent=1))
     t0 = time.monotonic()
-    scenarios = plan_scenarios(args)
-    print(f"tiwm-sim: {len(scenarios)} runs of {args.scenarios} held-out scenarios -> {args.out}", flush=True)
+    logs = args.out.resolve() / "logs"
+    scenarios = plan_scenarios(args, logs)
+    done = {s.name: done[s.name] for s in scenarios if done.get(s.name, {}).get("scenario") == s.to_dict()}
+    kept = f", {len(done)} kept from the earlier run" if args.resume else ""
+    print(f"tiwm-sim: {len(scenarios)} runs of {args.scenarios} held-out scenarios{kept} -> {args.out}", flush=True)
     results = run_all(
         scenarios,
         args.model.resolve(),
@@ -224,15 +251,18 @@ def main(argv: list[str] | None = None) -> int:
         args.baseline_workers,
         tuple(args.runtime_arg),
         not args.quiet,
+        logs=logs,
+        done=done,
     )
     bases = {(s.seed, s.start, s.duration_s): s for s in scenarios if not s.fault}
-    expert_log = {key: score_log(replace(s, planner="expert")) for key, s in bases.items()}
+    expert_log = {key: score_log(replace(s, planner="expert"), logs) for key, s in bases.items()}
     summary = {
         "configurations": summarize(results),
         "expert_log": _log_summary(expert_log),
         "scenarios": args.scenarios,
         "duration_s": args.duration,
         "wall_s": time.monotonic() - t0,
+        "kept_from_earlier_run": len(done),
         "cpu": _cpu_flags(),
     }
     (args.out / "results.json").write_text(json.dumps(results))
@@ -248,13 +278,35 @@ def main(argv: list[str] | None = None) -> int:
     return 0 if all("error" not in r for r in results) else 1
 
 
-def score_log(scenario: Scenario) -> dict:
+def run_config(args) -> dict:
+    """What a resumed run must share with the results it keeps (the scenarios are compared one by one)."""
+    manifest = args.model / "manifest.json"
+    return {
+        "model_manifest_sha256": hashlib.sha256(manifest.read_bytes()).hexdigest() if manifest.is_file() else None,
+        "runtime_args": list(args.runtime_arg),
+    }
+
+
+def kept_results(out: Path) -> dict[str, dict]:
+    """The finished runs in `out`, by name; a run that failed or never wrote its result is not kept."""
+    kept = {}
+    for path in out.glob("*/result.json"):
+        try:
+            r = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+        if "error" not in r and "name" in r:
+            kept[r["name"]] = r
+    return kept
+
+
+def score_log(scenario: Scenario, logs: Path | None = None) -> dict:
     """The expert's own open-loop run, scored like any other: the world's rule driver, no vehicle model."""
     from .closed_loop import agents_of, expert_track
     from .geometry import MapGeometry
     from .metrics import score_scenario
 
-    log = ExpertLog.record(scenario)
+    log = ExpertLog.cached(scenario, logs)
     steps = np.arange(scenario.engage_step, scenario.steps, 2)
     ego = expert_track(log, steps, scenario)
     score = score_scenario(

@@ -13,7 +13,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import pickle
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -130,6 +133,25 @@ class ExpertLog:
             sim.step()
         return cls(sim.map, np.array(ego), states, agents, route, sim.ego_epoch == 0)
 
+    @classmethod
+    def cached(cls, scenario: Scenario, logs: Path | None) -> ExpertLog:
+        """record(), kept in the directory `logs` (one run's own) for every other run of the same world:
+        recording takes seconds, and a run scores the same world up to eight times."""
+        if logs is None:
+            return cls.record(scenario)
+        s = scenario
+        path = logs / f"{s.seed}-{s.start}-{s.lead_in_s:g}-{s.duration_s:g}-{s.agents}-{s.map_polygons}.pickle"
+        if path.is_file():
+            with path.open("rb") as f:
+                return pickle.load(f)
+        log = cls.record(scenario)
+        logs.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        with tmp.open("wb") as f:
+            pickle.dump(log, f, protocol=pickle.HIGHEST_PROTOCOL)
+        tmp.replace(path)  # atomic: parallel runs of the same world never read half a file
+        return log
+
     def situation(self, scenario: Scenario) -> str:
         """What the expert does at the all-way stop in the scored part: approach (never reaches its stop
         line), stop (stops, then pulls away after the dwell), yield (waits longer, giving way), wait
@@ -173,15 +195,18 @@ class ExpertLog:
         return np.stack([c * dx + sn * dy, -sn * dx + c * dy], axis=1)
 
 
-def held_out(count: int, start_from: int = SEEDS_FROM, stop_share: float = 0.5, **kw) -> list[Scenario]:
+def held_out(
+    count: int, start_from: int = SEEDS_FROM, stop_share: float = 0.5, logs: Path | None = None, **kw
+) -> list[Scenario]:
     """`count` scenarios from consecutive seeds whose expert keeps one route for the whole run: the
-    first stop_share of them start close before the stop line, the rest anywhere on the approach."""
+    first stop_share of them start close before the stop line, the rest anywhere on the approach.
+    Each expert log is kept in `logs` if given (ExpertLog.cached)."""
     out: list[Scenario] = []
     seed = start_from
     n_stop = int(round(count * stop_share))
     while len(out) < count:
         scenario = Scenario(seed, start="stop" if len(out) < n_stop else "approach", **kw)
-        if ExpertLog.record(scenario).valid:
+        if ExpertLog.cached(scenario, logs).valid:
             out.append(scenario)
         seed += 1
     return out

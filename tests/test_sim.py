@@ -216,6 +216,17 @@ def test_the_score_is_the_multipliers_times_the_weighted_average(lane):
     assert got.score == pytest.approx((5 * ratio + 5 + 4 + 2) / 16)
 
 
+def test_a_cached_expert_log_is_the_recorded_one(tmp_path):
+    from tiwm.sim.scenario import ExpertLog, Scenario
+
+    scenario = Scenario(6_000_001, duration_s=2.0)
+    first = ExpertLog.cached(scenario, tmp_path)
+    second = ExpertLog.cached(scenario, tmp_path)  # read back from the file the first call wrote
+    assert len(list(tmp_path.glob("*.pickle"))) == 1
+    assert np.array_equal(second.ego, first.ego) and second.ego_state == first.ego_state
+    assert np.array_equal(second.ego, ExpertLog.record(scenario).ego) and second.agents == first.agents
+
+
 # --- tiwm-sim end to end ----------------------------------------------------------------------------------
 @pytest.mark.system
 def test_runtime_args_reach_the_scenario_process_even_when_they_look_like_options(tmp_path):
@@ -240,13 +251,17 @@ def test_tiwm_sim_scores_the_runtime_and_the_expert_and_the_vehicle_stops_when_t
         pytest.skip(why)
     bundle, _ = int8_bundle
     out = tmp_path / "sim"
-    res = subprocess.run(
-        [sys.executable, "-m", "tiwm.sim.runner", "--model", str(bundle), "--scenarios", "3", "--duration", "8"]
-        + ["--planners", "runtime,expert", "--modes", "NR", "--faults", "1", "--out", str(out), "--quiet"],
-        capture_output=True,
-        text=True,
-        timeout=900,
-    )
+
+    def tiwm_sim(*extra: str) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [sys.executable, "-m", "tiwm.sim.runner", "--model", str(bundle), "--scenarios", "3", "--duration", "8"]
+            + ["--modes", "NR", "--faults", "1", "--out", str(out), "--quiet", *extra],
+            capture_output=True,
+            text=True,
+            timeout=900,
+        )
+
+    res = tiwm_sim("--planners", "runtime,expert")
     assert res.returncode == 0, res.stderr[-4000:] + res.stdout[-2000:]
     results = json.loads((out / "results.json").read_text())
     summary = json.loads((out / "summary.json").read_text())["configurations"]
@@ -272,3 +287,14 @@ def test_tiwm_sim_scores_the_runtime_and_the_expert_and_the_vehicle_stops_when_t
     refusal = next(r for r in results if r["scenario"]["fault"] == "can_refusal")
     assert refusal["mrm"] and refusal["planner"]["counters"]["plans_failed"] > 0
     assert refusal["faults"] == ["route_removed", "route_back"] and runs
+
+    # Resumed with one more planner: the nine runs are kept, only standing still's three run, every
+    # run read the one expert log per world; another runtime argument refuses to resume.
+    again = tiwm_sim("--planners", "runtime,expert,stand_still", "--resume")
+    assert again.returncode == 0 and "12 runs of 3 held-out scenarios, 9 kept" in again.stdout, again.stderr[-3000:]
+    resumed = {r["name"]: r for r in json.loads((out / "results.json").read_text())}
+    assert len(resumed) == 12 and all(resumed[name] == r for name, r in runs.items())
+    assert sum(1 for r in resumed.values() if r["scenario"]["planner"] == "stand_still") == 3
+    assert len(list((out / "logs").glob("*.pickle"))) >= 3
+    refused = tiwm_sim("--planners", "runtime", "--resume", "--runtime-arg=--budget-ms=50")
+    assert refused.returncode == 2 and "cannot resume" in refused.stderr
