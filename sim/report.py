@@ -14,6 +14,7 @@ from tiwm.io.scene.schema import points_from_bytes
 
 from .geometry import box_corners
 from .metrics import MULTIPLIERS
+from .runner import finished_runs
 from .scenario import ExpertLog, Scenario
 
 PX_PER_M = 6.0
@@ -161,7 +162,7 @@ def classify(result: dict, expert: dict | None) -> str | None:
 def failures(run_dir: Path, configuration: str = "runtime classic") -> dict:
     """The runtime's failed runs in run_dir by cause, with what each cause is measured by: plans flagged
     INVALID, minimal-risk stops, late plans and clamped control targets, in failed and passed runs."""
-    results = {r["name"]: r for r in (json.loads(p.read_text()) for p in run_dir.glob("*/result.json"))}
+    results = finished_runs(run_dir)
     planner, cset = configuration.split()
     out: dict = {"causes": {}, "runs": {}}
     groups: dict[str, list[dict]] = {"failed": [], "passed": []}

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
-import hashlib
 import json
 import os
 import sys
@@ -23,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tiwm.io.bundle.manifest import MANIFEST, sha256_file
 from tiwm.io.host import netns
 from tiwm.io.host.progress import Progress
 
@@ -235,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
         if earlier != config:
             print(f"tiwm-sim: error: cannot resume {args.out}: it ran {earlier}, this is {config}", file=sys.stderr)
             return 2
-        done = kept_results(args.out)
+        done = finished_runs(args.out)
     config_path.write_text(json.dumps(config, indent=1))
     t0 = time.monotonic()
     logs = args.out.resolve() / "logs"
@@ -280,14 +280,14 @@ def main(argv: list[str] | None = None) -> int:
 
 def run_config(args) -> dict:
     """What a resumed run must share with the results it keeps (the scenarios are compared one by one)."""
-    manifest = args.model / "manifest.json"
+    manifest = args.model / MANIFEST
     return {
-        "model_manifest_sha256": hashlib.sha256(manifest.read_bytes()).hexdigest() if manifest.is_file() else None,
+        "model_manifest_sha256": sha256_file(manifest) if manifest.is_file() else None,
         "runtime_args": list(args.runtime_arg),
     }
 
 
-def kept_results(out: Path) -> dict[str, dict]:
+def finished_runs(out: Path) -> dict[str, dict]:
     """The finished runs in `out`, by name; a run that failed or never wrote its result is not kept."""
     kept = {}
     for path in out.glob("*/result.json"):

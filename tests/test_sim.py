@@ -288,8 +288,8 @@ def test_tiwm_sim_scores_the_runtime_and_the_expert_and_the_vehicle_stops_when_t
     assert refusal["mrm"] and refusal["planner"]["counters"]["plans_failed"] > 0
     assert refusal["faults"] == ["route_removed", "route_back"] and runs
 
-    # Resumed with one more planner: the nine runs are kept, only standing still's three run, every
-    # run read the one expert log per world; another runtime argument refuses to resume.
+    # Resumed with one more planner: the nine runs are kept, only standing still's three run, the
+    # expert logs are kept in logs/; another runtime argument refuses to resume.
     again = tiwm_sim("--planners", "runtime,expert,stand_still", "--resume")
     assert again.returncode == 0 and "12 runs of 3 held-out scenarios, 9 kept" in again.stdout, again.stderr[-3000:]
     resumed = {r["name"]: r for r in json.loads((out / "results.json").read_text())}
