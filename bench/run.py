@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from tiwm.calibration.timing import interleaved, pinned
+from tiwm.errors import TiwmError, boundary
 from tiwm.io.bundle.spec import Spec
 from tiwm.sim.dataset import synthetic_sequences
 
@@ -347,11 +348,7 @@ def run_suite(args) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     for needed in (args.fp32, args.int8):
         if not (needed / "manifest.json").is_file():
-            print(
-                f"tiwm-bench: error: no bundle at {needed}; run tiwm-export --int8 --out {args.int8} first",
-                file=sys.stderr,
-            )
-            return 2
+            raise TiwmError(f"no bundle at {needed}; run tiwm-export --int8 --out {args.int8} first")
     if args.soak_only:
         return run_soak(args)
     result: dict = {"quick": quick, "budget_ms": args.budget_ms, "notes": {}}
@@ -524,11 +521,9 @@ def run_soak(args) -> int:
     """Only the soak (the hour run by hand): the runtime process at 10 Hz for --soak minutes."""
     why = e2e.namespace_unavailable()
     if why:
-        print(f"tiwm-bench: error: the soak needs a private network namespace: {why}", file=sys.stderr)
-        return 2
+        raise TiwmError(f"the soak needs a private network namespace: {why}")
     if args.soak <= 0:
-        print("tiwm-bench: error: --soak-only needs --soak MIN", file=sys.stderr)
-        return 2
+        raise TiwmError("--soak-only needs --soak MIN")
     seconds = args.soak * 60
     print(f"tiwm-bench: soaking the runtime process for {args.soak:g} min at 10 Hz ...", flush=True)
     soak = e2e.run_isolated(
@@ -612,6 +607,7 @@ def _encoder_sessions(args) -> dict:
     return out
 
 
+@boundary("tiwm-bench")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="tiwm-bench",

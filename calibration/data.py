@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 from onnxruntime.quantization import CalibrationDataReader
 
+from tiwm.errors import TiwmError
 from tiwm.io.bundle.spec import Spec
 from tiwm.io.recording import RecordingError, read_recording
 from tiwm.io.scene.raster import Rasterizer
@@ -27,7 +28,7 @@ SEQUENCE_FRAMES = 8  # frames at the history stride per synthetic sequence
 RECORDING_CALIBRATION_SHARE = 0.7
 
 
-class CalibrationError(ValueError):
+class CalibrationError(TiwmError, ValueError):
     pass
 
 

@@ -19,6 +19,7 @@ import threading
 import time
 from pathlib import Path
 
+from tiwm.errors import TiwmError, boundary
 from tiwm.io.host.netns import command, namespace_unavailable, run_in_namespace, wait_listening
 
 BIN = Path(sys.executable).parent
@@ -37,7 +38,9 @@ def _ensure_bundle(bundle: Path, int8: bool) -> None:
         return
     print(f"tiwm-demo: exporting the embedded default model to {bundle} (once)", flush=True)
     cmd = [_tool("tiwm-export"), "--out", str(bundle)] + (["--int8"] if int8 else [])
-    subprocess.run(cmd, check=True)
+    rc = subprocess.run(cmd).returncode
+    if rc != 0:
+        raise TiwmError(f"the export of {bundle} failed (tiwm-export exit code {rc}; its reason is above)")
 
 
 def _run_parts(bundle: Path, duration: float, rate: float, can_cross: bool, view_port: int | None = None) -> int:
@@ -109,6 +112,7 @@ def _run_parts(bundle: Path, duration: float, rate: float, can_cross: bool, view
                 p.kill()
 
 
+@boundary("tiwm-demo")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="tiwm-demo",

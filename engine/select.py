@@ -11,6 +11,8 @@ from pathlib import Path
 
 import onnxruntime as ort
 
+from tiwm.errors import TiwmError
+
 ENGINES = ("auto", "openvino", "cpu")
 PRECISIONS = ("auto", "f32", "bf16")
 OPENVINO_EP = "OpenVINOExecutionProvider"
@@ -20,7 +22,7 @@ _registration: dict = {}
 _registration_lock = threading.Lock()
 
 
-class EngineError(ValueError):
+class EngineError(TiwmError, ValueError):
     """An engine that was asked for and cannot run here; the message says why."""
 
 

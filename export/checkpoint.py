@@ -9,6 +9,7 @@ from pathlib import Path
 
 import torch
 
+from tiwm.errors import TiwmError
 from tiwm.io.bundle.spec import Spec, SpecError
 
 from .model import TIWM, ModelConfig
@@ -16,7 +17,7 @@ from .model import TIWM, ModelConfig
 CHECKPOINT_FORMAT = "tiwm-checkpoint/1"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(TiwmError, ValueError):
     """A checkpoint that cannot be read or does not fit the model; the message says what differs."""
 
 

@@ -21,6 +21,7 @@ from typing import Literal
 
 import msgspec
 
+from tiwm.errors import TiwmError
 from tiwm.io.scene.schema import MapData, Scene
 from tiwm.io.zenoh.messages import PlanMessage, StatusMessage
 
@@ -31,7 +32,7 @@ TOPICS: dict[str, str] = {"scene": "/tiwm/scene", "map": "/tiwm/map", "plan": "/
 TYPES = {"scene": Scene, "map": MapData, "plan": PlanMessage, "status": StatusMessage}
 
 
-class RecordingError(ValueError):
+class RecordingError(TiwmError, ValueError):
     pass
 
 

@@ -6,12 +6,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from tiwm.errors import TiwmError
+
 WINDOW = 5  # points (0.5 s at 0.1 s) for the median filters
 OUTLIER_M = 1.0  # a point this far from its median-filtered position is replaced
 MIN_STEP_M = 0.02  # shorter steps have no usable direction: hold the previous heading
 
 
-class InvalidPlan(ValueError):
+class InvalidPlan(TiwmError, ValueError):
     """A model output that cannot be sent at all (NaN or Inf)."""
 
 

@@ -14,6 +14,8 @@ from typing import Annotated, Literal
 import msgspec
 import numpy as np
 
+from tiwm.errors import TiwmError
+
 LIMITS_FORMAT = "tiwm-vehicle-limits"
 LIMITS_VERSION = 1
 DEFAULT_LIMITS = "vehicle_limits.toml"
@@ -22,7 +24,7 @@ Positive = Annotated[float, msgspec.Meta(gt=0)]
 NonNegative = Annotated[float, msgspec.Meta(ge=0)]
 
 
-class LimitsError(ValueError):
+class LimitsError(TiwmError, ValueError):
     """A limits file that is missing, malformed or inconsistent; the message names the field."""
 
 

@@ -10,13 +10,13 @@ from pathlib import Path
 
 import zenoh
 
+from tiwm.errors import TiwmError, boundary
 from tiwm.io.host.process import stop_event
 from tiwm.io.recording import RecordingError, RecordingWriter, read_recording
 from tiwm.io.scene.schema import SceneError, decode_map, decode_scene, encode
 from tiwm.io.zenoh.transport import (
     Keys,
     MapServer,
-    TransportError,
     add_zenoh_args,
     config_from_args,
     fetch_maps,
@@ -87,6 +87,7 @@ def _publish(session, keys: Keys, map_payload: bytes, items, args, stop) -> int:
     return sent
 
 
+@boundary("tiwm-scenes")
 def scenes_main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="tiwm-scenes",
@@ -118,38 +119,34 @@ def scenes_main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     stop = stop_event()
     keys = Keys(args.vehicle)
-    try:
-        if args.replay:
-            if args.speed <= 0:
-                raise ValueError("--speed must be positive")
-            header, records = read_recording(args.replay)
-            maps = [r.payload for r in records if r.kind == "map"]
-            if not maps:
-                raise RecordingError(f"{args.replay} holds no map")
-            scenes = [r for r in records if r.kind == "scene"]
-            t_first = scenes[0].t_ns if scenes else 0
-            payloads = _retimed([r.payload for r in scenes]) if args.retime else (r.payload for r in scenes)
-            items = (((r.t_ns - t_first) / 1e9 / args.speed, payload) for r, payload in zip(scenes, payloads))
-            map_payload = maps[-1]
-        else:
-            from tiwm.sim.world import iter_scenes
+    if args.replay:
+        if args.speed <= 0:
+            raise TiwmError("--speed must be positive")
+        header, records = read_recording(args.replay)
+        maps = [r.payload for r in records if r.kind == "map"]
+        if not maps:
+            raise RecordingError(f"{args.replay} holds no map")
+        scenes = [r for r in records if r.kind == "scene"]
+        t_first = scenes[0].t_ns if scenes else 0
+        payloads = _retimed([r.payload for r in scenes]) if args.retime else (r.payload for r in scenes)
+        items = (((r.t_ns - t_first) / 1e9 / args.speed, payload) for r, payload in zip(scenes, payloads))
+        map_payload = maps[-1]
+    else:
+        from tiwm.sim.world import iter_scenes
 
-            vehicles = max(0, args.agents - args.agents // 4)
-            world, gen = iter_scenes(
-                args.seed,
-                args.rate,
-                args.vehicle,
-                vehicles=vehicles,
-                pedestrians=args.agents - vehicles,
-                map_polygons=args.map_polygons,
-                base_time_ns=time.time_ns(),
-            )
-            map_payload = encode(world.to_message())
-            items = ((i / args.rate, encode(scene)) for i, scene in enumerate(gen))
-        session = open_session(config_from_args(args))
-    except (TransportError, RecordingError, ValueError) as exc:
-        print(f"tiwm-scenes: error: {exc}", file=sys.stderr)
-        return 2
+        vehicles = max(0, args.agents - args.agents // 4)
+        world, gen = iter_scenes(
+            args.seed,
+            args.rate,
+            args.vehicle,
+            vehicles=vehicles,
+            pedestrians=args.agents - vehicles,
+            map_polygons=args.map_polygons,
+            base_time_ns=time.time_ns(),
+        )
+        map_payload = encode(world.to_message())
+        items = ((i / args.rate, encode(scene)) for i, scene in enumerate(gen))
+    session = open_session(config_from_args(args))
     try:
         sent = _publish(session, keys, map_payload, items, args, stop)
     finally:
@@ -158,6 +155,7 @@ def scenes_main(argv: list[str] | None = None) -> int:
     return 0
 
 
+@boundary("tiwm-record")
 def record_main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="tiwm-record",
@@ -172,11 +170,7 @@ def record_main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     stop = stop_event()
     keys = Keys(args.vehicle)
-    try:
-        session = open_session(config_from_args(args))
-    except TransportError as exc:
-        print(f"tiwm-record: error: {exc}", file=sys.stderr)
-        return 2
+    session = open_session(config_from_args(args))
     from tiwm.io.zenoh.transport import BoundedSubscriber
 
     sub = BoundedSubscriber(session, keys.scene, capacity=1024)
@@ -222,9 +216,6 @@ def record_main(argv: list[str] | None = None) -> int:
                     rec.add("map", arrival_wall_ns - created_ns, data)
                 rec.add("scene", arrival_wall_ns - created_ns, payload, publish_ns=header.capture_time_ns)
                 scenes += 1
-    except RecordingError as exc:
-        print(f"tiwm-record: error: {exc}", file=sys.stderr)
-        return 2
     finally:
         sub.close()
         for out in outputs.values():

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tiwm.errors import TiwmError, boundary
 from tiwm.io.bundle.manifest import MANIFEST, sha256_file
 from tiwm.io.host import netns
 from tiwm.io.host.progress import Progress
@@ -210,22 +211,18 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+@boundary("tiwm-sim")
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     bad = [pl for pl in args.planners if pl not in PLANNERS] + [m for m in args.modes if m not in ("NR", "R")]
     if bad:
-        print(f"tiwm-sim: error: unknown planner or mode {bad}", file=sys.stderr)
-        return 2
+        raise TiwmError(f"unknown planner or mode {bad}")
     if "runtime" in args.planners or args.sweep or args.faults:
         if not (args.model / "manifest.json").is_file():
-            print(
-                f"tiwm-sim: error: no bundle at {args.model} (tiwm-export --int8 --out {args.model})", file=sys.stderr
-            )
-            return 2
+            raise TiwmError(f"no bundle at {args.model} (tiwm-export --int8 --out {args.model})")
     why = netns.namespace_unavailable()
     if why:
-        print(f"tiwm-sim: error: the closed loop needs a private network namespace: {why}", file=sys.stderr)
-        return 2
+        raise TiwmError(f"the closed loop needs a private network namespace: {why}")
     args.out.mkdir(parents=True, exist_ok=True)
     config = run_config(args)
     config_path = args.out / "config.json"
@@ -233,8 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.resume and config_path.is_file():
         earlier = json.loads(config_path.read_text())
         if earlier != config:
-            print(f"tiwm-sim: error: cannot resume {args.out}: it ran {earlier}, this is {config}", file=sys.stderr)
-            return 2
+            raise TiwmError(f"cannot resume {args.out}: it ran {earlier}, this is {config}")
         done = finished_runs(args.out)
     config_path.write_text(json.dumps(config, indent=1))
     t0 = time.monotonic()

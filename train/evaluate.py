@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tiwm.errors import boundary
 from tiwm.io.bundle.spec import Spec
 from tiwm.io.host.progress import Progress
 from tiwm.sim.dataset import synthetic_sequences
@@ -140,6 +141,7 @@ def _gate_report(plans: np.ndarray, poses: np.ndarray, dt: float, limits) -> dic
     return gate_report(plans.astype(np.float64), poses, dt, limits or load_limits(), resolution, proto.control_cycle_s)
 
 
+@boundary("tiwm-eval")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="tiwm-eval", description="ADE/FDE over 8 s on held-out synthetic scenes.")
     src = p.add_mutually_exclusive_group(required=True)
@@ -162,37 +164,31 @@ def main(argv: list[str] | None = None) -> int:
 
     add_engine_args(p)  # --bundle runs on the engine the runtime would use; the drift is against ORT fp32
     args = p.parse_args(argv)
-    try:
-        from tiwm.engine import config_from_args, resolve
-        from tiwm.safety.limits import load_limits
+    from tiwm.engine import config_from_args, resolve
+    from tiwm.safety.limits import load_limits
 
-        limits = load_limits(args.vehicle_limits)
-        if args.bundle:
-            from tiwm.io.bundle.manifest import load_bundle
+    limits = load_limits(args.vehicle_limits)
+    if args.bundle:
+        from tiwm.io.bundle.manifest import load_bundle
 
-            spec = load_bundle(args.bundle).spec
-            engine = resolve(config_from_args(args))
-            ref = reference_bundle(args.bundle)
-            result = evaluate(
-                spec,
-                lambda bev: _bundle_predictions(args.bundle, bev, engine),
-                args.scenes,
-                limits=limits,
-                reference=lambda bev: _bundle_predictions(ref, bev),
-            )
-            result["model"] = f"bundle {args.bundle}"
-            result["engine"] = engine.describe()
-        else:
-            from tiwm.export.checkpoint import load_checkpoint
+        spec = load_bundle(args.bundle).spec
+        engine = resolve(config_from_args(args))
+        ref = reference_bundle(args.bundle)
+        result = evaluate(
+            spec,
+            lambda bev: _bundle_predictions(args.bundle, bev, engine),
+            args.scenes,
+            limits=limits,
+            reference=lambda bev: _bundle_predictions(ref, bev),
+        )
+        result["model"] = f"bundle {args.bundle}"
+        result["engine"] = engine.describe()
+    else:
+        from tiwm.export.checkpoint import load_checkpoint
 
-            spec = load_checkpoint(args.checkpoint)[0].spec
-            result = evaluate(
-                spec, lambda bev: _checkpoint_predictions(args.checkpoint, bev), args.scenes, limits=limits
-            )
-            result["model"] = f"checkpoint {args.checkpoint}"
-    except ValueError as exc:  # BundleError, CheckpointError, SpecError, LimitsError, EngineError
-        print(f"tiwm-eval: error: {exc}", file=sys.stderr)
-        return 2
+        spec = load_checkpoint(args.checkpoint)[0].spec
+        result = evaluate(spec, lambda bev: _checkpoint_predictions(args.checkpoint, bev), args.scenes, limits=limits)
+        result["model"] = f"checkpoint {args.checkpoint}"
     print(
         f"{'model':<10}{result['model']}"
         + (f" on {result['engine']}" if "engine" in result else "")

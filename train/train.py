@@ -20,7 +20,8 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from tiwm.export.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, training_record
+from tiwm.errors import boundary
+from tiwm.export.checkpoint import load_checkpoint, save_checkpoint, training_record
 from tiwm.export.model import TIWM, ModelConfig, intent_alignment_loss, trajectory_loss
 from tiwm.io.bundle.spec import DEFAULT_PRESET, PRESETS, preset
 from tiwm.sim.dataset import RasterSequences, synthetic_sequences
@@ -365,21 +366,18 @@ def _ddp_worker(rank: int, world: int, args) -> None:
     train(args, rank, world)
 
 
+@boundary("tiwm-train")
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        if args.ddp > 1:
-            import torch.multiprocessing as mp
+    if args.ddp > 1:
+        import torch.multiprocessing as mp
 
-            os.environ["MASTER_PORT"] = str(29511 + os.getpid() % 500)
-            mp.spawn(_ddp_worker, args=(args.ddp, args), nprocs=args.ddp, join=True)
-            log = json.loads((args.out / "train_log.json").read_text())
-            result = log["final_val"]
-        else:
-            result = train(args)
-    except CheckpointError as exc:
-        print(f"tiwm-train: error: {exc}", file=sys.stderr)
-        return 2
+        os.environ["MASTER_PORT"] = str(29511 + os.getpid() % 500)
+        mp.spawn(_ddp_worker, args=(args.ddp, args), nprocs=args.ddp, join=True)
+        log = json.loads((args.out / "train_log.json").read_text())
+        result = log["final_val"]
+    else:
+        result = train(args)
     print(
         f"tiwm-train: step {result['step']}, validation ADE {result['ade_m']:.3f} m, FDE {result['fde_m']:.3f} m "
         f"over {result['windows']} windows; checkpoint {args.out / 'last.pt'}"

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tiwm.errors import TiwmError, boundary
 from tiwm.io.scene.picture import composite
 from tiwm.io.scene.raster import ego_to_pixel
 from tiwm.sim.dataset import synthetic_sequences
@@ -35,6 +36,7 @@ def _draw(fig, spec, raster, planned, truth, attention, title):
         a.axis("off")
 
 
+@boundary("tiwm-viz")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="tiwm-viz",
@@ -52,18 +54,13 @@ def main(argv: list[str] | None = None) -> int:
     import matplotlib.pyplot as plt
     import torch
 
-    from tiwm.export.checkpoint import CheckpointError, load_checkpoint
+    from tiwm.export.checkpoint import load_checkpoint
     from tiwm.export.weights import embedded_checkpoint
 
     ck = args.checkpoint or embedded_checkpoint()
     if ck is None:
-        print("tiwm-viz: error: no --checkpoint and no embedded demo model", file=sys.stderr)
-        return 2
-    try:
-        model, meta = load_checkpoint(ck)
-    except CheckpointError as exc:
-        print(f"tiwm-viz: error: {exc}", file=sys.stderr)
-        return 2
+        raise TiwmError("no --checkpoint and no embedded demo model")
+    model, meta = load_checkpoint(ck)
     spec = model.spec
     first = max(args.frame, spec.history.frames - 1)
     seqs = synthetic_sequences(spec, [args.seed], first + args.frames)

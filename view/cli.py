@@ -24,7 +24,8 @@ from pathlib import Path
 import msgspec
 import numpy as np
 
-from tiwm.io.bundle.manifest import BundleError, load_bundle
+from tiwm.errors import TiwmError, boundary
+from tiwm.io.bundle.manifest import load_bundle
 from tiwm.io.bundle.spec import PRESETS, preset
 from tiwm.io.host.process import stop_event
 from tiwm.io.recording import FORMAT, TOPICS, schema_of
@@ -36,7 +37,6 @@ from tiwm.io.zenoh.messages import STAGES
 from tiwm.io.zenoh.transport import (
     BoundedSubscriber,
     Keys,
-    TransportError,
     add_zenoh_args,
     config_from_args,
     fetch_maps,
@@ -241,6 +241,7 @@ def _spec(args):
     return preset(args.spec)
 
 
+@boundary("tiwm-view")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="tiwm-view", description=__doc__.splitlines()[0])
     add_zenoh_args(p)
@@ -262,14 +263,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         import foxglove
     except ImportError:
-        print("tiwm-view: error: the viewer needs foxglove-sdk: pip install 'tiwm-edge[view]'", file=sys.stderr)
-        return 2
-    try:
-        spec = _spec(args)
-        session = open_session(config_from_args(args))
-    except (BundleError, TransportError) as exc:
-        print(f"tiwm-view: error: {exc}", file=sys.stderr)
-        return 2
+        raise TiwmError("the viewer needs foxglove-sdk: pip install 'tiwm-edge[view]'") from None
+    spec = _spec(args)
+    session = open_session(config_from_args(args))
     ctx = foxglove.Context()
     writer = None
     try:
@@ -287,8 +283,7 @@ def main(argv: list[str] | None = None) -> int:
             )
     except Exception as exc:  # a port in use, a path that cannot be written
         session.close()
-        print(f"tiwm-view: error: {exc}", file=sys.stderr)
-        return 2
+        raise TiwmError(str(exc)) from None
     view = View(ctx, spec)
     keys = Keys(args.vehicle)
     subs = {

@@ -11,6 +11,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from tiwm.errors import TiwmError
 from tiwm.io.bundle.spec import Spec, SpecError
 
 BUNDLE_FORMAT = "tiwm-bundle"
@@ -24,7 +25,7 @@ GRAPHS = {
 }
 
 
-class BundleError(ValueError):
+class BundleError(TiwmError, ValueError):
     """A bundle that is missing, tampered with, or not servable; the message names the problem."""
 
 

@@ -19,6 +19,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from tiwm.errors import boundary
 from tiwm.io.bundle.manifest import MANIFEST, BundleError
 
 SIGNATURE = MANIFEST + ".sig"
@@ -98,6 +99,7 @@ def verify_signature(root: Path, pubkey_path: Path) -> None:
         raise BundleError(f"{root}: {exc}") from None
 
 
+@boundary("tiwm-sign")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="tiwm-sign", description="Sign model bundles and verify their signatures (Ed25519 over manifest.json)."
@@ -114,21 +116,17 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     from tiwm.io.bundle.manifest import load_bundle
 
-    try:
-        if args.cmd == "keygen":
-            print(f"tiwm-sign: wrote {args.key} and {generate_key(args.key)}")
-        elif args.cmd == "sign":
-            for b in args.bundle:
-                load_bundle(b)  # never vouch for files that do not match their manifest
-                print(f"tiwm-sign: wrote {sign_bundle(b, args.key)}")
-        else:
-            for b in args.bundle:
-                load_bundle(b)
-                verify_signature(b, args.pubkey)
-                print(f"tiwm-sign: {b}: hashes and signature valid")
-    except (BundleError, FileExistsError) as exc:
-        print(f"tiwm-sign: error: {exc}", file=sys.stderr)
-        return 2
+    if args.cmd == "keygen":
+        print(f"tiwm-sign: wrote {args.key} and {generate_key(args.key)}")
+    elif args.cmd == "sign":
+        for b in args.bundle:
+            load_bundle(b)  # never vouch for files that do not match their manifest
+            print(f"tiwm-sign: wrote {sign_bundle(b, args.key)}")
+    else:
+        for b in args.bundle:
+            load_bundle(b)
+            verify_signature(b, args.pubkey)
+            print(f"tiwm-sign: {b}: hashes and signature valid")
     return 0
 
 

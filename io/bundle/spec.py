@@ -12,6 +12,8 @@ from typing import Literal
 
 import msgspec
 
+from tiwm.errors import TiwmError
+
 SPEC_VERSION = 1
 
 # What a channel can draw. "map" channels composite map layers in the order given.
@@ -20,7 +22,7 @@ MapLayerName = Literal["LANE", "INTERSECTION", "STOP_LINE", "CROSSWALK"]
 MAP_LAYERS: tuple[str, ...] = ("LANE", "INTERSECTION", "STOP_LINE", "CROSSWALK")
 
 
-class SpecError(ValueError):
+class SpecError(TiwmError, ValueError):
     """A spec that is malformed or that a part cannot serve; the message names the field."""
 
 

@@ -19,6 +19,7 @@ from typing import Any
 
 import can
 
+from tiwm.errors import TiwmError, boundary
 from tiwm.io.can.bus import add_can_args, bus_kwargs, open_bus
 from tiwm.io.can.receiver import MAX_DELTA_COUNTER, PlanReceiver
 from tiwm.io.host.process import stop_event
@@ -118,6 +119,14 @@ def _describe(kind: str, value, fmt_json: bool, rx: PlanReceiver) -> str:
     return ""
 
 
+@boundary(
+    "tiwm-canmon",
+    also=(
+        can.CanError,
+        ValueError,
+        ImportError,
+    ),
+)
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="tiwm-canmon",
@@ -151,20 +160,14 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     stop = stop_event()
     if not 1 <= args.max_delta_counter <= 14:
-        print("tiwm-canmon: error: --max-delta-counter must be 1..14 (the counter runs 0..14)", file=sys.stderr)
-        return 2
+        raise TiwmError("--max-delta-counter must be 1..14 (the counter runs 0..14)")
     rx = PlanReceiver(fd=args.fd, max_delta_counter=args.max_delta_counter)
     heartbeats = controls = 0
     try:
         checker = _checker(args.vehicle_limits, rx.proto.control_cycle_s)
     except ValueError as exc:
-        print(f"tiwm-canmon: error: vehicle limits: {exc}", file=sys.stderr)
-        return 2
-    try:
-        mcap = _mcap_log(args.mcap, rx) if args.mcap else None
-    except ValueError as exc:
-        print(f"tiwm-canmon: error: {exc}", file=sys.stderr)
-        return 2
+        raise TiwmError(f"vehicle limits: {exc}") from None
+    mcap = _mcap_log(args.mcap, rx) if args.mcap else None
 
     def handle(msg: can.Message) -> None:
         nonlocal heartbeats, controls
@@ -213,9 +216,6 @@ def main(argv: list[str] | None = None) -> int:
                 if writer is not None:
                     writer.stop()
                 bus.shutdown()
-    except (can.CanError, OSError, ValueError, ImportError) as exc:
-        print(f"tiwm-canmon: error: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 2
     finally:
         if mcap is not None:
             mcap.close()

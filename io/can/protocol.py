@@ -27,6 +27,7 @@ from typing import Any
 import cantools
 import numpy as np
 
+from tiwm.errors import TiwmError
 from tiwm.io.can.e2e import COUNTER_MODULO, e2e_protect
 from tiwm.io.plan import EngineKind, Plan, Precision, State, Status
 
@@ -54,7 +55,7 @@ MESSAGE_SETS: dict[bool, dict[str, Any]] = {
 }
 
 
-class ProtocolError(ValueError):
+class ProtocolError(TiwmError, ValueError):
     pass
 
 

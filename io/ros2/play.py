@@ -15,8 +15,9 @@ import sys
 import time
 from pathlib import Path
 
+from tiwm.errors import TiwmError, boundary
 from tiwm.io.host.process import stop_event
-from tiwm.io.zenoh.transport import TransportError, add_zenoh_args, config_from_args, open_session, with_timestamps
+from tiwm.io.zenoh.transport import add_zenoh_args, config_from_args, open_session, with_timestamps
 
 from . import types as T
 from .rmw_zenoh import Node, NodeName, Qos
@@ -24,6 +25,7 @@ from .rmw_zenoh import Node, NodeName, Qos
 TRANSIENT_LOCAL = {T.ROUTE, T.MAP_BIN}
 
 
+@boundary("tiwm-ros2-play")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="tiwm-ros2-play", description=__doc__.splitlines()[0])
     add_zenoh_args(p)
@@ -40,13 +42,8 @@ def main(argv: list[str] | None = None) -> int:
         reader = Reader(args.bag)
         reader.open()
     except (ReaderError, OSError) as exc:
-        print(f"tiwm-ros2-play: error: cannot read {args.bag}: {exc}", file=sys.stderr)
-        return 2
-    try:
-        session = open_session(with_timestamps(config_from_args(args)))  # transient-local topics need it
-    except TransportError as exc:
-        print(f"tiwm-ros2-play: error: {exc}", file=sys.stderr)
-        return 2
+        raise TiwmError(f"cannot read {args.bag}: {exc}") from None
+    session = open_session(with_timestamps(config_from_args(args)))  # transient-local topics need it
     node = Node(session, NodeName(domain=args.ros2_domain, name="tiwm_ros2_play"))
     publishers, skipped = {}, set()
     for c in reader.connections:

@@ -6,6 +6,8 @@ from __future__ import annotations
 import functools
 from importlib import resources
 
+from tiwm.errors import TiwmError
+
 CDR_HEADER = b"\x00\x01\x00\x00"  # CDR, little-endian, no options: what rmw_zenoh writes before every payload
 
 TRAJECTORY = "autoware_planning_msgs/msg/Trajectory"
@@ -18,7 +20,7 @@ DIAGNOSTICS = "diagnostic_msgs/msg/DiagnosticArray"
 CONTROL = "autoware_control_msgs/msg/Control"
 
 
-class Ros2Error(ValueError):
+class Ros2Error(TiwmError, ValueError):
     """A ROS 2 sample we cannot take (wrong type hash, no attachment, undecodable CDR); `reason` counts it."""
 
     def __init__(self, reason: str, message: str):

@@ -19,6 +19,7 @@ import math
 import cv2
 import numpy as np
 
+from tiwm.errors import TiwmError
 from tiwm.io.bundle.spec import MAP_LAYERS, RasterSpec, Spec
 from tiwm.io.scene.schema import MapData, Scene, points_from_bytes
 
@@ -28,7 +29,7 @@ MAP_SUPERSAMPLE = 2
 MAX_MAP_PIXELS = 64 << 20  # per layer; bounds memory for a huge map
 
 
-class RasterError(ValueError):
+class RasterError(TiwmError, ValueError):
     pass
 
 

@@ -15,6 +15,8 @@ from typing import Literal
 import msgspec
 import numpy as np
 
+from tiwm.errors import TiwmError
+
 SCHEMA_VERSION = 1
 
 # Limits (also in docs/scene-schema.md). Generous for a real stack, tight enough to bound memory.
@@ -36,7 +38,7 @@ AgentType = Literal["vehicle", "pedestrian", "cyclist", "other"]
 MapLayer = Literal["LANE", "INTERSECTION", "STOP_LINE", "CROSSWALK"]
 
 
-class SceneError(ValueError):
+class SceneError(TiwmError, ValueError):
     """A rejected payload. `reason` is a short code for counting; `path` names the bad field."""
 
     def __init__(self, reason: str, message: str, path: str = "$"):

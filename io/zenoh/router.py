@@ -9,10 +9,12 @@ import argparse
 import sys
 from pathlib import Path
 
+from tiwm.errors import boundary
 from tiwm.io.host.process import stop_event
-from tiwm.io.zenoh.transport import DEFAULT_ENDPOINT, TransportError, make_config, open_session
+from tiwm.io.zenoh.transport import DEFAULT_ENDPOINT, make_config, open_session
 
 
+@boundary("tiwm-router")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="tiwm-router",
@@ -32,16 +34,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = p.parse_args(argv)
     stop = stop_event()
-    try:
-        conf = make_config(
-            mode="router",
-            config_file=args.zenoh_config,
-            listen=args.listen or ([DEFAULT_ENDPOINT] if not args.zenoh_config else None),
-        )
-        session = open_session(conf)
-    except TransportError as exc:
-        print(f"tiwm-router: error: {exc}", file=sys.stderr)
-        return 2
+    conf = make_config(
+        mode="router",
+        config_file=args.zenoh_config,
+        listen=args.listen or ([DEFAULT_ENDPOINT] if not args.zenoh_config else None),
+    )
+    session = open_session(conf)
     print(f"tiwm-router: listening on {', '.join(args.listen or [DEFAULT_ENDPOINT])}", flush=True)
     try:
         stop.wait()

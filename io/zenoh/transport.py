@@ -19,6 +19,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from tiwm.errors import TiwmError
+
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_VEHICLE = "ego"
 DEFAULT_MODE = "peer"
@@ -29,7 +31,7 @@ RECONNECT = {
 }  # a peer opens even when the router is not up yet, and connects once it is
 
 
-class TransportError(RuntimeError):
+class TransportError(TiwmError, RuntimeError):
     pass
 
 
