@@ -52,8 +52,9 @@ def drift(reference: np.ndarray, test: np.ndarray) -> dict:
     }
 
 
-def worst_tensors(float_model: Path, qdq_model: Path, reader, top: int = 5) -> list[dict]:
-    """Tensors with the lowest SQNR between the float and QDQ models (onnxruntime qdq_loss_debug)."""
+def worst_tensors(float_model: Path, qdq_model: Path, reader, top: int | None = 5) -> list[dict]:
+    """Tensors with the lowest SQNR between the float and QDQ models (onnxruntime qdq_loss_debug);
+    `top` None: every tensor, worst first."""
     from onnxruntime.quantization.qdq_loss_debug import (
         collect_activations,
         compute_activation_error,

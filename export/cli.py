@@ -9,8 +9,9 @@ import sys
 import time
 from pathlib import Path
 
+from tiwm.errors import boundary
 from tiwm.io.bundle.manifest import BUNDLE_FORMAT, BUNDLE_FORMAT_VERSION, GRAPHS, sha256_file, write_manifest
-from tiwm.io.bundle.spec import DEFAULT_PRESET, PRESETS, SpecError, preset
+from tiwm.io.bundle.spec import DEFAULT_PRESET, PRESETS, preset
 
 VERIFY_SEEDS = (9001, 9002)  # scene seeds for parity rasters, apart from calibration/eval seeds
 VERIFY_LENGTH = 6
@@ -67,9 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     q.add_argument(
         "--calib-method",
-        choices=("minmax", "entropy", "percentile"),
-        default="minmax",
-        help="activation range calibration (default minmax)",
+        choices=("auto", "minmax", "percentile", "entropy"),
+        default="auto",
+        help="activation range calibration; auto (the default) takes the first that passes the drift gate: "
+        "minmax, percentile, entropy, then the best of them with the most sensitive encoder nodes in float",
     )
     q.add_argument(
         "--max-drift-m",
@@ -91,16 +93,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+@boundary("tiwm-export")
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not args.int8 and (args.calibration or args.max_drift_m is not None or args.allow_drift):
         parser.error("--calibration, --max-drift-m and --allow-drift need --int8")
-    try:
-        return _export(args)
-    except (SpecError, ValueError, OSError) as exc:
-        print(f"tiwm-export: error: {exc}", file=sys.stderr)
-        return 2
+    return _export(args)
 
 
 def _export(args) -> int:
@@ -224,33 +223,28 @@ def _int8(args, fp32_dir: Path, fp32_manifest: dict, stage, random_init: bool) -
     import shutil
 
     from tiwm.calibration.accuracy import format_report
-    from tiwm.calibration.data import CalibrationError
 
     from . import int8, onnx_export
 
     out: Path = args.out
     spec = preset(fp32_manifest["spec"]["preset"])
     max_drift = args.max_drift_m if args.max_drift_m is not None else int8.DEFAULT_MAX_DRIFT_M
-    from tiwm.engine import EngineError, config_from_args, resolve
+    from tiwm.engine import config_from_args, resolve
 
-    try:
-        engine = resolve(config_from_args(args, threads=args.cores))
-        stage("engine", engine.describe())
-        q = int8.quantize(
-            fp32_dir,
-            out,
-            spec,
-            args.calibration or int8.DEFAULT_CALIBRATION,
-            args.calib_method,
-            max_drift,
-            args.cores,
-            stage,
-            args.eval_scenes,
-            engine,
-        )
-    except (CalibrationError, EngineError) as exc:
-        print(f"tiwm-export: error: {exc}", file=sys.stderr)
-        return 2
+    engine = resolve(config_from_args(args, threads=args.cores))
+    stage("engine", engine.describe())
+    q = int8.quantize(
+        fp32_dir,
+        out,
+        spec,
+        args.calibration or int8.DEFAULT_CALIBRATION,
+        args.calib_method,
+        max_drift,
+        args.cores,
+        stage,
+        args.eval_scenes,
+        engine,
+    )
     shutil.copyfile(fp32_dir / "full.onnx", out / "full.onnx")  # the monolithic fp32 graph, for comparison
     passed, verdict = int8.gate(q, max_drift)
     q["gate"] = {

@@ -29,6 +29,10 @@ METHODS = {
     "entropy": CalibrationMethod.Entropy,
     "percentile": CalibrationMethod.Percentile,
 }
+AUTO = "auto"
+SEARCH_METHODS = ("minmax", "percentile", "entropy")  # the calibration search's order, cheapest and plainest first
+FLOAT_NODE_STEPS = (2, 4, 8)  # then the most sensitive encoder nodes kept in float, this many in turn
+SENSITIVE_OPS = {"Conv", "MatMul", "Gemm"}  # the nodes whose inputs and weights the encoder quantizes
 DEFAULT_CALIBRATION = "synthetic:24"
 DEFAULT_MAX_DRIFT_M = 0.1
 SPEED_REPS = 30
@@ -43,7 +47,7 @@ def _progress(desc: str, total: int):
     return Progress(total=total or None, desc=desc)
 
 
-def _static(src: Path, dst: Path, reader, method: str, op_types=None) -> None:
+def _static(src: Path, dst: Path, reader, method: str, op_types=None, float_nodes=()) -> None:
     quantize_static(
         str(src),
         str(dst),
@@ -54,6 +58,7 @@ def _static(src: Path, dst: Path, reader, method: str, op_types=None) -> None:
         per_channel=True,
         calibrate_method=METHODS[method],
         op_types_to_quantize=op_types,
+        nodes_to_exclude=list(float_nodes),
         extra_options={"WeightSymmetric": True, "ActivationSymmetric": False},
     )
 
@@ -101,67 +106,37 @@ def _quantize(fp32_dir, out, tmp, spec, cal: FrameSet, ev: FrameSet, split, meth
         quant_pre_process(str(fp32_dir / f"{role}.onnx"), str(pre[role]), skip_symbolic_shape=True)
     f32 = {r: accuracy.session(fp32_dir / f"{r}.onnx", cores) for r in ("encoder", "planner")}
     cal_tokens = accuracy.encode_all(f32["encoder"], cal.rasters)
-    # --- encoder: static QDQ, U8 activations, S8 per-channel weights -----------------------------
-    with _progress("calibrating encoder", len(cal.rasters)) as bar:
-        _static(pre["encoder"], out / "encoder.onnx", RasterReader(cal.rasters, bar.update), method)
-    stage("encoder", f"static QDQ int8 ({method}, U8 activations, S8 per-channel weights)")
-    # --- planner: the measurement decides ---------------------------------------------------------
-    candidates = {
-        "fp32": pre["planner"],
-        "dynamic": tmp / "planner.dynamic.onnx",
-        "static": tmp / "planner.static.onnx",
-    }
-    quantize_dynamic(
-        str(pre["planner"]),
-        str(candidates["dynamic"]),
-        op_types_to_quantize=["MatMul", "Gemm"],
-        weight_type=QuantType.QInt8,
-    )
-    with _progress("calibrating planner", len(cal.windows)) as bar:
-        _static(
-            pre["planner"],
-            candidates["static"],
-            TokenReader(cal_tokens, cal.windows, bar.update),
-            method,
-            op_types=["MatMul", "Gemm"],
-        )
     ev_tokens = accuracy.encode_all(f32["encoder"], ev.rasters)
     ref = accuracy.plan_all(f32["planner"], ev_tokens, ev.windows)
-    feed = {"tokens": ev_tokens[ev.windows[0]][None]}
-    sessions = {name: accuracy.session(p, cores, engine) for name, p in candidates.items()}
-    if engine is not None and engine.name == "openvino":  # the fp32 graph computed in bf16 (AMX): measured too
-        sessions["bf16"] = accuracy.session(pre["planner"], cores, dataclasses.replace(engine, precision="bf16"))
-        candidates["bf16"] = pre["planner"]
-    with pinned(cores):
-        times = interleaved({n: partial(s.run, None, feed) for n, s in sessions.items()}, SPEED_REPS)
-    measured = {}
-    for name, sess in sessions.items():
-        d = accuracy.drift(ref, accuracy.plan_all(sess, ev_tokens, ev.windows))
-        measured[name] = {
-            "p50_ms": _median_ms(times[name]),
-            "drift_mean_m": d["all_points"]["mean"],
-            "drift_max_m": d["all_points"]["max"],
-        }
-    choice, reason = "fp32", "no quantized or bf16 planner was both faster and within its drift share"
-    fp32_ms = measured["fp32"]["p50_ms"]
-    for name in sorted((n for n in measured if n != "fp32"), key=lambda n: measured[n]["p50_ms"]):
-        m = measured[name]
-        if fp32_ms / m["p50_ms"] >= PLANNER_MIN_GAIN and m["drift_mean_m"] <= PLANNER_DRIFT_SHARE * max_drift_m:
-            choice = name
-            reason = (
-                f"{name}: {fp32_ms / m['p50_ms']:.2f}x faster than fp32, planner-only drift "
-                f"{m['drift_mean_m']:.4f} m <= {PLANNER_DRIFT_SHARE:.0%} of the {max_drift_m} m budget"
-            )
-            break
-    shutil.copyfile(candidates[choice], out / "planner.onnx")
+    # --- planner: the measurement decides (it reads the fp32 encoder's tokens, so it goes first) ---
+    planner_method = SEARCH_METHODS[0] if method == AUTO else method
+    choice, reason, measured, chosen = _choose_planner(
+        pre["planner"],
+        tmp,
+        cal_tokens,
+        cal.windows,
+        ev_tokens,
+        ev.windows,
+        ref,
+        planner_method,
+        max_drift_m,
+        cores,
+        engine,
+    )
+    shutil.copyfile(chosen, out / "planner.onnx")
     stage(
         "planner",
         f"{choice} ({reason}); measured "
         + ", ".join(f"{n} {m['p50_ms']:.2f} ms / {m['drift_mean_m']:.4f} m" for n, m in measured.items()),
     )
+    planner_engine = dataclasses.replace(engine, precision="bf16") if choice == "bf16" else engine
+    planner = accuracy.session(out / "planner.onnx", cores, planner_engine)
+    # --- encoder: static QDQ, U8 activations, S8 per-channel weights; the first calibration that passes ---
+    search = _search_encoder(
+        pre["encoder"], out / "encoder.onnx", tmp, cal, ev, ref, planner, method, max_drift_m, cores, engine, stage
+    )
     # --- accuracy against the fp32 bundle on held-out scenes ------------------------------------
     int8_paths = {"encoder": out / "encoder.onnx", "planner": out / "planner.onnx"}
-    planner_engine = dataclasses.replace(engine, precision="bf16") if choice == "bf16" else engine
     report = accuracy.evaluate(
         {r: fp32_dir / f"{r}.onnx" for r in ("encoder", "planner")}, int8_paths, ev, cores, engine, planner_engine
     )
@@ -183,10 +158,11 @@ def _quantize(fp32_dir, out, tmp, spec, cal: FrameSet, ev: FrameSet, split, meth
         "engine": report["engine"],
         "encoder_fp32_p50_ms": _median_ms(enc_times["fp32"]),
         "encoder_int8_p50_ms": _median_ms(enc_times["int8"]),
-        "planner_fp32_p50_ms": fp32_ms,
+        "planner_fp32_p50_ms": measured["fp32"]["p50_ms"],
         "planner_chosen_p50_ms": measured[choice]["p50_ms"],
     }
     speed["encoder_speedup"] = speed["encoder_fp32_p50_ms"] / speed["encoder_int8_p50_ms"]
+    speed["tick_p50_ms"] = speed["encoder_int8_p50_ms"] + speed["planner_chosen_p50_ms"]  # the runtime's budget line
     cpu_flags = _cpu_flags()
     speed["cpu_int8_support"] = {"avx512_vnni": "avx512_vnni" in cpu_flags, "amx_int8": "amx_int8" in cpu_flags}
     if speed["encoder_speedup"] < 1.0:
@@ -205,15 +181,17 @@ def _quantize(fp32_dir, out, tmp, spec, cal: FrameSet, ev: FrameSet, split, meth
         "split": split,
         "calibration": {
             "source": split["source"],
-            "method": method,
             "frames": int(len(cal.rasters)),
             "windows": int(len(cal.windows)),
+            "planner_method": planner_method,
+            **search,
         },
         "choices": {
             "encoder": {
                 "format": "QDQ static",
                 "activations": "QUInt8",
                 "weights": "QInt8 per-channel",
+                "float_nodes": search["float_nodes"],
                 "reason": "the encoder is ~90% of the MACs; int8 conv is the point of --int8",
             },
             "planner": {"choice": choice, "reason": reason, "measured": measured},
@@ -222,6 +200,125 @@ def _quantize(fp32_dir, out, tmp, spec, cal: FrameSet, ev: FrameSet, split, meth
         "worst_tensors": worst,
         "speed": speed,
     }
+
+
+def _choose_planner(pre, tmp, cal_tokens, cal_windows, ev_tokens, ev_windows, ref, method, max_drift_m, cores, engine):
+    """fp32, dynamic or static int8 (or bf16 on OpenVINO), measured: the fastest that is at least
+    PLANNER_MIN_GAIN faster than fp32 within PLANNER_DRIFT_SHARE of the budget. Returns (choice,
+    reason, measured, path of the chosen graph)."""
+    candidates = {"fp32": pre, "dynamic": tmp / "planner.dynamic.onnx", "static": tmp / "planner.static.onnx"}
+    quantize_dynamic(
+        str(pre), str(candidates["dynamic"]), op_types_to_quantize=["MatMul", "Gemm"], weight_type=QuantType.QInt8
+    )
+    with _progress("calibrating planner", len(cal_windows)) as bar:
+        _static(
+            pre,
+            candidates["static"],
+            TokenReader(cal_tokens, cal_windows, bar.update),
+            method,
+            op_types=["MatMul", "Gemm"],
+        )
+    feed = {"tokens": ev_tokens[ev_windows[0]][None]}
+    sessions = {name: accuracy.session(p, cores, engine) for name, p in candidates.items()}
+    if engine is not None and engine.name == "openvino":  # the fp32 graph computed in bf16 (AMX): measured too
+        sessions["bf16"] = accuracy.session(pre, cores, dataclasses.replace(engine, precision="bf16"))
+        candidates["bf16"] = pre
+    with pinned(cores):
+        times = interleaved({n: partial(s.run, None, feed) for n, s in sessions.items()}, SPEED_REPS)
+    measured = {}
+    for name, sess in sessions.items():
+        d = accuracy.drift(ref, accuracy.plan_all(sess, ev_tokens, ev_windows))
+        measured[name] = {
+            "p50_ms": _median_ms(times[name]),
+            "drift_mean_m": d["all_points"]["mean"],
+            "drift_max_m": d["all_points"]["max"],
+        }
+    choice, reason = "fp32", "no quantized or bf16 planner was both faster and within its drift share"
+    fp32_ms = measured["fp32"]["p50_ms"]
+    for name in sorted((n for n in measured if n != "fp32"), key=lambda n: measured[n]["p50_ms"]):
+        m = measured[name]
+        if fp32_ms / m["p50_ms"] >= PLANNER_MIN_GAIN and m["drift_mean_m"] <= PLANNER_DRIFT_SHARE * max_drift_m:
+            choice = name
+            reason = (
+                f"{name}: {fp32_ms / m['p50_ms']:.2f}x faster than fp32, planner-only drift "
+                f"{m['drift_mean_m']:.4f} m <= {PLANNER_DRIFT_SHARE:.0%} of the {max_drift_m} m budget"
+            )
+            break
+    return choice, reason, measured, candidates[choice]
+
+
+def _search_encoder(
+    pre, dst, tmp, cal: FrameSet, ev: FrameSet, ref, planner, method, max_drift_m, cores, engine, stage
+):
+    """Quantize the encoder into `dst` with the first calibration whose end-to-end drift passes the
+    gate on `engine`: `method` alone, or under AUTO the SEARCH_METHODS in turn, then the best of them
+    with the most sensitive nodes (measured on calibration frames) kept in float. Where none passes,
+    the one with the least drift is kept and the gate fails on it. Returns the manifest's record."""
+    attempts: list[dict] = []
+
+    def attempt(calib: str, float_nodes=()) -> bool:
+        path = tmp / f"encoder.try{len(attempts)}.onnx"
+        label = calib + (f" + {len(float_nodes)} nodes in float" if float_nodes else "")
+        with _progress(f"calibrating encoder ({label})", len(cal.rasters)) as bar:
+            _static(pre, path, RasterReader(cal.rasters, bar.update), calib, float_nodes=float_nodes)
+        tokens = accuracy.encode_all(accuracy.session(path, cores, engine), ev.rasters)
+        drift = accuracy.drift(ref, accuracy.plan_all(planner, tokens, ev.windows))["all_points"]["mean"]
+        attempts.append(
+            {"method": calib, "float_nodes": list(float_nodes), "drift_mean_m": drift, "passed": drift <= max_drift_m}
+        )
+        stage(
+            "encoder",
+            f"static QDQ int8, {label}: drift {drift:.4f} m {'<=' if drift <= max_drift_m else '>'} {max_drift_m} m",
+        )
+        return drift <= max_drift_m
+
+    methods = SEARCH_METHODS if method == AUTO else (method,)
+    if not any(attempt(m) for m in methods) and method == AUTO:
+        best = min(range(len(attempts)), key=lambda i: attempts[i]["drift_mean_m"])
+        ranked = sensitive_nodes(pre, tmp / f"encoder.try{best}.onnx", cal.rasters)
+        any(attempt(attempts[best]["method"], ranked[:n]) for n in FLOAT_NODE_STEPS if n <= len(ranked))
+    passing = [i for i, a in enumerate(attempts) if a["passed"]]
+    kept = passing[0] if passing else min(range(len(attempts)), key=lambda i: attempts[i]["drift_mean_m"])
+    shutil.copyfile(tmp / f"encoder.try{kept}.onnx", dst)
+    a = attempts[kept]
+    label = a["method"] + (f" with {len(a['float_nodes'])} nodes in float" if a["float_nodes"] else "")
+    if method != AUTO:
+        reason = f"{label}, as asked (--calib-method {method})"
+    elif passing:
+        reason = f"{label}: the first of the search that passes the {max_drift_m} m gate" + (
+            "" if kept == 0 else " (" + "; ".join(_attempt_line(t, max_drift_m) for t in attempts[:kept]) + ")"
+        )
+    else:
+        reason = f"{label}: the least drift of {len(attempts)} configurations tried, none within {max_drift_m} m"
+    stage("calibration", reason)
+    return {
+        "method": a["method"],
+        "float_nodes": a["float_nodes"],
+        "searched": method == AUTO,
+        "reason": reason,
+        "attempts": attempts,
+    }
+
+
+def _attempt_line(a: dict, max_drift_m: float) -> str:
+    nodes = f" + {len(a['float_nodes'])} float nodes" if a["float_nodes"] else ""
+    return f"{a['method']}{nodes} drifts {a['drift_mean_m']:.4f} m > {max_drift_m} m"
+
+
+def sensitive_nodes(float_model: Path, qdq_model: Path, rasters: np.ndarray) -> list[str]:
+    """The encoder's quantized nodes (Conv, MatMul, Gemm), worst first by the SQNR of their output
+    between the float and the QDQ graph (qdq_loss_debug), on frames spread over the calibration set."""
+    import onnx
+
+    producers = {
+        out: node.name
+        for node in onnx.load(str(float_model), load_external_data=False).graph.node
+        if node.op_type in SENSITIVE_OPS
+        for out in node.output
+    }
+    spread = np.linspace(0, len(rasters) - 1, min(WORST_TENSOR_FRAMES, len(rasters))).round().astype(int)
+    rows = accuracy.worst_tensors(float_model, qdq_model, RasterReader(rasters[spread]), top=None)
+    return [producers[r["tensor"]] for r in rows if r["tensor"] in producers]
 
 
 def _cpu_flags() -> set[str]:
@@ -239,8 +336,13 @@ def gate(report: dict, max_drift_m: float) -> tuple[bool, str]:
     mean = report["accuracy"]["trajectory_drift_m"]["all_points"]["mean"]
     if mean <= max_drift_m:
         return True, f"drift {mean:.4f} m <= {max_drift_m} m"
+    tried = report["calibration"]["attempts"]
+    hint = (
+        f"Hint: the search tried {len(tried)} calibrations; try more calibration scenes"
+        if report["calibration"]["searched"]
+        else "Hint: drop --calib-method to search the calibrations, try more calibration scenes"
+    )
     return False, (
-        f"int8 trajectory drift {mean:.4f} m (mean over all points) exceeds --max-drift-m {max_drift_m}. "
-        "Hint: try --calib-method entropy or percentile, more calibration scenes "
+        f"int8 trajectory drift {mean:.4f} m (mean over all points) exceeds --max-drift-m {max_drift_m}. {hint} "
         "(--calibration synthetic:64 or a recording of your own traffic), or --allow-drift to accept it"
     )

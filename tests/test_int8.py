@@ -154,3 +154,40 @@ def test_malformed_calibration_file_is_a_clear_error(tmp_path):
         load_sets(preset("tiwm"), "synthetic:many")
     res = _export(tmp_path / "o", calibration=str(bad))
     assert res.returncode == 2 and "not a tiwm recording" in res.stderr and "Traceback" not in res.stderr
+
+
+def _export_demo(out, *extra):
+    """The embedded (trained) demo model on the default calibration and held-out sets, as the Quick start
+    exports it: drift figures mean something only for a trained model, and on the small sets of the
+    other tests no calibration beats minmax."""
+    return subprocess.run(
+        [sys.executable, "-m", "tiwm.export.cli", "--int8", "--out", str(out), *extra],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+
+
+def test_the_default_search_takes_the_first_calibration_that_passes(tmp_path):
+    """minmax made to fail (the gate set just below its own drift), and the search goes on to pass."""
+    res = _export_demo(tmp_path / "minmax", "--calib-method", "minmax", "--allow-drift")
+    assert res.returncode == 0, res.stderr[-3000:]
+    alone = json.loads((tmp_path / "minmax" / "manifest.json").read_text())["quantization"]
+    assert alone["calibration"]["method"] == "minmax" and alone["calibration"]["searched"] is False
+    minmax_drift = alone["accuracy"]["trajectory_drift_m"]["all_points"]["mean"]
+    gate = round(minmax_drift * 0.99, 6)
+    res = _export_demo(tmp_path / "auto", "--max-drift-m", str(gate))
+    assert res.returncode == 0, res.stderr[-3000:]
+    q = json.loads((tmp_path / "auto" / "manifest.json").read_text())["quantization"]
+    tried = q["calibration"]["attempts"]
+    assert tried[0]["method"] == "minmax" and not tried[0]["float_nodes"] and tried[0]["passed"] is False
+    assert tried[0]["drift_mean_m"] == pytest.approx(minmax_drift, rel=1e-3)  # the same calibration, measured again
+    assert [a["passed"] for a in tried] == [False] * (len(tried) - 1) + [True]  # it stops at the first pass
+    kept = tried[-1]
+    assert (q["calibration"]["method"], q["calibration"]["float_nodes"]) == (kept["method"], kept["float_nodes"])
+    assert q["calibration"]["searched"] is True and q["gate"]["passed"] is True
+    # the search's figure is the report's: the gate judged the graph that was kept, on the engine that runs it
+    assert q["accuracy"]["trajectory_drift_m"]["all_points"]["mean"] == pytest.approx(kept["drift_mean_m"], rel=1e-6)
+    assert q["accuracy"]["trajectory_drift_m"]["all_points"]["mean"] <= gate
+    line = next(ln for ln in res.stdout.splitlines() if "] calibration: " in ln)
+    assert "the first of the search that passes" in line and f"minmax drifts {tried[0]['drift_mean_m']:.4f} m" in line
