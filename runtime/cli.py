@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
 import json
 import logging
@@ -16,6 +17,7 @@ import numpy as np
 
 from tiwm.engine import EngineError, add_engine_args
 from tiwm.engine import config_from_args as engine_config
+from tiwm.errors import TiwmError
 from tiwm.io.bundle.manifest import BundleError, load_bundle
 from tiwm.io.bundle.signing import verify_signature
 from tiwm.io.can.bus import CanSender, add_can_args, bus_kwargs, command_gate, open_bus
@@ -33,7 +35,7 @@ from tiwm.io.zenoh.transport import (
 )
 from tiwm.safety.limits import LimitsError, load_limits
 
-from .loop import DEFAULT_BUDGET_MS, QUEUE_CAPACITY, STAGES, Runtime, RuntimeConfig, reconcile
+from .loop import BUDGET_AROUND_TICK_MS, BUDGET_TICK_FACTOR, QUEUE_CAPACITY, STAGES, Runtime, RuntimeConfig, reconcile
 from .maps import MapCache
 from .model import Model
 
@@ -98,8 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--budget-ms",
         type=_number(float, 0.0),
-        default=DEFAULT_BUDGET_MS,
-        help=f"latency budget from scene arrival to plan ready (default {DEFAULT_BUDGET_MS:g} ms)",
+        default=None,
+        help="latency budget from scene arrival to plan ready; default: "
+        f"{BUDGET_TICK_FACTOR:g} x the warm tick's p99, measured at start, + {BUDGET_AROUND_TICK_MS:g} ms",
     )
     p.add_argument(
         "--vehicle-limits",
@@ -237,7 +240,7 @@ def _open_first_bus(kw: dict):
         can_log.setLevel(level)
 
 
-class StartError(Exception):
+class StartError(TiwmError):
     """A foreseeable mistake in what the runtime was given: one line and exit code 2."""
 
 
@@ -321,10 +324,15 @@ def _open(args, log, parts: Parts) -> Runtime:
     log(
         f"tiwm-runtime: bundle {bundle.root} ({bundle.precision}, {bundle.short_hash}"
         f"{', signature valid' if args.trusted_key else ''}), "
-        f"CAN {kw.get('interface', 'configured')} {'FD' if args.fd else 'classic'}, budget {args.budget_ms:g} ms, "
+        f"CAN {kw.get('interface', 'configured')} {'FD' if args.fd else 'classic'}, "
+        f"budget {_budget_words(args.budget_ms)}, "
         f"vehicle limits {limits.name!r} ({limits.short_hash})"
     )
     return parts.runtime
+
+
+def _budget_words(budget_ms: float | None) -> str:
+    return "auto (from the warm tick)" if budget_ms is None else f"{budget_ms:g} ms"
 
 
 def _serve(args, stop: threading.Event, log, parts: Parts) -> None:
@@ -332,7 +340,7 @@ def _serve(args, stop: threading.Event, log, parts: Parts) -> None:
     scheduling = realtime(args.realtime, args.cpus) if args.realtime or args.cpus else None  # before any thread
     try:
         runtime = _open(args, log, parts)
-    except StartError as exc:  # the one boundary: what the user gave is wrong, say so in a line
+    except TiwmError as exc:  # the one boundary: what the user gave is wrong, say so in a line
         print(f"tiwm-runtime: error: {exc}", file=sys.stderr)
         parts.rc = 2
         return
@@ -366,7 +374,8 @@ def _report(args, runtime: Runtime, parts: Parts) -> None:
         args.stats_json.write_text(
             json.dumps(
                 {
-                    "budget_ms": args.budget_ms,
+                    "budget_ms": runtime.budget_ms,
+                    "warm_tick": dataclasses.asdict(runtime.warm_tick),
                     "engine": runtime.model.describe(),
                     "counters": counters,
                     "unreconciled": unreconciled,

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import collections
 import gc
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -39,7 +40,9 @@ from .state import SERVES_NO_PLAN, Event, next_state
 from .stream import NEW_TIMELINE, LiveStream
 
 STAGES = plan_msg.STAGES
-DEFAULT_BUDGET_MS = 15.0  # above the default engine's worst tick measured on 2 cores (13.7 ms; docs/benchmark.md)
+TICK_PROBE_RUNS = 20  # warm ticks timed at start, after the warm-up: the budget follows from them
+BUDGET_TICK_FACTOR = 1.5  # the auto budget: this many times the warm tick's p99 ...
+BUDGET_AROUND_TICK_MS = 5.0  # ... plus decode, raster and post-processing around it (p50 4.0 ms on 2 cores)
 STALE_PERIODS = 3  # watchdog: no accepted scene for this many expected periods -> STALE
 RESET_PERIODS = 3  # a capture-time gap longer than this many periods resets the ring
 DEGRADE_DROP_RATIO = 0.2  # openpilot degrades above 20 % dropped frames
@@ -54,13 +57,52 @@ HANDOVER_WAIT_S = 0.05  # the most the loop waits for a plan's frames to reach t
 @dataclass
 class RuntimeConfig:
     vehicle: str
-    budget_ms: float = DEFAULT_BUDGET_MS
+    budget_ms: float | None = None  # None: from the warm tick measured at start (auto_budget)
     max_rate_hz: float = 20.0
     warmup_runs: int = 5
     freeze_gc: bool = True
     max_scene_age_s: float | None = 1.0  # a scene captured longer ago (wall clock) is stale
     keep_records: int = 100_000
     limits: VehicleLimits = field(default_factory=load_limits)
+
+
+@dataclass(frozen=True)
+class TickProbe:
+    """The warm tick (encode + plan) as the runtime measured it at start, on its own cores."""
+
+    runs: int
+    p50_ms: float
+    p99_ms: float
+
+    @classmethod
+    def of(cls, times_ms: list[float]) -> TickProbe:
+        if not times_ms:  # stopped during the warm-up
+            return cls(0, float("nan"), float("nan"))
+        p50, p99 = np.percentile(times_ms, [50, 99])
+        return cls(len(times_ms), float(p50), float(p99))
+
+
+def budget(asked_ms: float | None, tick: TickProbe, export_tick_ms: float | None) -> tuple[float, str]:
+    """The latency budget and the start line that says where it came from: `asked_ms` (--budget-ms) as
+    given, with a warning where the warm tick's p99 already exceeds it; else BUDGET_TICK_FACTOR times
+    that p99 plus BUDGET_AROUND_TICK_MS, rounded up to a whole millisecond."""
+    measured = f"warm tick p50 {tick.p50_ms:.1f} / p99 {tick.p99_ms:.1f} ms over {tick.runs} runs" + (
+        f", the export measured {export_tick_ms:.1f} ms p50" if export_tick_ms else ""
+    )
+    if asked_ms is not None:
+        if tick.p99_ms > asked_ms:
+            return asked_ms, (
+                f"WARNING: --budget-ms {asked_ms:g} is below the {measured.replace(' over', ' measured over', 1)}: "
+                "most plans will be flagged LATE; leave --budget-ms out to derive the budget from the tick"
+            )
+        return asked_ms, f"budget {asked_ms:g} ms (--budget-ms; {measured})"
+    if not tick.runs:
+        return float("inf"), "budget: none (the warm-up was stopped before a tick was timed)"
+    auto = float(math.ceil(BUDGET_TICK_FACTOR * tick.p99_ms + BUDGET_AROUND_TICK_MS))
+    return auto, (
+        f"budget {auto:g} ms (auto: {BUDGET_TICK_FACTOR:g} x the {measured} + {BUDGET_AROUND_TICK_MS:g} ms "
+        "around the tick)"
+    )
 
 
 @dataclass
@@ -118,6 +160,8 @@ class Runtime:
         self.supervisor = supervisor or Supervisor(supervised=False)  # systemd's notifications; none by default
         self.spec = model.spec
         self.log = log
+        self.warm_tick = TickProbe.of([])  # measured by warm_up, which sets the budget from it
+        self.budget_ms = config.budget_ms if config.budget_ms is not None else float("inf")
         self.bundle_hash = model.bundle.short_hash
         self.precision = model.precision
         h, t = self.spec.history, self.spec.tokens
@@ -358,7 +402,7 @@ class Runtime:
         c, h, dt = self.counters, scene.header, self.spec.trajectory.dt_s
         ready_ns = time.monotonic_ns()
         latency_ms = (ready_ns - arrival_ns) / 1e6
-        late = latency_ms > self.cfg.budget_ms
+        late = latency_ms > self.budget_ms
         conflict = bool(self.stream.conflicts(arrival_ns / 1e9))  # a second publisher on the key: say so
         degraded = self.drop_ratio > DEGRADE_DROP_RATIO or bool(failed) or conflict
         status = Status.INVALID if failed else Status.LATE if late else Status.DEGRADED if degraded else Status.OK
@@ -400,6 +444,9 @@ class Runtime:
     # --- the loop -----------------------------------------------------------------------------
     def warm_up(self, stop: threading.Event | None = None) -> None:
         self.model.warm_up(self.cfg.warmup_runs, stop)
+        self.warm_tick = TickProbe.of(self.model.warm_up(TICK_PROBE_RUNS, stop))
+        self.budget_ms, line = budget(self.cfg.budget_ms, self.warm_tick, self.model.export_tick_ms)
+        self.log(f"tiwm-runtime: {line}")
         self.rasterizer.rasterize(_empty_scene(self.cfg.vehicle), out=self.bev)
         if self.cfg.freeze_gc:
             gc.collect()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import numpy as np
 import onnxruntime as ort
@@ -93,6 +94,12 @@ class Model:
         return self.engine.name
 
     @property
+    def export_tick_ms(self) -> float | None:
+        """The tick (encoder + planner, p50) the export measured on its engine, where it recorded one."""
+        speed = (self.bundle.manifest.get("quantization") or {}).get("speed") or {}
+        return speed.get("tick_p50_ms")
+
+    @property
     def precision(self) -> str:
         """What the encoder computes in, as the heartbeat's PRECISION names it."""
         if self.bundle.precision == "int8":
@@ -135,11 +142,16 @@ class Model:
         self._plan_in[0] = tokens
         return self.sessions["planner"].run(None, {"tokens": self._plan_in})[0][0]
 
-    def warm_up(self, runs: int = 5, stop=None) -> None:
+    def warm_up(self, runs: int = 5, stop=None) -> list[float]:
+        """Run `runs` ticks (encode + plan) on zeros; returns each one's milliseconds."""
         zeros_bev = np.zeros(self.spec.raster_shape, np.float32)
         zeros_tok = np.zeros((self.spec.history.frames, self.spec.tokens.count, self.spec.tokens.dim), np.float32)
+        times = []
         for _ in range(runs):
             if stop is not None and stop.is_set():
-                return
+                break
+            t0 = time.perf_counter()
             self.encode(zeros_bev)
             self.plan(zeros_tok)
+            times.append((time.perf_counter() - t0) * 1e3)
+        return times

@@ -16,7 +16,7 @@ from tiwm.io.can.protocol import Heartbeat, Protocol
 from tiwm.io.plan import State, Status
 from tiwm.io.scene.schema import encode
 from tiwm.io.zenoh import messages as plan_msg
-from tiwm.runtime.loop import Runtime, RuntimeConfig
+from tiwm.runtime.loop import BUDGET_AROUND_TICK_MS, BUDGET_TICK_FACTOR, Runtime, RuntimeConfig, TickProbe, budget
 from tiwm.safety.limits import load_limits
 from tiwm.sim.world import iter_scenes
 
@@ -35,8 +35,11 @@ class FakeModel:
     def plan(self, tokens):
         return self.trajectory
 
+    export_tick_ms = 12.5
+    tick_ms = 20.0  # what each warm run reports
+
     def warm_up(self, runs, stop=None):
-        pass
+        return [self.tick_ms] * runs
 
     def describe(self):
         return "fake model"
@@ -166,3 +169,42 @@ def test_another_source_is_rejected_undecoded_while_ours_is_alive():
 @pytest.mark.parametrize("status", list(Status))
 def test_every_status_has_its_number_in_the_dbc(status):
     assert Protocol(False).codes["STATUS"][status] == Protocol(True).codes["STATUS"][status]
+
+
+def test_the_budget_follows_from_the_warm_tick_unless_given():
+    tick = TickProbe.of([16.0] * 19 + [30.0])
+    assert tick.runs == 20 and tick.p50_ms == 16.0 and 16.0 < tick.p99_ms <= 30.0
+    auto, line = budget(None, tick, 12.5)
+    assert auto == np.ceil(BUDGET_TICK_FACTOR * tick.p99_ms + BUDGET_AROUND_TICK_MS) and line.startswith(
+        f"budget {auto:g} ms (auto"
+    )
+    assert "the export measured 12.5 ms p50" in line and "WARNING" not in line
+    assert (
+        budget(100.0, tick, None) == (100.0, budget(100.0, tick, None)[1])
+        and "WARNING" not in budget(100.0, tick, None)[1]
+    )
+    given, warning = budget(15.0, tick, None)  # below the measured p99: kept, and said once
+    assert given == 15.0 and warning.startswith("WARNING: --budget-ms 15 is below the warm tick")
+    assert budget(None, TickProbe.of([]), None)[0] == float("inf")  # stopped before a tick was timed
+
+
+@pytest.mark.parametrize("asked, warnings", [(None, 0), (5.0, 1), (1e6, 0)])
+def test_warm_up_sets_the_budget_and_warns_once_below_the_tick(asked, warnings):
+    world, _ = iter_scenes(seed=2, rate_hz=10)
+    lines: list[str] = []
+    rt = Runtime(
+        FakeModel(_straight(5.0)),
+        FakeSender(),
+        Protocol(False),
+        RuntimeConfig(vehicle="ego", budget_ms=asked, freeze_gc=False),
+        scenes=FakeScenes(),
+        publish=FakePublish(),
+        maps=FakeMaps(world),
+        heartbeat=Heartbeat(),
+        log=lines.append,
+    )
+    rt.warm_up()
+    assert rt.warm_tick.p99_ms == 20.0 and rt.warm_tick.runs > 0
+    assert rt.budget_ms == (np.ceil(BUDGET_TICK_FACTOR * 20.0 + BUDGET_AROUND_TICK_MS) if asked is None else asked)
+    assert sum("WARNING" in line for line in lines) == warnings
+    assert sum("budget" in line for line in lines) == 1
