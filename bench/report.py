@@ -48,12 +48,15 @@ def markdown(r: dict) -> str:
         "**Encoder efficiency against a large MatMul on the same cores** (ONNX Runtime's MLAS, "
         f"int8 U8S8 {e['int8_matmul_gmacs']:.0f} GMAC/s, fp32 {e['fp32_matmul_gmacs']:.0f} GMAC/s)",
         "",
-        "| encoder | p50 ms | GMAC/s | share of the MatMul of its type |",
-        "|---|---|---|---|",
+        "| encoder | p50 ms | GMAC/s | share of the MatMul of its type | x its floor |",
+        "|---|---|---|---|---|",
     ]
     for k, v in e["encoders"].items():
-        lines.append(f"| {k} | {_f(v['p50_ms'])} | {_f(v['gmacs'], 0)} | {v['efficiency']:.0%} |")
-    lines.append(f"\nEncoder: {e['encoder_gmac_per_frame']:.2f} GMAC per frame.")
+        lines.append(f"| {k} | {_f(v['p50_ms'])} | {_f(v['gmacs'], 0)} | {v['efficiency']:.0%} | {_f(v['vs_floor'])} |")
+    lines.append(
+        f"\nEncoder: {e['encoder_gmac_per_frame']:.2f} GMAC per frame; its floor at those peaks "
+        f"{_f(e['encoder_floor_int8_ms'])} ms int8, {_f(e['encoder_floor_fp32_ms'])} ms fp32."
+    )
     st = r.get("startup")
     if st:
         lines += [

@@ -376,14 +376,19 @@ def run_suite(args) -> int:
         encoders = _encoder_sessions(args)
         bev = frames[:1]
         et = interleaved({k: partial(s.run, None, {"bev": bev}) for k, s in encoders.items()}, 20 if quick else 100)
-        eff = {"encoder_gmac_per_frame": macs / 1e9, **roof, "encoders": {}}
+        # the encoder's floor on these cores: its MACs at the measured MatMul peak of its precision
+        floor = {p: macs / (roof[f"{p}_matmul_gmacs"] * 1e9) * 1e3 for p in ("int8", "fp32")}
+        eff = {"encoder_gmac_per_frame": macs / 1e9, **roof, **{f"encoder_floor_{p}_ms": floor[p] for p in floor}}
+        eff["encoders"] = {}
         for k, t in et.items():
             p50 = float(np.median(t))
             gmacs = macs / (p50 / 1e3) / 1e9
+            precision = "fp32" if "fp32" in k else "int8"
             eff["encoders"][k] = {
                 "p50_ms": p50,
                 "gmacs": gmacs,
-                "efficiency": gmacs / roof["fp32_matmul_gmacs" if "fp32" in k else "int8_matmul_gmacs"],
+                "efficiency": gmacs / roof[f"{precision}_matmul_gmacs"],
+                "vs_floor": p50 / floor[precision],
             }
         result["efficiency"] = eff
         result["startup"] = engine_startup(args.int8)
@@ -550,6 +555,9 @@ GOALS = {
     # time, reported beside it; end to end through udp_multicast stays a figure, not a goal)
     "compute_path_p50_ms": ("<=", 6.0),
     "compute_path_p99_ms": ("<=", 9.0),
+    # the path around the engine: the compute path against the bundle's tick alone, in the same run
+    "compute_path_vs_tick_p50": ("<=", 1.2),
+    "compute_path_vs_tick_p99": ("<=", 1.5),
     "speedup_vs_torch_full_p50": (">=", 20.0),
     "tick_vs_bare_openvino_p50": ("<=", 0.85),  # the product's tick against bare OpenVINO on the same files
     "in_loop_inference_vs_alone_p50": ("<=", 1.1),
@@ -566,6 +574,12 @@ def goals(result: dict, main_run: dict) -> dict:
     values = {
         "compute_path_p50_ms": main_run.get("compute_path_ms", {}).get("p50"),
         "compute_path_p99_ms": main_run.get("compute_path_ms", {}).get("p99"),
+        **{
+            f"compute_path_vs_tick_{q}": main_run["compute_path_ms"][q] / product[q]
+            if main_run.get("compute_path_ms", {}).get(q) and product.get(q)
+            else None
+            for q in ("p50", "p99")
+        },
         "tick_vs_bare_openvino_p50": product["p50"] / min(bare) if bare else None,
         "speedup_vs_torch_full_p50": product.get("speedup_vs_torch_full_p50"),
         "in_loop_inference_vs_alone_p50": in_loop / product["p50"] if in_loop else None,

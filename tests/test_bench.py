@@ -54,6 +54,11 @@ def test_quick_run_writes_valid_json_with_every_variant(int8_bundle, tmp_path):
     assert r["product_at_10hz"]["n"] >= 10 and r["efficiency"]["encoders"][r["product"]]["gmacs"] > 0
     assert r["machine"]["cores_used"] and "avx512_vnni" in r["machine"]["flags"]
     assert r["efficiency"]["encoder_gmac_per_frame"] > 1.5  # ResNet-18 at 224 px is ~1.8-2 GMAC
+    e = r["efficiency"]  # the floor: the encoder's MACs at the measured MatMul peak of its precision
+    assert e["encoder_floor_int8_ms"] == pytest.approx(e["encoder_gmac_per_frame"] / e["int8_matmul_gmacs"] * 1e3)
+    for name, enc in e["encoders"].items():
+        floor = e["encoder_floor_fp32_ms" if "fp32" in name else "encoder_floor_int8_ms"]
+        assert enc["vs_floor"] == pytest.approx(enc["p50_ms"] / floor)
     assert (tmp_path / "bench.md").read_text().startswith("### tiwm-bench")
     assert (tmp_path / "latency_cdf.png").stat().st_size > 10_000
     if "end_to_end" in r:
@@ -74,6 +79,8 @@ def test_quick_run_writes_valid_json_with_every_variant(int8_bundle, tmp_path):
         assert set(r["goals"]) == {
             "compute_path_p50_ms",
             "compute_path_p99_ms",
+            "compute_path_vs_tick_p50",
+            "compute_path_vs_tick_p99",
             "speedup_vs_torch_full_p50",
             "tick_vs_bare_openvino_p50",
             "in_loop_inference_vs_alone_p50",
