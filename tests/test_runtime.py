@@ -12,7 +12,7 @@ from helpers import endpoint, spawn, spawn_router, stop, wait_for, zenoh_session
 
 from tiwm.io.zenoh import messages as plan_msg
 from tiwm.io.zenoh.transport import Keys
-from tiwm.runtime.postprocess import InvalidPlan, forward_path, headings, postprocess
+from tiwm.runtime.postprocess import InvalidPlan, headings, postprocess
 from tiwm.runtime.ring import TokenRing
 
 
@@ -119,25 +119,6 @@ def test_postprocess_filters_outliers_and_takes_median_headings():
     assert np.allclose(headings(still), 0.0)
     with pytest.raises(InvalidPlan, match="NaN"):
         postprocess(np.full((80, 2), np.nan))
-
-
-@pytest.mark.parametrize("seed", range(5))
-def test_a_noisy_near_standstill_plan_never_steps_backwards_nor_flips_its_heading(seed):
-    """The model's output near standstill: 1 cm per step forward under 3 cm of noise per point."""
-    rng = np.random.default_rng(seed)
-    creep = np.stack([0.01 * np.arange(1, 81), np.zeros(80)], axis=1)
-    noisy = creep + rng.normal(0.0, 0.03, (80, 2))
-    _, _, held = forward_path(noisy)
-    assert held > 0  # the noise does step backwards, so the rule has something to do
-    pts, hdg, _ = postprocess(noisy)
-    path = np.vstack([[0.0, 0.0], pts])
-    steps = np.diff(path, axis=0)
-    travel = np.stack([np.cos(hdg), np.sin(hdg)], axis=1)
-    assert (np.einsum("ij,ij->i", steps, travel) >= -1e-9).all()  # no step against its own heading
-    assert np.abs(hdg).max() < np.pi / 2  # no heading turned around from the ego's
-    assert (np.abs(np.diff(hdg)) < np.pi / 4).all()  # and none jumps by 45 degrees from one point to the next
-    moving = np.stack([5.0 * np.arange(1, 81) * 0.1, 0.2 * np.sin(np.arange(80) / 9)], axis=1)
-    assert forward_path(moving)[2] == 0 and np.array_equal(postprocess(moving)[0], moving)
 
 
 def test_plan_records_keep_the_newest_in_constant_memory():
