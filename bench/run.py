@@ -186,7 +186,7 @@ def build_variants(fp32: Path, int8: Path | None, frames: np.ndarray, notes: dic
                 "bundle": str(bundle),
             }
     except ImportError:
-        notes["bare_openvino"] = "the openvino package is not installed (pip install '.[openvino]'): the peer is absent"
+        notes["bare_openvino"] = "the openvino package is not installed (x86-64 Linux only): the peer is absent"
     except Exception as exc:  # a model OpenVINO cannot compile is reported, not fatal
         notes["bare_openvino"] = f"OpenVINO could not run these graphs: {type(exc).__name__}: {exc}"
     return variants, info

@@ -4,8 +4,11 @@
 tiwm-eval and tiwm-export's speed and drift reports:
 - `openvino`: ONNX Runtime with the OpenVINO execution provider plugin (`onnxruntime-ep-openvino`,
   registered into the plain onnxruntime through the plugin-EP API), on the CPU device;
+- `openvino-native`: OpenVINO's own runtime (`compile_model`) on the same ONNX files, where the
+  `openvino` package is installed;
 - `cpu`: ONNX Runtime's own CPU execution provider (MLAS);
-- `auto`: openvino where the plugin registers and offers a CPU device, else cpu, with the reason.
+- `auto`: openvino where the plugin registers and offers a CPU device (the EP lists none on AMD
+  CPUs); else the faster of cpu and openvino-native, measured at start (`fastest`), with the reason.
 
 Precision stays honest: OpenVINO runs fp32 graphs in bf16 on AMX/AVX512-BF16 CPUs unless told
 otherwise, so the hint is f32 unless `--precision bf16` asks for bf16. Int8 (QDQ) graphs keep
@@ -20,11 +23,13 @@ from .select import (
     Engine,
     EngineConfig,
     EngineError,
+    candidates,
     openvino_device,
+    openvino_native,
     reference,
     resolve,
 )
-from .sessions import default_cache_dir, session, timed_session
+from .sessions import NativeSession, default_cache_dir, fastest, session, timed_session
 
 __all__ = [
     "ENGINES",
@@ -33,10 +38,14 @@ __all__ = [
     "Engine",
     "EngineConfig",
     "EngineError",
+    "NativeSession",
     "add_engine_args",
+    "candidates",
     "config_from_args",
     "default_cache_dir",
+    "fastest",
     "openvino_device",
+    "openvino_native",
     "reference",
     "resolve",
     "session",

@@ -16,7 +16,8 @@ def add_engine_args(parser: argparse.ArgumentParser, tuning: bool = True) -> Non
         "--engine",
         choices=ENGINES,
         default="auto",
-        help="auto: ONNX Runtime's OpenVINO EP where it registers, else its CPU EP (default auto)",
+        help="auto: ONNX Runtime's OpenVINO EP where it offers a CPU device, else the faster of its CPU EP "
+        "and OpenVINO's own runtime (openvino-native), measured (default auto)",
     )
     g.add_argument(
         "--precision",

@@ -1,4 +1,5 @@
-"""Which engine runs a bundle's graphs: ONNX Runtime with the OpenVINO EP plugin, or its own CPU EP.
+"""Which engine runs a bundle's graphs: ONNX Runtime with the OpenVINO EP plugin, its own CPU EP, or
+OpenVINO's own runtime on the same ONNX files.
 
 An `Engine` is that choice made: its name, why, and the float precision it computes in.
 """
@@ -13,7 +14,8 @@ import onnxruntime as ort
 
 from tiwm.errors import TiwmError
 
-ENGINES = ("auto", "openvino", "cpu")
+ENGINES = ("auto", "openvino", "openvino-native", "cpu")
+NATIVE = "openvino-native"
 PRECISIONS = ("auto", "f32", "bf16")
 OPENVINO_EP = "OpenVINOExecutionProvider"
 OPENVINO_LIBRARY_NAME = "openvino_ep"
@@ -39,7 +41,7 @@ class EngineConfig:
 class Engine:
     """The engine that will run, and why."""
 
-    name: str  # "openvino" or "cpu"
+    name: str  # "openvino", "openvino-native" or "cpu"
     reason: str
     precision: str  # "f32" or "bf16": the float arithmetic
     config: EngineConfig = field(default_factory=EngineConfig)
@@ -74,6 +76,28 @@ def _register_openvino():
     return None, "the OpenVINO EP registered but offers no CPU device"
 
 
+def openvino_native():
+    """OpenVINO's own runtime (the `openvino` package); (its version, None) or (None, why not)."""
+    try:
+        import openvino
+    except ImportError:
+        return None, "the openvino package is not installed (x86-64 Linux wheels only)"
+    return openvino.__version__, None
+
+
+def candidates(config: EngineConfig) -> list[Engine]:
+    """The engines `auto` chooses among by measuring a tick (tiwm.engine.fastest): ONNX Runtime's
+    OpenVINO EP where it offers a CPU device (measured fastest on Intel, and alone then), else its
+    CPU EP and, where installed, OpenVINO's own runtime."""
+    first = resolve(config)
+    if config.engine != "auto" or first.name != "cpu" or config.precision == "bf16":
+        return [first]
+    version, _ = openvino_native()
+    if version is None:
+        return [first]
+    return [first, Engine(NATIVE, f"auto: OpenVINO {version} compile_model", "f32", config)]
+
+
 def resolve(config: EngineConfig) -> Engine:
     if config.engine not in ENGINES:
         raise EngineError(f"engine {config.engine!r} is not one of {', '.join(ENGINES)}")
@@ -84,6 +108,11 @@ def resolve(config: EngineConfig) -> Engine:
         if precision == "bf16":
             raise EngineError("--precision bf16 needs the openvino engine (the CPU EP runs fp32 graphs in fp32)")
         return Engine("cpu", "asked for", "f32", config)
+    if config.engine == NATIVE:
+        version, why_not = openvino_native()
+        if version is None:
+            raise EngineError(f"engine {NATIVE} is not available: {why_not}")
+        return Engine(NATIVE, f"OpenVINO {version} compile_model, asked for", precision, config)
     device, why = openvino_device()
     if device is not None:
         return Engine(

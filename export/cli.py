@@ -229,10 +229,12 @@ def _int8(args, fp32_dir: Path, fp32_manifest: dict, stage, random_init: bool) -
     out: Path = args.out
     spec = preset(fp32_manifest["spec"]["preset"])
     max_drift = args.max_drift_m if args.max_drift_m is not None else int8.DEFAULT_MAX_DRIFT_M
-    from tiwm.engine import config_from_args, resolve
+    from tiwm.engine import candidates, config_from_args
 
-    engine = resolve(config_from_args(args, threads=args.cores))
-    stage("engine", engine.describe())
+    engine, *others = candidates(config_from_args(args, threads=args.cores))
+    stage(
+        "engine", engine.describe() + "".join(f"; the gate also measures {o.name}, which auto may pick" for o in others)
+    )
     q = int8.quantize(
         fp32_dir,
         out,
@@ -244,6 +246,7 @@ def _int8(args, fp32_dir: Path, fp32_manifest: dict, stage, random_init: bool) -
         stage,
         args.eval_scenes,
         engine,
+        others,
     )
     shutil.copyfile(fp32_dir / "full.onnx", out / "full.onnx")  # the monolithic fp32 graph, for comparison
     passed, verdict = int8.gate(q, max_drift)

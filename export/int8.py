@@ -19,6 +19,7 @@ from onnxruntime.quantization import (
     quantize_static,
 )
 
+from tiwm import engine as engines
 from tiwm.calibration import accuracy
 from tiwm.calibration.data import FrameSet, RasterReader, TokenReader, load_sets
 from tiwm.calibration.timing import interleaved, pinned
@@ -78,12 +79,14 @@ def quantize(
     stage,
     eval_scenes: int = 12,
     engine=None,
+    others=(),
 ) -> dict:
     """Write int8 encoder/planner into `out`; returns the manifest's quantization section.
 
     `engine` (tiwm.engine.Engine; None: ONNX Runtime's CPU EP) is the engine that will run the
     bundle: the planner's choice, the drift gate and the speed check are measured on it, always
-    against the fp32 graphs on ONNX Runtime's CPU EP."""
+    against the fp32 graphs on ONNX Runtime's CPU EP. `others` are the engines `auto` may pick instead
+    at run time (tiwm.engine.candidates): the drift gate measures the encoder on each of them too."""
     with _progress("calibration scenes", 0) as bar:
         cal, ev, split = load_sets(spec, source, eval_scenes, progress=bar.update)
     stage(
@@ -93,12 +96,14 @@ def quantize(
     )
     tmp = Path(tempfile.mkdtemp(prefix="tiwm-int8-"))
     try:
-        return _quantize(fp32_dir, out, tmp, spec, cal, ev, split, method, max_drift_m, cores, stage, engine)
+        return _quantize(fp32_dir, out, tmp, spec, cal, ev, split, method, max_drift_m, cores, stage, engine, others)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _quantize(fp32_dir, out, tmp, spec, cal: FrameSet, ev: FrameSet, split, method, max_drift_m, cores, stage, engine):
+def _quantize(
+    fp32_dir, out, tmp, spec, cal: FrameSet, ev: FrameSet, split, method, max_drift_m, cores, stage, engine, others
+):
     pre = {}
     for role in ("encoder", "planner"):
         pre[role] = tmp / f"{role}.pre.onnx"
@@ -130,10 +135,17 @@ def _quantize(fp32_dir, out, tmp, spec, cal: FrameSet, ev: FrameSet, split, meth
         + ", ".join(f"{n} {m['p50_ms']:.2f} ms / {m['drift_mean_m']:.4f} m" for n, m in measured.items()),
     )
     planner_engine = dataclasses.replace(engine, precision="bf16") if choice == "bf16" else engine
-    planner = accuracy.session(out / "planner.onnx", cores, planner_engine)
+    planners = {
+        (engine or engines.reference(cores)).name: (
+            engine,
+            accuracy.session(out / "planner.onnx", cores, planner_engine),
+        )
+    }
+    for other in others:
+        planners[other.name] = (other, accuracy.session(out / "planner.onnx", cores, other))
     # --- encoder: static QDQ, U8 activations, S8 per-channel weights; the first calibration that passes ---
     search = _search_encoder(
-        pre["encoder"], out / "encoder.onnx", tmp, cal, ev, ref, planner, method, max_drift_m, cores, engine, stage
+        pre["encoder"], out / "encoder.onnx", tmp, cal, ev, ref, planners, method, max_drift_m, cores, stage
     )
     # --- accuracy against the fp32 bundle on held-out scenes ------------------------------------
     int8_paths = {"encoder": out / "encoder.onnx", "planner": out / "planner.onnx"}
@@ -247,11 +259,10 @@ def _choose_planner(pre, tmp, cal_tokens, cal_windows, ev_tokens, ev_windows, re
     return choice, reason, measured, candidates[choice]
 
 
-def _search_encoder(
-    pre, dst, tmp, cal: FrameSet, ev: FrameSet, ref, planner, method, max_drift_m, cores, engine, stage
-):
+def _search_encoder(pre, dst, tmp, cal: FrameSet, ev: FrameSet, ref, planners: dict, method, max_drift_m, cores, stage):
     """Quantize the encoder into `dst` with the first calibration whose end-to-end drift passes the
-    gate on `engine`: `method` alone, or under AUTO the SEARCH_METHODS in turn, then the best of them
+    gate on every engine of `planners` ({name: (engine, its planner session)}; the worst engine's drift
+    is the one gated): `method` alone, or under AUTO the SEARCH_METHODS in turn, then the best of them
     with the most sensitive nodes (measured on calibration frames) kept in float. Where none passes,
     the one with the least drift is kept and the gate fails on it. Returns the manifest's record."""
     attempts: list[dict] = []
@@ -261,15 +272,23 @@ def _search_encoder(
         label = calib + (f" + {len(float_nodes)} nodes in float" if float_nodes else "")
         with _progress(f"calibrating encoder ({label})", len(cal.rasters)) as bar:
             _static(pre, path, RasterReader(cal.rasters, bar.update), calib, float_nodes=float_nodes)
-        tokens = accuracy.encode_all(accuracy.session(path, cores, engine), ev.rasters)
-        drift = accuracy.drift(ref, accuracy.plan_all(planner, tokens, ev.windows))["all_points"]["mean"]
+        by_engine = {}
+        for name, (engine, planner) in planners.items():
+            tokens = accuracy.encode_all(accuracy.session(path, cores, engine), ev.rasters)
+            by_engine[name] = accuracy.drift(ref, accuracy.plan_all(planner, tokens, ev.windows))["all_points"]["mean"]
+        drift = max(by_engine.values())
         attempts.append(
-            {"method": calib, "float_nodes": list(float_nodes), "drift_mean_m": drift, "passed": drift <= max_drift_m}
+            {
+                "method": calib,
+                "float_nodes": list(float_nodes),
+                "drift_mean_m": drift,
+                "drift_by_engine_m": by_engine,
+                "passed": drift <= max_drift_m,
+            }
         )
-        stage(
-            "encoder",
-            f"static QDQ int8, {label}: drift {drift:.4f} m {'<=' if drift <= max_drift_m else '>'} {max_drift_m} m",
-        )
+        on = "" if len(by_engine) == 1 else " (" + ", ".join(f"{n} {d:.4f} m" for n, d in by_engine.items()) + ")"
+        verdict = "<=" if drift <= max_drift_m else ">"
+        stage("encoder", f"static QDQ int8, {label}: drift {drift:.4f} m {verdict} {max_drift_m} m{on}")
         return drift <= max_drift_m
 
     methods = SEARCH_METHODS if method == AUTO else (method,)
@@ -295,6 +314,7 @@ def _search_encoder(
         "method": a["method"],
         "float_nodes": a["float_nodes"],
         "searched": method == AUTO,
+        "drift_by_engine_m": a["drift_by_engine_m"],
         "reason": reason,
         "attempts": attempts,
     }
@@ -333,7 +353,11 @@ def _cpu_flags() -> set[str]:
 
 def gate(report: dict, max_drift_m: float) -> tuple[bool, str]:
     """Pass when the mean displacement over all points is within the budget."""
-    mean = report["accuracy"]["trajectory_drift_m"]["all_points"]["mean"]
+    # the worst engine that may run it (the report's own figure is its first engine's)
+    mean = max(
+        report["accuracy"]["trajectory_drift_m"]["all_points"]["mean"],
+        *report["calibration"]["drift_by_engine_m"].values(),
+    )
     if mean <= max_drift_m:
         return True, f"drift {mean:.4f} m <= {max_drift_m} m"
     tried = report["calibration"]["attempts"]

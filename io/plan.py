@@ -49,7 +49,13 @@ class EngineKind(StrEnum):
     """The inference engine in use (tiwm.engine)."""
 
     CPU = "CPU"
-    OPENVINO = "OPENVINO"
+    OPENVINO = "OPENVINO"  # ONNX Runtime's OpenVINO EP
+    OPENVINO_NATIVE = "OPENVINO_NATIVE"  # OpenVINO's own runtime on the bundle's ONNX files
+
+    @classmethod
+    def of(cls, engine: str) -> EngineKind:
+        """The value for a tiwm.engine name ("openvino-native" -> OPENVINO_NATIVE)."""
+        return cls(engine.upper().replace("-", "_"))
 
 
 @dataclass

@@ -181,7 +181,10 @@ class Runtime:
         self._next_status = 0.0
         heartbeat.state, heartbeat.bundle_hash = self.state, self.bundle_hash
         heartbeat.precision = Precision(self.precision)
-        heartbeat.limits_hash, heartbeat.engine = config.limits.short_hash, EngineKind(model.name.upper())
+        heartbeat.limits_hash, heartbeat.engine = (
+            config.limits.short_hash,
+            EngineKind.of(model.name),
+        )
 
     # --- status -------------------------------------------------------------------------------
     @property

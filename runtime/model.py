@@ -8,7 +8,7 @@ import time
 import numpy as np
 import onnxruntime as ort
 
-from tiwm.engine import Engine, EngineConfig, EngineError, resolve, timed_session
+from tiwm.engine import Engine, EngineConfig, EngineError, candidates, fastest, timed_session
 from tiwm.io.bundle.manifest import GRAPHS, Bundle, BundleError
 from tiwm.io.bundle.spec import MAP_LAYERS, Spec
 
@@ -50,41 +50,47 @@ class Model:
     def __init__(self, bundle: Bundle, config: EngineConfig = EngineConfig()):
         self.bundle, self.spec = bundle, bundle.spec
         check_servable(self.spec)
-        self.engine: Engine = resolve(config)  # an EngineError says why the engine asked for cannot run
-        self.sessions, self.compile_s, self.cache_warm = {}, {}, {}
-        for role in ("encoder", "planner"):
-            self.sessions[role], self.compile_s[role], self.cache_warm[role] = self._session(role)
+        s = self.spec
+        self._enc_in = np.zeros((1, *s.raster_shape), np.float32)  # reused: no allocation per tick
+        self._plan_in = np.zeros((1, s.history.frames, s.tokens.count, s.tokens.dim), np.float32)
+        # an EngineError says why the engine asked for cannot run; auto may measure more than one
+        built: dict[str, tuple] = {}
+
+        def tick_on(engine: Engine):
+            built[engine.name] = tuple(zip(*(self._session(role, engine) for role in ("encoder", "planner"))))
+            enc, plan = built[engine.name][0]
+            self._check_shapes(enc, plan)
+            return lambda: (enc.run(None, {"bev": self._enc_in}), plan.run(None, {"tokens": self._plan_in}))
+
+        self.engine, self.engine_ticks_ms = fastest(candidates(config), tick_on)
+        chosen = built.pop(self.engine.name)
+        built.clear()  # the slower engine's sessions go now
+        self.sessions = dict(zip(("encoder", "planner"), chosen[0]))
+        self.compile_s = dict(zip(("encoder", "planner"), chosen[1]))
+        self.cache_warm = dict(zip(("encoder", "planner"), chosen[2]))
+
+    def _check_shapes(self, enc, plan) -> None:
         s = self.spec
         _expect_shape(
-            self.sessions["encoder"],
+            enc,
             "encoder",
             "input",
             s.raster_shape,
             ("spec.raster.channels (count)", "spec.raster.height", "spec.raster.width"),
         )
         _expect_shape(
-            self.sessions["encoder"],
-            "encoder",
-            "output",
-            (s.tokens.count, s.tokens.dim),
-            ("spec.tokens.count", "spec.tokens.dim"),
+            enc, "encoder", "output", (s.tokens.count, s.tokens.dim), ("spec.tokens.count", "spec.tokens.dim")
         )
         _expect_shape(
-            self.sessions["planner"],
+            plan,
             "planner",
             "input",
             (s.history.frames, s.tokens.count, s.tokens.dim),
             ("spec.history.frames", "spec.tokens.count", "spec.tokens.dim"),
         )
         _expect_shape(
-            self.sessions["planner"],
-            "planner",
-            "output",
-            (s.trajectory.points, 2),
-            ("spec.trajectory.points", "trajectory axes"),
+            plan, "planner", "output", (s.trajectory.points, 2), ("spec.trajectory.points", "trajectory axes")
         )
-        self._enc_in = np.zeros((1, *s.raster_shape), np.float32)  # reused: no allocation per tick
-        self._plan_in = np.zeros((1, s.history.frames, s.tokens.count, s.tokens.dim), np.float32)
 
     def _role_precision(self, role: str) -> str:
         return self.bundle.manifest["files"][GRAPHS[role][0]]["precision"]
@@ -112,7 +118,7 @@ class Model:
                 f"{r} {self.compile_s[r]:.2f} s ({'cache warm' if self.cache_warm[r] else 'cold'})"
                 for r in self.sessions
             )
-            if self.name == "openvino"
+            if self.name != "cpu"
             else ", ".join(f"{r} {self.compile_s[r]:.2f} s" for r in self.sessions)
         )
         planner = self._role_precision("planner")
@@ -122,8 +128,7 @@ class Model:
             f"engine {self.engine.describe()}, encoder {self.precision}, planner {planner}; sessions built: {compile_s}"
         )
 
-    def _session(self, role: str):
-        engine = self.engine
+    def _session(self, role: str, engine: Engine):
         # a planner exported as bf16 (its fp32 graph measured fastest in bf16 on OpenVINO) runs so there
         if role == "planner" and self._role_precision(role) == "bf16" and engine.name == "openvino":
             engine = dataclasses.replace(engine, precision="bf16")
@@ -132,7 +137,7 @@ class Model:
         except EngineError:
             raise
         except Exception as exc:  # ORT raises its own types for a graph it cannot load
-            raise BundleError(f"{GRAPHS[role][0]} cannot be loaded by ONNX Runtime: {exc}") from None
+            raise BundleError(f"{GRAPHS[role][0]} cannot be loaded by {engine.name}: {exc}") from None
 
     def encode(self, bev: np.ndarray) -> np.ndarray:
         self._enc_in[0] = bev

@@ -1,4 +1,5 @@
-"""Engine selection, fallback and parity: the OpenVINO EP and ONNX Runtime's CPU EP on real rasters."""
+"""Engine selection, fallback and parity: the OpenVINO EP, OpenVINO's own runtime and ONNX Runtime's
+CPU EP on real rasters."""
 
 from __future__ import annotations
 
@@ -16,6 +17,9 @@ from tiwm.sim.dataset import synthetic_sequences
 
 HAVE_OPENVINO = engines.openvino_device()[0] is not None
 needs_openvino = pytest.mark.skipif(not HAVE_OPENVINO, reason=f"no OpenVINO EP here: {engines.openvino_device()[1]}")
+HAVE_NATIVE = engines.openvino_native()[0] is not None
+needs_native = pytest.mark.skipif(not HAVE_NATIVE, reason=f"no OpenVINO runtime here: {engines.openvino_native()[1]}")
+OPENVINOS = [pytest.param("openvino", marks=needs_openvino), pytest.param("openvino-native", marks=needs_native)]
 
 
 def test_auto_takes_openvino_where_it_registers_and_says_why():
@@ -61,7 +65,7 @@ def _plans(bundle_dir, engine, rasters) -> tuple[np.ndarray, np.ndarray]:
     return tokens, np.stack([plan.run(None, {"tokens": w[None]})[0][0] for w in windows])
 
 
-@needs_openvino
+@pytest.mark.parametrize("ov_name", OPENVINOS)
 @pytest.mark.parametrize(
     "bundle_kind, precision, min_token_sqnr, max_drift_m",
     [
@@ -71,37 +75,67 @@ def _plans(bundle_dir, engine, rasters) -> tuple[np.ndarray, np.ndarray]:
     ],
 )
 def test_openvino_matches_the_ort_fp32_reference(
-    int8_bundle, rasters, bundle_kind, precision, min_token_sqnr, max_drift_m
+    int8_bundle, rasters, ov_name, bundle_kind, precision, min_token_sqnr, max_drift_m
 ):
     bundle, _ = int8_bundle
     ref_tokens, ref_plans = _plans(bundle / "fp32", engines.reference(), rasters)
-    ov = engines.resolve(engines.EngineConfig(engine="openvino", precision=precision))
+    ov = engines.resolve(engines.EngineConfig(engine=ov_name, precision=precision))
     tokens, plans = _plans(bundle if bundle_kind == "int8" else bundle / "fp32", ov, rasters)
     drift = float(np.linalg.norm(plans - ref_plans, axis=-1).mean())
     assert sqnr_db(ref_tokens, tokens) >= min_token_sqnr and drift <= max_drift_m, (sqnr_db(ref_tokens, tokens), drift)
 
 
-@needs_openvino
-def test_openvino_int8_agrees_with_the_cpu_ep_on_the_same_graph(int8_bundle, rasters):
+@pytest.mark.parametrize("ov_name", OPENVINOS)
+def test_openvino_int8_agrees_with_the_cpu_ep_on_the_same_graph(int8_bundle, rasters, ov_name):
     bundle, _ = int8_bundle
     _, cpu = _plans(bundle, engines.reference(), rasters)
-    _, ov = _plans(bundle, engines.resolve(engines.EngineConfig(engine="openvino")), rasters)
+    _, ov = _plans(bundle, engines.resolve(engines.EngineConfig(engine=ov_name)), rasters)
     assert float(np.linalg.norm(ov - cpu, axis=-1).mean()) <= 0.25
 
 
-@needs_openvino
-def test_compiled_graphs_are_cached_by_bundle_hash(int8_bundle, tmp_path):
+@pytest.mark.parametrize("ov_name", OPENVINOS)
+def test_compiled_graphs_are_cached_by_bundle_hash(int8_bundle, tmp_path, ov_name):
     from tiwm.runtime.model import Model
 
     bundle, _ = int8_bundle
     b = load_bundle(bundle)
-    cold = Model(b, engines.EngineConfig(engine="openvino", cache_dir=tmp_path))
+    cold = Model(b, engines.EngineConfig(engine=ov_name, cache_dir=tmp_path))
     assert cold.cache_warm == {"encoder": False, "planner": False}
-    for role in ("encoder", "planner"):  # one folder per float precision (a bf16 planner keeps its own)
-        assert any(f.is_file() for f in (tmp_path / b.short_hash / role).rglob("*"))
-    warm = Model(b, engines.EngineConfig(engine="openvino", cache_dir=tmp_path))
+    for role in ("encoder", "planner"):  # one folder per engine and float precision (a bf16 planner keeps its own)
+        assert any(f.is_file() for f in (tmp_path / b.short_hash / role / ov_name).rglob("*"))
+    warm = Model(b, engines.EngineConfig(engine=ov_name, cache_dir=tmp_path))
     assert warm.cache_warm == {"encoder": True, "planner": True} and "cache warm" in warm.describe()
-    assert warm.precision == "INT8" and warm.name == "openvino"
+    assert warm.precision == "INT8" and warm.name == ov_name
+
+
+def test_auto_measures_its_candidates_and_keeps_the_fastest():
+    import time
+
+    slow, fast = (engines.Engine(n, "candidate", "f32") for n in ("cpu", "openvino-native"))
+    ticks = {"cpu": lambda: time.sleep(0.004), "openvino-native": lambda: None}
+    chosen, p50 = engines.fastest([slow, fast], lambda e: ticks[e.name], runs=5)
+    assert chosen.name == "openvino-native" and set(p50) == {"cpu", "openvino-native"}
+    assert p50["cpu"] >= 4.0 and "the fastest tick here: openvino-native" in chosen.reason
+
+    def broken(engine):
+        if engine.name == "openvino-native":
+            raise RuntimeError("cannot compile this graph")
+        return ticks[engine.name]
+
+    kept, none = engines.fastest([slow, fast], broken)  # an engine that cannot run the graphs is left out, said so
+    assert kept.name == "cpu" and none == {} and "openvino-native left out: RuntimeError: cannot compile" in kept.reason
+    only = engines.candidates(engines.EngineConfig(engine="cpu"))
+    assert [e.name for e in only] == ["cpu"]  # an engine asked for is never second-guessed
+    auto = [e.name for e in engines.candidates(engines.EngineConfig())]
+    assert auto == (["openvino"] if HAVE_OPENVINO else ["cpu"] + (["openvino-native"] if HAVE_NATIVE else []))
+
+
+def test_every_engine_has_a_value_on_can():
+    from tiwm.io.plan import EngineKind
+
+    for name in engines.ENGINES:
+        if name != "auto":
+            assert EngineKind.of(name).name == name.upper().replace("-", "_")
 
 
 def test_the_runtime_refuses_an_engine_it_cannot_run(random_fp32_bundle):

@@ -174,7 +174,7 @@ def test_the_default_search_takes_the_first_calibration_that_passes(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     alone = json.loads((tmp_path / "minmax" / "manifest.json").read_text())["quantization"]
     assert alone["calibration"]["method"] == "minmax" and alone["calibration"]["searched"] is False
-    minmax_drift = alone["accuracy"]["trajectory_drift_m"]["all_points"]["mean"]
+    minmax_drift = max(alone["calibration"]["drift_by_engine_m"].values())  # the worst engine auto may pick
     gate = round(minmax_drift * 0.99, 6)
     res = _export_demo(tmp_path / "auto", "--max-drift-m", str(gate))
     assert res.returncode == 0, res.stderr[-3000:]
@@ -186,8 +186,12 @@ def test_the_default_search_takes_the_first_calibration_that_passes(tmp_path):
     kept = tried[-1]
     assert (q["calibration"]["method"], q["calibration"]["float_nodes"]) == (kept["method"], kept["float_nodes"])
     assert q["calibration"]["searched"] is True and q["gate"]["passed"] is True
-    # the search's figure is the report's: the gate judged the graph that was kept, on the engine that runs it
-    assert q["accuracy"]["trajectory_drift_m"]["all_points"]["mean"] == pytest.approx(kept["drift_mean_m"], rel=1e-6)
-    assert q["accuracy"]["trajectory_drift_m"]["all_points"]["mean"] <= gate
+    # the search's figures are the report's: the gate judged the graph that was kept, on each engine that may run it
+    engine = q["accuracy"]["engine"].split()[0]
+    assert q["accuracy"]["trajectory_drift_m"]["all_points"]["mean"] == pytest.approx(
+        kept["drift_by_engine_m"][engine], rel=1e-6
+    )
+    assert kept["drift_mean_m"] == max(kept["drift_by_engine_m"].values()) <= gate
+    assert q["calibration"]["drift_by_engine_m"] == kept["drift_by_engine_m"]
     line = next(ln for ln in res.stdout.splitlines() if "] calibration: " in ln)
     assert "the first of the search that passes" in line and f"minmax drifts {tried[0]['drift_mean_m']:.4f} m" in line
