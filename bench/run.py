@@ -83,7 +83,8 @@ def _ring_tick(encode_fn, plan_fn, cache: list, bev: np.ndarray):
     return plan_fn(np.stack(cache))
 
 
-PRODUCT = "openvino-int8-ring"  # what tiwm-runtime runs by default on this machine (engine auto, int8 bundle)
+PRODUCT = "openvino-int8-ring"  # what tiwm-runtime runs by default where the OpenVINO EP offers a device
+NATIVE_PRODUCT = "openvino-native-int8-ring"  # the product's own path through OpenVINO's runtime (tiwm.engine)
 
 
 def build_variants(fp32: Path, int8: Path | None, frames: np.ndarray, notes: dict) -> tuple[dict, dict]:
@@ -145,6 +146,8 @@ def build_variants(fp32: Path, int8: Path | None, frames: np.ndarray, notes: dic
         runs += [("openvino-fp32-ring", fp32, f32), ("openvino-bf16-ring", fp32, bf16), (PRODUCT, int8, f32)]
     else:
         notes["openvino"] = f"the OpenVINO EP is not available here ({ov[1]}): its variants are absent"
+        if engines.openvino_native()[0] is not None:
+            runs.append((NATIVE_PRODUCT, int8, engines.resolve(engines.EngineConfig(engine="openvino-native"))))
     for name, bundle, engine in runs:
         if bundle is None:
             continue
@@ -363,7 +366,7 @@ def run_suite(args) -> int:
         with Progress(total=rounds, desc="variants (interleaved)") as bar:
             times = interleaved(variants, rounds, warmup=3 if quick else 10, progress=bar.update)
         result["variants"] = {name: {**_summary(t), **info[name]} for name, t in times.items()}
-        result["product"] = PRODUCT if PRODUCT in variants else "cpu-int8-ring"
+        result["product"] = _product(result["variants"])
         base = result["variants"].get("torch-full", {}).get("p50")
         for v in result["variants"].values():
             v["speedup_vs_torch_full_p50"] = base / v["p50"] if base else None
@@ -606,6 +609,14 @@ def goals(result: dict, main_run: dict) -> dict:
     return out
 
 
+def _product(variants: dict) -> str:
+    """The variant tiwm-runtime's engine auto runs here: the OpenVINO EP where it offers a device,
+    else the faster of the CPU EP and OpenVINO's own runtime, as auto measures them at start."""
+    if PRODUCT in variants:
+        return PRODUCT
+    return min((v for v in ("cpu-int8-ring", NATIVE_PRODUCT) if v in variants), key=lambda v: variants[v]["p50"])
+
+
 def _encoder_sessions(args) -> dict:
     """The encoders whose MAC/s the efficiency table reports, by variant name."""
     from tiwm import engine as engines
@@ -618,6 +629,9 @@ def _encoder_sessions(args) -> dict:
     if engines.openvino_device()[0] is not None:
         ov = engines.resolve(engines.EngineConfig(engine="openvino", threads=CORES))
         out[PRODUCT] = engines.session(args.int8 / "encoder.onnx", ov)
+    elif engines.openvino_native()[0] is not None:
+        native = engines.resolve(engines.EngineConfig(engine="openvino-native", threads=CORES))
+        out[NATIVE_PRODUCT] = engines.session(args.int8 / "encoder.onnx", native)
     return out
 
 

@@ -38,7 +38,7 @@ def test_quick_run_writes_valid_json_with_every_variant(int8_bundle, tmp_path):
     )
     assert res.returncode == 0, res.stderr[-3000:]
     r = json.loads((tmp_path / "bench.json").read_text())
-    from tiwm.engine import openvino_device
+    from tiwm.engine import openvino_device, openvino_native
 
     have_ov = openvino_device()[0] is not None
     assert VARIANTS <= set(r["variants"])
@@ -48,6 +48,9 @@ def test_quick_run_writes_valid_json_with_every_variant(int8_bundle, tmp_path):
             "openvino-bf16-ring",
             "bare-openvino-int8-ring",
         } <= set(r["variants"])
+    elif openvino_native()[0] is not None:  # auto's choice here: the faster of the CPU EP and OpenVINO's runtime
+        pair = {k: r["variants"][k]["p50"] for k in ("cpu-int8-ring", "openvino-native-int8-ring")}
+        assert r["product"] == min(pair, key=pair.get) and "bare-openvino-int8-ring" in r["variants"]
     for name, v in r["variants"].items():
         assert v["n"] >= 10 and 0 < v["p50"] <= v["p90"] <= v["p99"] <= v["p99.9"] <= v["max"], name
         assert v["engine"] and v["precision"] in ("fp32", "int8", "bf16"), name
