@@ -102,7 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=_number(float, 0.0),
         default=None,
         help="latency budget from scene arrival to plan ready; default: "
-        f"{BUDGET_TICK_FACTOR:g} x the warm tick's p99, measured at start, + {BUDGET_AROUND_TICK_MS:g} ms",
+        f"{BUDGET_TICK_FACTOR:g} x the warm tick's median, measured at start, + {BUDGET_AROUND_TICK_MS:g} ms",
     )
     p.add_argument(
         "--vehicle-limits",

@@ -41,8 +41,9 @@ from .stream import NEW_TIMELINE, LiveStream
 
 STAGES = plan_msg.STAGES
 TICK_PROBE_RUNS = 20  # warm ticks timed at start, after the warm-up: the budget follows from them
-BUDGET_TICK_FACTOR = 1.5  # the auto budget: this many times the warm tick's p99 ...
-BUDGET_AROUND_TICK_MS = 5.0  # ... plus decode, raster and post-processing around it (p50 4.0 ms on 2 cores)
+BUDGET_TICK_FACTOR = 2.0  # the auto budget: this many times the warm tick's median (robust to the odd slow
+#                          one of 20; the loop's ticks run slower than back-to-back ones: idle cores wake) ...
+BUDGET_AROUND_TICK_MS = 5.0  # ... plus decode, raster and post-processing around it (4.3 ms at p50 on 2 cores)
 STALE_PERIODS = 3  # watchdog: no accepted scene for this many expected periods -> STALE
 RESET_PERIODS = 3  # a capture-time gap longer than this many periods resets the ring
 DEGRADE_DROP_RATIO = 0.2  # openpilot degrades above 20 % dropped frames
@@ -85,7 +86,7 @@ class TickProbe:
 def budget(asked_ms: float | None, tick: TickProbe, export_tick_ms: float | None) -> tuple[float, str]:
     """The latency budget and the start line that says where it came from: `asked_ms` (--budget-ms) as
     given, with a warning where the warm tick's p99 already exceeds it; else BUDGET_TICK_FACTOR times
-    that p99 plus BUDGET_AROUND_TICK_MS, rounded up to a whole millisecond."""
+    the warm tick's median plus BUDGET_AROUND_TICK_MS, rounded up to a whole millisecond."""
     measured = f"warm tick p50 {tick.p50_ms:.1f} / p99 {tick.p99_ms:.1f} ms over {tick.runs} runs" + (
         f", the export measured {export_tick_ms:.1f} ms p50" if export_tick_ms else ""
     )
@@ -98,10 +99,10 @@ def budget(asked_ms: float | None, tick: TickProbe, export_tick_ms: float | None
         return asked_ms, f"budget {asked_ms:g} ms (--budget-ms; {measured})"
     if not tick.runs:
         return float("inf"), "budget: none (the warm-up was stopped before a tick was timed)"
-    auto = float(math.ceil(BUDGET_TICK_FACTOR * tick.p99_ms + BUDGET_AROUND_TICK_MS))
+    auto = float(math.ceil(BUDGET_TICK_FACTOR * tick.p50_ms + BUDGET_AROUND_TICK_MS))
     return auto, (
-        f"budget {auto:g} ms (auto: {BUDGET_TICK_FACTOR:g} x the {measured} + {BUDGET_AROUND_TICK_MS:g} ms "
-        "around the tick)"
+        f"budget {auto:g} ms (auto: {BUDGET_TICK_FACTOR:g} x the median of the {measured} + "
+        f"{BUDGET_AROUND_TICK_MS:g} ms around the tick)"
     )
 
 

@@ -30,4 +30,4 @@ def test_demo_plans_every_scene_after_warm_up_and_the_monitor_decodes_them(fp32_
     assert monitor["lost_frames"] == 0 and monitor["heartbeats"] > 0
     # no --budget-ms: the budget follows from the tick the runtime measured at start, and it says so
     start = next(line for line in out.splitlines() if line.startswith("tiwm-runtime: budget "))
-    assert " ms (auto: 1.5 x the warm tick p50 " in start and "WARNING" not in out
+    assert " ms (auto: 2 x the median of the warm tick p50 " in start and "WARNING" not in out

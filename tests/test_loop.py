@@ -175,7 +175,7 @@ def test_the_budget_follows_from_the_warm_tick_unless_given():
     tick = TickProbe.of([16.0] * 19 + [30.0])
     assert tick.runs == 20 and tick.p50_ms == 16.0 and 16.0 < tick.p99_ms <= 30.0
     auto, line = budget(None, tick, 12.5)
-    assert auto == np.ceil(BUDGET_TICK_FACTOR * tick.p99_ms + BUDGET_AROUND_TICK_MS) and line.startswith(
+    assert auto == np.ceil(BUDGET_TICK_FACTOR * tick.p50_ms + BUDGET_AROUND_TICK_MS) and line.startswith(
         f"budget {auto:g} ms (auto"
     )
     assert "the export measured 12.5 ms p50" in line and "WARNING" not in line
