@@ -224,11 +224,13 @@ def main(argv: list[str] | None = None) -> int:
     if why:
         raise TiwmError(f"the closed loop needs a private network namespace: {why}")
     args.out.mkdir(parents=True, exist_ok=True)
-    config = run_config(args)
     config_path = args.out / "config.json"
+    earlier = json.loads(config_path.read_text()) if args.resume and config_path.is_file() else None
+    if "runtime" in args.planners or args.sweep or args.faults:
+        args.runtime_arg = pin_engine(args.model, args.runtime_arg, earlier)
+    config = run_config(args)
     done: dict[str, dict] = {}
-    if args.resume and config_path.is_file():
-        earlier = json.loads(config_path.read_text())
+    if earlier is not None:
         if earlier != config:
             raise TiwmError(f"cannot resume {args.out}: it ran {earlier}, this is {config}")
         done = finished_runs(args.out)
@@ -272,6 +274,33 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
     return 0 if all("error" not in r for r in results) else 1
+
+
+def pin_engine(bundle: Path, runtime_args: list[str], earlier: dict | None) -> list[str]:
+    """The runtime arguments with one engine for every scenario: a run compares scenarios, so `auto`,
+    which may measure a different engine fastest in each runtime process, is settled once here (or
+    taken from the run being resumed). An --engine the user gave stays."""
+    if any(a == "--engine" or a.startswith("--engine=") for a in runtime_args):
+        return runtime_args
+    pinned = [a for a in (earlier or {}).get("runtime_args", []) if a.startswith("--engine=")]
+    if pinned:
+        return [*runtime_args, pinned[0]]
+    from tiwm import engine as engines
+    from tiwm.io.bundle.manifest import load_bundle
+
+    b = load_bundle(bundle)
+    feeds = {
+        "encoder": {"bev": np.zeros((1, *b.spec.raster_shape), np.float32)},
+        "planner": {"tokens": np.zeros((1, b.spec.history.frames, b.spec.tokens.count, b.spec.tokens.dim), np.float32)},
+    }
+
+    def tick_on(engine):
+        sessions = {role: engines.session(b.path(role), engine) for role in feeds}
+        return lambda: [sessions[role].run(None, feed) for role, feed in feeds.items()]
+
+    chosen, _ = engines.fastest(engines.candidates(engines.EngineConfig()), tick_on)
+    print(f"tiwm-sim: every runtime process runs on engine {chosen.describe()}", flush=True)
+    return [*runtime_args, f"--engine={chosen.name}"]
 
 
 def run_config(args) -> dict:

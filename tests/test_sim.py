@@ -228,6 +228,19 @@ def test_a_cached_expert_log_is_the_recorded_one(tmp_path):
 
 
 # --- tiwm-sim end to end ----------------------------------------------------------------------------------
+def test_every_scenario_of_a_run_gets_the_same_engine(random_fp32_bundle):
+    """auto may measure another engine fastest in each runtime process: the run settles it once."""
+    from tiwm import engine as engines
+    from tiwm.sim.runner import pin_engine
+
+    assert pin_engine(random_fp32_bundle, ["--engine=cpu", "--fd"], None) == ["--engine=cpu", "--fd"]  # as asked
+    earlier = {"runtime_args": ["--budget-ms=50", "--engine=openvino-native"]}
+    assert pin_engine(random_fp32_bundle, ["--budget-ms=50"], earlier) == earlier["runtime_args"]  # as it ran
+    pinned = pin_engine(random_fp32_bundle, ["--budget-ms=50"], None)
+    names = [e.name for e in engines.candidates(engines.EngineConfig())]
+    assert pinned[0] == "--budget-ms=50" and pinned[1].removeprefix("--engine=") in names and len(pinned) == 2
+
+
 @pytest.mark.system
 def test_runtime_args_reach_the_scenario_process_even_when_they_look_like_options(tmp_path):
     """tiwm-sim --runtime-arg=--budget-ms=50 once made every scenario process fail on its arguments."""
