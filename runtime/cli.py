@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tiwm.engine import EngineError, add_engine_args
+from tiwm.engine import EngineError, add_engine_args, candidates
 from tiwm.engine import config_from_args as engine_config
 from tiwm.errors import TiwmError
 from tiwm.io.bundle.manifest import BundleError, load_bundle
@@ -193,7 +193,8 @@ def latency_summary(records) -> str:
 class Parts:
     """What the serving thread has opened, closed once and within bounds by whichever thread gets there."""
 
-    def __init__(self):
+    def __init__(self, log=print):
+        self.log = log
         self.runtime: Runtime | None = None
         self.sender: CanSender | None = None
         self.session = None
@@ -209,6 +210,8 @@ class Parts:
             self.closing.set()
         if self.runtime is not None:
             _bounded(self.runtime.close, CLOSE_STEP_S)  # STOPPED on the status topic
+        else:  # stopped while starting (timing the engines, say): the state machine never began
+            self.log("tiwm-runtime: state INIT -> STOPPED")
         for part in self.io:
             _bounded(part.close, CLOSE_STEP_S)
         if self.sender is not None:
@@ -252,8 +255,12 @@ def _open(args, log, parts: Parts) -> Runtime:
             verify_signature(bundle.root, args.trusted_key)
     except BundleError as exc:
         raise StartError(f"refusing bundle: {exc}") from None
+    config = engine_config(args)
     try:
-        model = Model(bundle, engine_config(args))
+        measured = [e.name for e in candidates(config)]
+        if len(measured) > 1:  # a second or two: say why the start pauses
+            log(f"tiwm-runtime: engine auto: timing {' and '.join(measured)} on this bundle's graphs")
+        model = Model(bundle, config)
     except EngineError as exc:
         raise StartError(f"engine: {exc}") from None
     except BundleError as exc:
@@ -397,7 +404,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     stop = stop_event()
     log = (lambda *a: None) if args.quiet else (lambda msg: print(msg, flush=True))
-    parts = Parts()
+    parts = Parts(log)
     worker = threading.Thread(
         target=named(_serve, "tiwm-loop"), args=(args, stop, log, parts), name="tiwm-loop", daemon=True
     )

@@ -37,15 +37,20 @@ def _served_map(session, key_expr: str, key: tuple[str, int]) -> bytes | None:
     return None
 
 
-def _retimed(payloads: list[bytes]):
-    """The recorded scenes with their capture times shifted so that the first is now."""
+def _from_now(scenes):
+    """The scenes with their capture times shifted so that the first is stamped as it is published:
+    lazily, so a stream that waited for its subscriber (--wait) does not start seconds stale."""
     offset = None
-    for payload in payloads:
-        scene = decode_scene(payload)
+    for scene in scenes:
         if offset is None:
             offset = time.time_ns() - scene.header.capture_time_ns
         scene.header.capture_time_ns += offset
-        yield encode(scene)
+        yield scene
+
+
+def _retimed(payloads: list[bytes]):
+    """The recorded scenes with their capture times shifted so that the first is now."""
+    return (encode(scene) for scene in _from_now(decode_scene(p) for p in payloads))
 
 
 def _wait_for_subscribers(pub, stop, timeout_s: float) -> bool:
@@ -145,7 +150,7 @@ def scenes_main(argv: list[str] | None = None) -> int:
             base_time_ns=time.time_ns(),
         )
         map_payload = encode(world.to_message())
-        items = ((i / args.rate, encode(scene)) for i, scene in enumerate(gen))
+        items = ((i / args.rate, encode(scene)) for i, scene in enumerate(_from_now(gen)))
     session = open_session(config_from_args(args))
     try:
         sent = _publish(session, keys, map_payload, items, args, stop)

@@ -95,7 +95,8 @@ def test_quick_run_writes_valid_json_with_every_variant(int8_bundle, tmp_path):
             assert g["value"] is not None and (g["met"] or g["distance"] > 0), name
         assert main["compute_path_ms"]["n"] > 0 and main["compute_path_ms"]["p50"] > 0
         assert main["bus_time_ms"]["frames"] == 83 and main["bus_time_ms"]["min_ms"] > 18
-        assert main["engine"].startswith("engine openvino" if have_ov else "engine cpu")
+        engine = main["engine"].split()[1]  # the one auto ran: the EP where it has a device, else the faster one
+        assert engine == "openvino" if have_ov else engine in ("cpu", "openvino-native")
     else:
         assert "end_to_end" in r["notes"]
 

@@ -92,3 +92,19 @@ def test_ego_can_start_near_its_stop_line():
         seen.append(states)
     assert all("wait" in states for states in seen), seen  # each reaches its line and stops
     assert any("cross" in states for states in seen), seen  # and one, its turn come, pulls away
+
+
+def test_a_stream_that_waited_for_its_subscriber_is_stamped_from_its_first_publish():
+    """tiwm-scenes --wait: the scenes' capture times start when the first is published, not when the
+    process started, or a runtime that took seconds to start would reject every one as stale."""
+    import time
+
+    from tiwm.sim.cli import _from_now
+    from tiwm.sim.world import iter_scenes
+
+    _, gen = iter_scenes(seed=3, rate_hz=10, base_time_ns=time.time_ns() - 30 * 10**9)  # stamped 30 s ago
+    stream = _from_now(gen)
+    before = time.time_ns()
+    first, second = next(stream), next(stream)
+    assert before <= first.header.capture_time_ns <= time.time_ns()
+    assert second.header.capture_time_ns - first.header.capture_time_ns == 10**8  # the stream's own spacing

@@ -117,8 +117,10 @@ def test_the_loop_feeds_the_watchdog_and_stops_when_a_tick_hangs(tmp_path, monke
         def plan(self, tokens):
             return _straight(5.0)
 
+        export_tick_ms = None
+
         def warm_up(self, runs, stop=None):
-            pass
+            return []  # no tick timed: the budget is the one given
 
         def describe(self):
             return "hanging model"

@@ -39,7 +39,8 @@ def main() -> None:
     scenes = None
     reached = False
     if case == "stuck_inference":
-        reached = wait_for(lambda: "vehicle limits" in log.read_text(), 60)  # warm-up: inside the encoder
+        # inside the encoder: timing the engines for auto, or the warm-up after the start line
+        reached = wait_for(lambda: any(m in log.read_text() for m in ("vehicle limits", "engine auto: timing")), 60)
         time.sleep(1.0)
     else:
         reached = wait_for(lambda: "-> WARMING" in log.read_text(), 60)
