@@ -255,12 +255,12 @@ def _open(args, log, parts: Parts) -> Runtime:
             verify_signature(bundle.root, args.trusted_key)
     except BundleError as exc:
         raise StartError(f"refusing bundle: {exc}") from None
-    config = engine_config(args)
+    engine = engine_config(args)
     try:
-        measured = [e.name for e in candidates(config)]
+        measured = [e.name for e in candidates(engine)]
         if len(measured) > 1:  # a second or two: say why the start pauses
             log(f"tiwm-runtime: engine auto: timing {' and '.join(measured)} on this bundle's graphs")
-        model = Model(bundle, config)
+        model = Model(bundle, engine)
     except EngineError as exc:
         raise StartError(f"engine: {exc}") from None
     except BundleError as exc:
