@@ -14,7 +14,7 @@ import onnxruntime as ort
 from .select import NATIVE, Engine, EngineError, openvino_device
 
 FASTEST_WARMUP = 3  # ticks per candidate before timing: first runs allocate and page in
-FASTEST_RUNS = 20  # timed ticks per candidate, interleaved so that a busy moment hits all alike
+FASTEST_RUNS = 12  # timed ticks per candidate, interleaved so that a busy moment hits all alike
 
 _native_core = None
 

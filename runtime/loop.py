@@ -40,7 +40,7 @@ from .state import SERVES_NO_PLAN, Event, next_state
 from .stream import NEW_TIMELINE, LiveStream
 
 STAGES = plan_msg.STAGES
-TICK_PROBE_RUNS = 20  # warm ticks timed at start, after the warm-up: the budget follows from them
+TICK_PROBE_RUNS = 10  # warm ticks timed at start, after the warm-up: the budget follows from their median
 BUDGET_TICK_FACTOR = 2.0  # the auto budget: this many times the warm tick's median (robust to the odd slow
 #                          one of 20; the loop's ticks run slower than back-to-back ones: idle cores wake) ...
 BUDGET_AROUND_TICK_MS = 5.0  # ... plus decode, raster and post-processing around it (4.3 ms at p50 on 2 cores)

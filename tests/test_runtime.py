@@ -64,7 +64,8 @@ def test_missing_bundle_is_a_clear_error(tmp_path):
 
 def test_router_that_starts_after_the_runtime_is_reached(fp32_bundle):
     ep = endpoint()
-    runtime = spawn("tiwm-runtime", "--model", str(fp32_bundle), "--zenoh", ep)
+    # one engine, not auto's timing of two: the scenes must find it warm 3 s after it started
+    runtime = spawn("tiwm-runtime", "--model", str(fp32_bundle), "--zenoh", ep, "--engine", "cpu")
     try:
         assert not _wait(runtime, 3), runtime.communicate()  # still running without a router
         router = spawn_router(ep)

@@ -99,9 +99,12 @@ def test_can_counters_and_crcs_are_valid(e2e):
     assert summary["plans"] == sum(c - f for (c, _), f in zip(STREAMS, FIRST_PLANNED)) and summary["heartbeats"] > 20
     config = [e for e in e2e["canmon"]["events"] if e.get("message") == "TIWM_HEARTBEAT_CONFIG"]
     from tiwm.engine import openvino_device
+    from tiwm.io.can.protocol import Protocol
+    from tiwm.io.plan import EngineKind
 
-    default = 1 if openvino_device()[0] is not None else 0  # the default engine: OPENVINO where it registers
-    assert config and {e["ENGINE"] for e in config} == {default}
+    ran = e2e["runtime_stats"]["engine"].split()[1]  # the engine auto chose, as the runtime reported it
+    assert ran == "openvino" if openvino_device()[0] is not None else ran in ("cpu", "openvino-native")
+    assert config and {e["ENGINE"] for e in config} == {Protocol().codes["ENGINE"][EngineKind.of(ran)]}
 
 
 def test_state_machine_and_recovery(e2e):
