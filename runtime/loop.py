@@ -42,7 +42,7 @@ from .stream import NEW_TIMELINE, LiveStream
 STAGES = plan_msg.STAGES
 TICK_PROBE_RUNS = 10  # warm ticks timed at start, after the warm-up: the budget follows from their median
 BUDGET_TICK_FACTOR = 2.0  # the auto budget: this many times the warm tick's median (robust to the odd slow
-#                          one of 20; the loop's ticks run slower than back-to-back ones: idle cores wake) ...
+#                          run; the loop's ticks run slower than back-to-back ones: idle cores wake) ...
 BUDGET_AROUND_TICK_MS = 5.0  # ... plus decode, raster and post-processing around it (4.3 ms at p50 on 2 cores)
 STALE_PERIODS = 3  # watchdog: no accepted scene for this many expected periods -> STALE
 RESET_PERIODS = 3  # a capture-time gap longer than this many periods resets the ring
@@ -58,7 +58,7 @@ HANDOVER_WAIT_S = 0.05  # the most the loop waits for a plan's frames to reach t
 @dataclass
 class RuntimeConfig:
     vehicle: str
-    budget_ms: float | None = None  # None: from the warm tick measured at start (auto_budget)
+    budget_ms: float | None = None  # None: from the warm tick measured at start (budget())
     max_rate_hz: float = 20.0
     warmup_runs: int = 5
     freeze_gc: bool = True

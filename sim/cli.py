@@ -147,7 +147,6 @@ def scenes_main(argv: list[str] | None = None) -> int:
             vehicles=vehicles,
             pedestrians=args.agents - vehicles,
             map_polygons=args.map_polygons,
-            base_time_ns=time.time_ns(),
         )
         map_payload = encode(world.to_message())
         items = ((i / args.rate, encode(scene)) for i, scene in enumerate(_from_now(gen)))
