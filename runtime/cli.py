@@ -128,6 +128,12 @@ def build_parser() -> argparse.ArgumentParser:
         "0 disables it, e.g. to replay a recording with its original capture times)",
     )
     p.add_argument(
+        "--status-every-scene",
+        action="store_true",
+        help="publish the status after every scene as well as every 100 ms: its counters then say what became "
+        "of each scene (tiwm-sim's lockstep steps its world on them)",
+    )
+    p.add_argument(
         "--realtime",
         type=_number(int, 0, 99, low_open=False),
         default=DEFAULT_REALTIME_PRIORITY,
@@ -312,6 +318,7 @@ def _open(args, log, parts: Parts) -> Runtime:
         max_rate_hz=args.max_rate,
         limits=limits,
         max_scene_age_s=max_age,
+        status_every_scene=args.status_every_scene,
     )
     supervisor = Supervisor()  # systemd's READY, watchdog and STOPPING where NOTIFY_SOCKET is set
     parts.runtime = Runtime(

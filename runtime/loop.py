@@ -63,6 +63,7 @@ class RuntimeConfig:
     warmup_runs: int = 5
     freeze_gc: bool = True
     max_scene_age_s: float | None = 1.0  # a scene captured longer ago (wall clock) is stale
+    status_every_scene: bool = False  # a lockstep simulator reads each scene's outcome off the status
     keep_records: int = 100_000
     limits: VehicleLimits = field(default_factory=load_limits)
 
@@ -477,6 +478,8 @@ class Runtime:
                 if self.stream.last_accept_s != last:  # accepted: a stream that was silent is back
                     self._on(Event.RESUMED)
             self._update_heartbeat()
+            if item is not None and self.cfg.status_every_scene:
+                self._next_status = 0.0  # the outcome of this scene goes out now
             now = time.monotonic()
             last = self.stream.last_accept_s
             if last is not None and now - last >= watchdog_s:

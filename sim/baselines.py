@@ -63,6 +63,9 @@ class Baseline:
         self.heartbeat.received += 1
         self.plans += 1
 
+    def alive(self) -> bool:
+        return not self._killed
+
     def kill(self) -> None:
         """As a killed process: nothing more, not even a last heartbeat."""
         self._killed = True

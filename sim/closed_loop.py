@@ -1,6 +1,7 @@
 """One closed-loop scenario: the synthetic world publishes scenes over Zenoh, a planner (the real
 tiwm-runtime process, or a baseline) answers on a real python-can bus, and a vehicle model drives
-the ego from the control targets it receives, on the wall clock.
+the ego from the control targets it receives: in lockstep on simulated time (tiwm.sim.lockstep, the
+default), or on the wall clock (`--clock wall`).
 
     world (20 Hz) --scene, 10 Hz, Zenoh--> tiwm-runtime --CAN (udp_multicast)--> PlanReceiver (E2E)
         ^                                                                              |
@@ -8,7 +9,8 @@ the ego from the control targets it receives, on the wall clock.
 
 The simulator is the vehicle's side of the bus: it accepts a control target only when every E2E
 check passes and its status is OK, DEGRADED or LATE. When no such target arrived within 0.5 s
-(Autoware's vehicle_cmd_gate heartbeat timeout), or the heartbeat says STALE or FAULT (or stops),
+(Autoware's vehicle_cmd_gate heartbeat timeout), or the runtime says STALE or FAULT (or stops:
+its heartbeat on the wall clock, its status after each scene in lockstep),
 the vehicle runs its minimal-risk manoeuvre (tiwm.sim.vehicle) and resumes when a fresh target and
 a healthy heartbeat return; every manoeuvre is counted. Faults are injected from here: the runtime
 killed, the scene stream stalled, the CAN bus refusing frames (the namespace's multicast route
@@ -40,13 +42,15 @@ import zenoh
 
 from tiwm.io.can.receiver import PlanReceiver
 from tiwm.io.host.netns import wait_listening
-from tiwm.io.plan import State, Status
+from tiwm.io.plan import Plan, State, Status
 from tiwm.io.recording import RecordingWriter
 from tiwm.io.scene.schema import SCHEMA_VERSION, Header, Pose, Scene, encode, points_to_bytes
+from tiwm.io.zenoh.messages import decode_status
 from tiwm.io.zenoh.transport import BoundedSubscriber, Keys, MapServer, make_config, open_session
 
 from . import baselines
 from .geometry import MapGeometry
+from .lockstep import OUTCOME_TIMEOUT_S, PLAN_FRAMES_TIMEOUT_S, SERVES_NO_PLAN, SimulatedSender
 from .metrics import Agents, EgoTrack, score_scenario
 from .scenario import CAN_REFUSAL_S, SCENE_STALL_S, ExpertLog, Scenario
 from .vehicle import Target, Vehicle, VehicleParams
@@ -61,6 +65,7 @@ FRESH_S = 0.5  # Autoware vehicle_cmd_gate: a command older than this is a timeo
 FOLLOWED = (Status.OK, Status.DEGRADED, Status.LATE)
 SCENE_EVERY = 2  # world steps per scene: 10 Hz
 READY_TIMEOUT_S = 120.0
+CLOCKS = ("lockstep", "wall")
 EGO_SCHEMA = {
     "type": "object",
     "title": "tiwm.sim.Ego",
@@ -145,10 +150,12 @@ class World:
 class RuntimePlanner:
     """The deployed artefact: tiwm-runtime as its own process, CAN on udp_multicast."""
 
-    def __init__(self, bundle: Path, fd: bool, out_dir: Path, extra_args: tuple[str, ...]):
+    def __init__(self, bundle: Path, fd: bool, out_dir: Path, extra_args: tuple[str, ...], lockstep: bool):
         self.stats_path = out_dir / "runtime.json"
         args = [str(BIN / "tiwm-runtime"), "--zenoh", ENDPOINT, "--model", str(bundle), "-i", "udp_multicast"]
         args += ["-c", GROUP, "--stats-json", str(self.stats_path), *(["--fd"] if fd else []), *extra_args]
+        if lockstep:  # each scene's outcome on the status; simulated capture times are not the wall clock's
+            args += ["--status-every-scene", "--max-scene-age-ms=0"]
         self.proc = subprocess.Popen(
             args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1")
         )
@@ -169,6 +176,9 @@ class RuntimePlanner:
 
     def on_scene(self, scene: Scene, step: int) -> None:
         pass  # it reads the scenes off Zenoh itself
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
 
     def kill(self) -> None:
         self.proc.kill()
@@ -207,8 +217,12 @@ def run(
     out_dir: Path,
     runtime_args: tuple[str, ...] = (),
     logs: Path | None = None,
+    clock: str = "lockstep",
+    latency_s: float = 0.0,
 ) -> dict:
-    """The scenario, start to end; the score and everything behind it (also written to out_dir)."""
+    """The scenario, start to end; the score and everything behind it (also written to out_dir).
+    In lockstep the first control target from a plan comes latency_s (plus the scenario's extra
+    latency) after its scene's capture."""
     out_dir.mkdir(parents=True, exist_ok=True)
     log = ExpertLog.cached(scenario, logs)
     geo = MapGeometry(log.world)
@@ -232,7 +246,7 @@ def run(
         if scenario.planner == "runtime":
             if bundle is None:
                 raise ValueError("the runtime planner needs a bundle")
-            planner = RuntimePlanner(bundle, scenario.fd, out_dir, runtime_args)
+            planner = RuntimePlanner(bundle, scenario.fd, out_dir, runtime_args, clock == "lockstep")
             if not planner.ready(READY_TIMEOUT_S):
                 raise RuntimeError(f"tiwm-runtime did not start: {planner.finish()['stderr']}")
             deadline = time.monotonic() + 20
@@ -253,6 +267,8 @@ def run(
         ) as rec:
             rec.add("map", 0, map_payload)
             loop = _Loop(scenario, log, world, params, listener, planner, pub, rec, outputs, t0, wall0)
+            if clock == "lockstep":
+                loop.lockstep = SimulatedSender(scenario.fd, latency_s + scenario.extra_latency_s)
             loop.run()
         planner_out = planner.finish()
     finally:
@@ -274,6 +290,7 @@ def run(
     result = loop.result(geo, planner_out)
     result["scenario"] = scenario.to_dict()
     result["name"] = scenario.name
+    result["clock"] = {"kind": clock, "latency_s": latency_s if clock == "lockstep" else None}
     result["situation"] = log.situation(scenario)
     result["receiver"] = {
         "errors": listener.rx.errors,
@@ -293,16 +310,19 @@ def run(
 
 
 class _Loop:
-    """The wall-clock loop: 20 Hz world steps, a scene every second step."""
+    """20 Hz world steps, a scene every second step: paced by the wall clock, or in lockstep with the
+    planner (`lockstep` set: each scene waits for its plan, and the targets come on simulated time)."""
 
     def __init__(self, scenario, log, world, params, listener, planner, pub, rec, outputs, t0, wall0):
         self.sc, self.log, self.world, self.params = scenario, log, world, params
         self.listener, self.planner, self.pub, self.rec, self.outputs = listener, planner, pub, rec, outputs
         self.t0, self.wall0 = t0, wall0
+        self.lockstep: SimulatedSender | None = None
         self.vehicle: Vehicle | None = None
-        self.last_target: tuple[float, dict] | None = None  # (arrival s, values) of the last followed target
+        self.last_target: tuple[float, float] | None = None  # (time s, speed) of the last followed target
         self.last_heartbeat: tuple[float, State] | None = None
         self.rows: list[tuple] = []  # per step: t, x, y, yaw, v, a, kappa, mrm, engaged, target speed
+        self.step_starts: list[float] = []  # wall clock: when each step began (s since t0)
         self.samples: list[tuple[int, list]] = []  # (step, agents) at each scene
         self.states: collections.defaultdict[str, float] = collections.defaultdict(float)  # scored s by runtime state
         self.mrm_events: list[dict] = []
@@ -311,30 +331,46 @@ class _Loop:
         self.targets_followed = self.targets_ignored = 0
         self.pending_scenes: collections.deque = collections.deque()  # (publish at s, seq, payload, scene)
         self.fault_log: list[str] = []
+        # lockstep: the plans off the bus by scene, the runtime's newest status, what it has planned so far
+        self.plans_by_seq: dict[int, Plan] = {}
+        self.status = None
+        self.scenes_published = self.planned_seen = self.misses = 0
+        self.died_at: float | None = None  # when the planner was first seen dead (simulated s)
 
     # --- the vehicle's inputs -------------------------------------------------------------------
     def _take_events(self) -> None:
         names = self.listener.rx.proto.names
         for kind, value, arrival in self.listener.drain():
-            if kind == "control":
+            if kind == "control" and self.lockstep is None:
                 status = names["STATUS"][int(value["STATUS"])]
-                if status not in FOLLOWED:
-                    self.targets_ignored += 1
-                    continue
-                self.targets_followed += 1
-                self.last_target = (arrival, value)
-                if self.vehicle is not None:
-                    self.vehicle.command(
-                        Target(arrival, value["TARGET_SPEED"], value["TARGET_ACCEL"], value["TARGET_CURVATURE"])
-                    )
+                self._follow(arrival, status, value["TARGET_SPEED"], value["TARGET_ACCEL"], value["TARGET_CURVATURE"])
             elif kind == "heartbeat" and "STATE" in value:
                 self.last_heartbeat = (arrival, names["STATE"][int(value["STATE"])])
             elif kind == "plan":
+                self.plans_by_seq[value.scene_seq] = value
                 self.received_plans.append(
                     {"t_s": arrival, "scene_seq": value.scene_seq, "status": str(value.status), "points": value.points}
                 )
 
+    def _follow(self, time_s: float, status: str, speed: float, accel: float, curvature: float) -> None:
+        """A control target as the vehicle's side takes it: followed when its status allows."""
+        if status not in FOLLOWED:
+            self.targets_ignored += 1
+            return
+        self.targets_followed += 1
+        self.last_target = (time_s, speed)
+        if self.vehicle is not None:
+            self.vehicle.command(Target(time_s, speed, accel, curvature))
+
     def _runtime_state(self, now: float) -> str:
+        if self.lockstep is not None:  # what the planner said after the newest scene
+            if not self.planner.alive():  # its heartbeat stops: the car notices it FRESH_S later
+                self.died_at = now if self.died_at is None else self.died_at
+                if now - self.died_at > FRESH_S:
+                    return "NO_HEARTBEAT"
+            if isinstance(self.planner, RuntimePlanner):
+                return self.status.state if self.status is not None else str(State.INIT)
+            return str(State.ACTIVE)
         if self.last_heartbeat is None or now - self.last_heartbeat[0] > FRESH_S:
             return "NO_HEARTBEAT"
         return str(self.last_heartbeat[1])
@@ -348,11 +384,46 @@ class _Loop:
         healthy = state not in ("STALE", "FAULT", "NO_HEARTBEAT")
         if v.mrm_since is None and not (fresh and healthy):
             why = "no fresh target" if not fresh else f"heartbeat {state}"
-            v.start_mrm(self.world.path.points)
+            v.start_mrm()
             self.mrm_events.append({"start_s": now - self.sc.lead_in_s, "why": why, "end_s": None})
         elif v.mrm_since is not None and fresh and healthy and arrived > v.mrm_since:
             v.end_mrm()
             self.mrm_events[-1]["end_s"] = now - self.sc.lead_in_s
+
+    # --- lockstep ------------------------------------------------------------------------------
+    def _await_plan(self, seq: int) -> Plan | None:
+        """The plan the planner made of scene seq, as the bus delivered it; None when it made none
+        (warming, a rejected scene, dead) or missed (no answer in time: counted)."""
+        if not self.planner.alive():
+            return None
+        if isinstance(self.planner, RuntimePlanner):
+            deadline = time.monotonic() + OUTCOME_TIMEOUT_S
+            while not self._runtime_done(self.scenes_published):
+                if not self.planner.alive():
+                    return None
+                if time.monotonic() > deadline:
+                    self.misses += 1
+                    return None
+                self._record_outputs(wait_s=0.01)
+            planned = self.status.counters["planned"]
+            made, self.planned_seen = planned > self.planned_seen, planned
+            if not made:
+                return None
+        deadline = time.monotonic() + PLAN_FRAMES_TIMEOUT_S
+        while seq not in self.plans_by_seq:
+            if time.monotonic() > deadline:
+                self.misses += 1
+                return None
+            time.sleep(0.001)
+            self._take_events()
+        plan = self.plans_by_seq[seq]
+        self.plans_by_seq = {k: p for k, p in self.plans_by_seq.items() if k > seq}
+        return plan
+
+    def _runtime_done(self, scenes: int) -> bool:
+        """Whether the runtime's newest status counts `scenes` scenes taken and finished."""
+        c = self.status.counters if self.status is not None else None
+        return c is not None and c["received"] - c["pending"] >= scenes
 
     # --- faults ----------------------------------------------------------------------------------
     def _faults(self, scored_s: float, step: int) -> bool:
@@ -382,11 +453,16 @@ class _Loop:
         engage = sc.engage_step
         for step in range(sc.steps):
             now = step * SIM_DT
-            delay = self.t0 + now - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            self._flush_scenes(time.monotonic() - self.t0)
+            if self.lockstep is None:
+                delay = self.t0 + now - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                self.step_starts.append(time.monotonic() - self.t0)
+                self._flush_scenes(time.monotonic() - self.t0)
             self._take_events()
+            if self.lockstep is not None:
+                for tgt in self.lockstep.due(now):
+                    self._follow(tgt.time_s, tgt.status, tgt.speed, tgt.accel, tgt.curvature)
             engaged = step >= engage
             if step == engage:
                 x, y, yaw, speed, _ = log.ego[step]
@@ -410,51 +486,76 @@ class _Loop:
                 kappa = _path_curvature(self.world.path, float(s))
             self.world.place_ego(step, pose, speed, engaged)
             mrm = bool(self.vehicle is not None and self.vehicle.mrm_since is not None)
-            target_speed = float(self.last_target[1]["TARGET_SPEED"]) if self.last_target else math.nan
+            target_speed = float(self.last_target[1]) if self.last_target else math.nan
             self.rows.append((now, *pose, speed, accel, kappa, mrm, engaged, target_speed))
             if step % SCENE_EVERY == 0:
                 agents = self.world.agents(step)
                 self.samples.append((step, agents))
                 publish = self._faults(now - sc.lead_in_s, step) if engaged else True
                 if publish:
-                    seq = step // SCENE_EVERY
-                    scene = self.world.scene(seq, self.wall0 + int(round(now * 1e9)), pose, agents)
-                    self.scene_poses[seq] = pose
-                    self.pending_scenes.append((now + sc.extra_latency_s, seq, encode(scene), scene, step))
-                    self._flush_scenes(time.monotonic() - self.t0)
-                self.rec.add_json(
-                    "/sim/ego",
-                    int(now * 1e9),
-                    {
-                        "t_s": now - sc.lead_in_s,
-                        "x": pose[0],
-                        "y": pose[1],
-                        "yaw": pose[2],
-                        "speed_mps": speed,
-                        "accel_mps2": accel,
-                        "curvature_per_m": kappa,
-                        "target_speed_mps": target_speed if math.isfinite(target_speed) else -1.0,
-                        "mrm": mrm,
-                        "runtime_state": state,
-                        "engaged": engaged,
-                    },
-                )
+                    self._publish(step, now, pose, agents)
+                self._record_ego(now, pose, speed, accel, kappa, target_speed, mrm, state, engaged)
             self._record_outputs()
             self.world.advance()
         if "route_removed" in self.fault_log and "route_back" not in self.fault_log:
             _set_multicast_route(True)
 
+    def _publish(self, step: int, now: float, pose, agents) -> None:
+        """The scene of this step: on the wall clock after its extra latency; in lockstep at once, then
+        its plan awaited and handed to the simulated control cycle."""
+        seq = step // SCENE_EVERY
+        scene = self.world.scene(seq, self.wall0 + int(round(now * 1e9)), pose, agents)
+        self.scene_poses[seq] = pose
+        if self.lockstep is None:
+            self.pending_scenes.append((now + self.sc.extra_latency_s, seq, encode(scene), scene, step))
+            self._flush_scenes(time.monotonic() - self.t0)
+            return
+        self._put(encode(scene), scene, step)
+        self.scenes_published += 1
+        plan = self._await_plan(seq)
+        if plan is not None:
+            self.lockstep.take(plan, now)
+        if not self.planner.alive() or self._runtime_state(now) in SERVES_NO_PLAN:  # as its sender would
+            self.lockstep.withdraw()
+
+    def _record_ego(self, now, pose, speed, accel, kappa, target_speed, mrm, state, engaged) -> None:
+        self.rec.add_json(
+            "/sim/ego",
+            int(now * 1e9),
+            {
+                "t_s": now - self.sc.lead_in_s,
+                "x": pose[0],
+                "y": pose[1],
+                "yaw": pose[2],
+                "speed_mps": speed,
+                "accel_mps2": accel,
+                "curvature_per_m": kappa,
+                "target_speed_mps": target_speed if math.isfinite(target_speed) else -1.0,
+                "mrm": mrm,
+                "runtime_state": state,
+                "engaged": engaged,
+            },
+        )
+
     def _flush_scenes(self, now: float) -> None:
         while self.pending_scenes and self.pending_scenes[0][0] <= now + 1e-4:
             _, seq, payload, scene, step = self.pending_scenes.popleft()
-            self.pub.put(payload, source_info=zenoh.SourceInfo(self.pub.id, seq))
-            self.rec.add("scene", int(step * SIM_DT * 1e9), payload, publish_ns=scene.header.capture_time_ns)
-            self.planner.on_scene(scene, step)
+            self._put(payload, scene, step)
 
-    def _record_outputs(self) -> None:
+    def _put(self, payload: bytes, scene: Scene, step: int) -> None:
+        self.pub.put(payload, source_info=zenoh.SourceInfo(self.pub.id, scene.header.seq))
+        self.rec.add("scene", int(step * SIM_DT * 1e9), payload, publish_ns=scene.header.capture_time_ns)
+        self.planner.on_scene(scene, step)
+
+    def _record_outputs(self, wait_s: float = 0.0) -> None:
+        """The runtime's plans and status into the recording (the newest status kept, for lockstep)."""
         for kind, sub in self.outputs.items():
-            while (item := sub.get(timeout=0)) is not None:
+            timeout = wait_s if kind == "status" else 0
+            while (item := sub.get(timeout=timeout)) is not None:
                 self.rec.add(kind, item[2] - self.wall0, item[0])
+                if kind == "status":
+                    self.status = decode_status(item[0])
+                timeout = 0
 
     # --- the result ------------------------------------------------------------------------------
     def arrays(self) -> dict[str, np.ndarray]:
@@ -468,6 +569,14 @@ class _Loop:
             agents[i, : len(ag)] = np.stack([a.id, a.vru, a.x, a.y, a.yaw, a.length, a.width, a.speed], axis=1)
         steps = np.array([k for k, _ in self.samples])
         return {"rows": rows, "expert": self.log.ego[: len(rows)], "agents": agents, "agent_steps": steps}
+
+    def _late_steps(self, rows: np.ndarray) -> int | None:
+        """Wall clock: the steps that began more than a step after their time. Lockstep: None, the
+        world waits for its planner by design."""
+        if self.lockstep is not None:
+            return None
+        nominal = rows[: len(self.step_starts), 0]
+        return int(np.sum(np.asarray(self.step_starts) - nominal > SIM_DT))
 
     def result(self, geo: MapGeometry, planner_out: dict) -> dict:
         sc, log = self.sc, self.log
@@ -502,7 +611,8 @@ class _Loop:
             "plans_received": len(self.received_plans),
             "faults": self.fault_log,
             "planner": planner_out,
-            "late_steps": int(sum(1 for r in np.diff(rows[:, 0]) if r > 2 * SIM_DT)),
+            "late_steps": self._late_steps(rows),
+            "lockstep_misses": self.misses if self.lockstep is not None else None,
         }
 
 
@@ -554,6 +664,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--runtime-arg", action="append", default=[], help="passed to tiwm-runtime")
     p.add_argument("--logs", type=Path, help="where the run keeps its expert logs (ExpertLog.cached)")
+    p.add_argument("--clock", choices=CLOCKS, default="lockstep", help="simulated time (default) or the wall clock's")
+    p.add_argument("--latency-ms", type=float, default=0.0, help="lockstep: capture to the first control target")
     return p
 
 
@@ -561,7 +673,7 @@ def main(argv: list[str] | None = None) -> int:
     """One scenario inside the caller's private network namespace (tiwm-sim starts this)."""
     a = build_parser().parse_args(argv)
     scenario = Scenario.from_dict(json.loads(a.scenario))
-    result = run(scenario, a.bundle, a.out, tuple(a.runtime_arg), a.logs)
+    result = run(scenario, a.bundle, a.out, tuple(a.runtime_arg), a.logs, a.clock, a.latency_ms / 1e3)
     print(json.dumps({"name": result["name"], "score": result["score"]}), flush=True)
     if not os.environ.get("TIWM_SIM_KEEP"):
         shutil.rmtree(a.out / "tmp", ignore_errors=True)

@@ -43,6 +43,10 @@ TTC_STOPPED_SPEED = 5e-3  # compute_time_to_collision's stopped_speed_threshold
 DRIVABLE_TOLERANCE_M = 0.3  # drivable_area_compliance_statistics.yaml
 DIRECTION_OK_M, DIRECTION_BAD_M, DIRECTION_HORIZON_S = 2.0, 6.0, 1.0  # driving_direction_compliance_statistics.yaml
 MIN_PROGRESS_RATIO = 0.2  # ego_is_making_progress_statistics.yaml
+ROUTE_HALF_WIDTH_M = 1.75  # on the route: within half the world's 3.5 m lane of its baseline
+# state_extractors: extract_ego_jerk passes window_length=15 on; extract_ego_yaw_rate does not, so
+# approximate_derivatives' default of 5 applies to the yaw rate and the yaw acceleration
+JERK_WINDOW, YAW_WINDOW = 15, 5
 PROGRESS_THRESHOLD_M = 2.0  # ego_progress_along_expert_route_statistics.yaml
 OVERSPEED_THRESHOLD_MPS = 2.23  # speed_limit_compliance_statistics.yaml
 COMFORT = {  # low_level/ego_*_statistics.yaml: (min, max), open intervals
@@ -129,7 +133,7 @@ def _rear_axle(ego: EgoTrack, i: int) -> tuple[float, float]:
     return float(ego.x[i]), float(ego.y[i])
 
 
-def _derivative(y: np.ndarray, t: np.ndarray, deriv: int = 1, poly: int = 2, window: int = 15) -> np.ndarray:
+def _derivative(y: np.ndarray, t: np.ndarray, deriv: int = 1, poly: int = 2, window: int = JERK_WINDOW) -> np.ndarray:
     """state_extractors.approximate_derivatives: a Savitzky-Golay derivative over equally spaced t."""
     window = min(window, len(t))
     if window <= poly:
@@ -304,13 +308,19 @@ def driving_direction_compliance(ego: EgoTrack, route: list[list]) -> tuple[floa
     return score, -worst
 
 
-def progress_along(route_path: LanePath, x: np.ndarray, y: np.ndarray) -> float:
-    """Progress along the route's baseline: the sum of each sample's step in projected arc length."""
-    s, near = [], None
+def progress_along(route_path: LanePath, x: np.ndarray, y: np.ndarray, half_width: float = ROUTE_HALF_WIDTH_M) -> float:
+    """Progress along the route's baseline: the sum of each sample's step in projected arc length,
+    counted only where both ends of the step are on the route's lane (nuPlan counts no progress
+    outside the expert route's roadblocks)."""
+    s, on, near = [], [], None
     for px, py in zip(x, y):
-        near, _ = route_path.project(float(px), float(py), near)
+        near, lateral = route_path.project(float(px), float(py), near)
         s.append(near)
-    return float(np.sum(np.diff(s))) if len(s) > 1 else 0.0
+        on.append(abs(lateral) <= half_width)
+    if len(s) < 2:
+        return 0.0
+    on_route = np.logical_and(on[:-1], on[1:])
+    return float(np.sum(np.diff(s)[on_route]))
 
 
 def progress_ratio(ego_progress: float, expert_progress: float) -> float:
@@ -333,7 +343,8 @@ def speed_limit_compliance(ego: EgoTrack, route: list[list], limit: float = SPEE
 
 def comfort(ego: EgoTrack) -> dict[str, tuple[float, float]]:
     """Each comfort signal's (min, max) over the run, from nuPlan's extractors: accelerations filtered
-    (window 8), jerks and yaw derivatives by Savitzky-Golay derivatives (window 15)."""
+    (window 8), jerks by Savitzky-Golay derivatives over 15 samples, yaw rate and yaw acceleration
+    over 5."""
     t = ego.t
     lon, lat = _filtered(ego.a_lon), _filtered(ego.a_lat)
     mag = _filtered(np.hypot(ego.a_lon, ego.a_lat))
@@ -343,8 +354,8 @@ def comfort(ego: EgoTrack) -> dict[str, tuple[float, float]]:
         "lat_acceleration": lat,
         "jerk": _derivative(mag, t),
         "lon_jerk": _derivative(lon, t),
-        "yaw_rate": _derivative(yaw, t),
-        "yaw_acceleration": _derivative(yaw, t, deriv=2, poly=3),
+        "yaw_rate": _derivative(yaw, t, window=YAW_WINDOW),
+        "yaw_acceleration": _derivative(yaw, t, deriv=2, poly=3, window=YAW_WINDOW),
     }
     return {k: (float(v.min()), float(v.max())) for k, v in signals.items()}
 

@@ -17,7 +17,7 @@ import os
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -27,17 +27,36 @@ from tiwm.io.bundle.manifest import MANIFEST, sha256_file
 from tiwm.io.host import netns
 from tiwm.io.host.progress import Progress
 
+from .cluster import BASELINE_CPUS, RUNTIME_CPUS
 from .scenario import FAULTS, PLANNERS, SEEDS_FROM, ExpertLog, Scenario, held_out
 
 DEFAULT_BUNDLE = Path("build/tiwm-int8")
 RUN_TIMEOUT_S = 300.0
+SWEEP_LATENCIES_S = (0.05, 0.1, 0.2)  # --sweep: added to the declared latency (lockstep) or the scene's (wall)
+
+
+@dataclass(frozen=True)
+class Clock:
+    """How a run keeps time: `lockstep` (simulated time, the default for scoring) with the declared
+    latency from capture to the first control target, or `wall` (real time, as on a vehicle)."""
+
+    kind: str = "lockstep"
+    latency_ms: float = 0.0
+
+    def args(self) -> list[str]:
+        return [f"--clock={self.kind}", f"--latency-ms={self.latency_ms:g}"]
 
 
 def run_one(
-    scenario: Scenario, bundle: Path | None, out: Path, runtime_args: tuple[str, ...] = (), logs: Path | None = None
+    scenario: Scenario,
+    bundle: Path | None,
+    out: Path,
+    runtime_args: tuple[str, ...] = (),
+    logs: Path | None = None,
+    clock: Clock = Clock(),
 ) -> dict:
     """One scenario in a fresh private network namespace; its result document."""
-    args = scenario_command(scenario, bundle, out, runtime_args, logs)
+    args = scenario_command(scenario, bundle, out, runtime_args, logs) + clock.args()
     res = netns.run_in_namespace(netns.command(args), timeout=RUN_TIMEOUT_S)
     path = out / "result.json"
     if res.returncode != 0 or not path.is_file():
@@ -65,6 +84,11 @@ def scenario_command(
     return args + [f"--runtime-arg={a}" for a in runtime_args]  # '=': the values are options themselves
 
 
+def threads(n: int) -> concurrent.futures.Executor:
+    """The local engine: n threads, each waiting on its scenario's own process."""
+    return concurrent.futures.ThreadPoolExecutor(n)
+
+
 def run_all(
     scenarios: list[Scenario],
     bundle: Path | None,
@@ -73,25 +97,26 @@ def run_all(
     baseline_workers: int = 4,
     runtime_args: tuple[str, ...] = (),
     progress: bool = True,
-    executor: Callable[[int], concurrent.futures.Executor] = lambda n: concurrent.futures.ThreadPoolExecutor(n),
+    executor: Callable[[int, int], concurrent.futures.Executor] = lambda n, cpus: threads(n),
     logs: Path | None = None,
     done: dict[str, dict] | None = None,
+    clock: Clock = Clock(),
 ) -> list[dict]:
     """Every scenario, runtime scenarios `workers` at a time and baselines `baseline_workers` at a time.
 
-    `executor(n)` makes the engine that runs them: any concurrent.futures.Executor (threads here, each
-    waiting on its scenario's own process; a cluster's, such as Dask's client.get_executor(), where
-    every worker can make network namespaces). run_one is the unit of work: one scenario, its own
-    namespace, router, runtime process and buses, its files under out_dir. `done` holds results kept
-    from an earlier, interrupted run (by name); those scenarios do not run again."""
+    `executor(n, cpus)` makes the engine that runs them: any concurrent.futures.Executor, for n at
+    once of cpus each (threads here, each waiting on its scenario's own process; Ray's, from
+    tiwm.sim.cluster, where the cluster decides how many run at once). run_one is the unit of work:
+    one scenario, its own namespace, router, runtime process and buses, its files under out_dir.
+    `done` holds results kept from an earlier, interrupted run (by name); those do not run again."""
     done = done or {}
     results: list[dict] = [done[s.name] for s in scenarios if s.name in done]
     runtime = [s for s in scenarios if s.planner == "runtime" and s.name not in done]
     others = [s for s in scenarios if s.planner != "runtime" and s.name not in done]
     with Progress(total=len(scenarios), desc="closed-loop scenarios", enabled=progress, initial=len(results)) as bar:
-        for group, n in ((others, baseline_workers), (runtime, workers)):
-            with executor(max(1, n)) as pool:
-                futures = [pool.submit(run_one, s, bundle, out_dir / s.name, runtime_args, logs) for s in group]
+        for group, n, cpus in ((others, baseline_workers, BASELINE_CPUS), (runtime, workers, RUNTIME_CPUS)):
+            with executor(max(1, n), cpus) as pool:
+                futures = [pool.submit(run_one, s, bundle, out_dir / s.name, runtime_args, logs, clock) for s in group]
                 for f in concurrent.futures.as_completed(futures):
                     results.append(f.result())
                     bar.update(1)
@@ -141,8 +166,10 @@ def summarize(results: list[dict]) -> dict:
             by_situation.setdefault(r["situation"], []).append(r["score"])
         group["by_situation"] = {k: {"n": len(v), "score": float(np.mean(v))} for k, v in sorted(by_situation.items())}
         group["comfort_failed"] = _count(k for r in ok for k in r["details"]["comfort_failed"])
-        group["receiver_errors"] = _count(k for r in ok for k, n in r["receiver"]["errors"].items() for _ in range(n))
-        group["late_world_steps"] = sum(r["late_steps"] for r in ok)
+        group["receiver_errors"] = _sum_counts(r["receiver"]["errors"] for r in ok)
+        group["late_world_steps"] = sum(r["late_steps"] or 0 for r in ok)  # None in lockstep: none can be
+        group["lockstep_misses"] = sum(r.get("lockstep_misses") or 0 for r in ok)
+        group["plan_check"] = _sum_counts(r["planner"].get("plan_check", {}) for r in ok)  # plans failing each check
     return out
 
 
@@ -153,14 +180,22 @@ def _count(items) -> dict[str, int]:
     return dict(sorted(out.items()))
 
 
+def _sum_counts(counts) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for c in counts:
+        for k, n in c.items():
+            out[k] = out.get(k, 0) + n
+    return dict(sorted(out.items()))
+
+
 def _bootstrap(scores: np.ndarray, n: int = 2000, seed: int = 0) -> list[float]:
     rng = np.random.default_rng(seed)
     means = rng.choice(scores, (n, len(scores))).mean(axis=1)
     return [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
 
 
-def plan_scenarios(args, logs: Path | None = None) -> list[Scenario]:
-    base = held_out(args.scenarios, args.seeds_from, duration_s=args.duration, logs=logs)
+def plan_scenarios(args, logs: Path | None = None, map_fn: Callable = map) -> list[Scenario]:
+    base = held_out(args.scenarios, args.seeds_from, duration_s=args.duration, logs=logs, map_fn=map_fn)
     out: list[Scenario] = []
     for mode in args.modes:
         reactive = mode == "R"
@@ -170,10 +205,10 @@ def plan_scenarios(args, logs: Path | None = None) -> list[Scenario]:
                 out += [replace(s, planner=planner, reactive=reactive, fd=fd) for s in base]
     if args.sweep:
         sweep_base = base[: args.sweep]
-        for latency in (0.05, 0.1):
-            out += [replace(s, planner="runtime", extra_latency_s=latency) for s in sweep_base]
-        out += [replace(s, planner="runtime", slow_actuator=True) for s in sweep_base]
-        out += [replace(s, planner="expert", slow_actuator=True) for s in sweep_base]
+        for planner in ("runtime", "expert"):
+            for latency in SWEEP_LATENCIES_S:
+                out += [replace(s, planner=planner, extra_latency_s=latency) for s in sweep_base]
+            out += [replace(s, planner=planner, slow_actuator=True) for s in sweep_base]
     if args.faults:
         for fault in FAULTS:
             out += [replace(s, planner="runtime", fault=fault) for s in base[: args.faults]]
@@ -196,16 +231,49 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--modes", type=lambda v: v.split(","), default=["NR", "R"], help="NR (log replay), R (reactive)")
     p.add_argument("--fd", choices=("classic", "fd", "both"), default="classic", help="CAN set of the runtime")
-    p.add_argument("--sweep", type=int, default=0, metavar="N", help="+50/+100 ms and a slow actuator on the first N")
+    p.add_argument(
+        "--sweep",
+        type=int,
+        default=0,
+        metavar="N",
+        help="the runtime and the expert at +50/+100/+200 ms and with a slow actuator, on the first N",
+    )
+    p.add_argument(
+        "--clock",
+        choices=("lockstep", "wall"),
+        default="lockstep",
+        help="lockstep (default): the world waits for each plan and runs on simulated time, so a run repeats; "
+        "wall: real time, as on a vehicle (late steps measured)",
+    )
+    p.add_argument(
+        "--latency-ms",
+        type=float,
+        default=0.0,
+        help="lockstep: a scene's capture to the first control target from its plan (default 0, as nuPlan; "
+        "the measured compute path is tiwm-bench's)",
+    )
     p.add_argument("--faults", type=int, default=0, metavar="N", help="each fault scenario on the first N")
     p.add_argument("--workers", type=int, default=1, help="runtime scenarios at once (default 1: on 2 cores)")
     p.add_argument("--baseline-workers", type=int, default=4, help="baseline scenarios at once (default 4)")
     p.add_argument("--out", type=Path, default=Path("out/sim"), help="where each run and the summary go")
+    p.add_argument(
+        "--ray",
+        metavar="ADDRESS",
+        help="run the scenarios and record the expert logs as tasks on a Ray cluster: 'auto' or ray://HOST:PORT "
+        "joins one, 'local' starts one here (the 'ray' extra; --out on storage every node sees)",
+    )
     p.add_argument("--runtime-arg", action="append", default=[], help="passed to each tiwm-runtime")
     p.add_argument(
         "--resume",
         action="store_true",
         help="keep the results already in --out of the same model and runtime arguments; run only the rest",
+    )
+    p.add_argument(
+        "--compare",
+        nargs=2,
+        metavar=("RUN_A", "RUN_B"),
+        help="no simulation: pair two runs' results scenario by scenario (a run directory, or DIR:CONFIGURATION "
+        "such as 'out/sim:runtime classic NR') and say which is better, with a paired bootstrap interval",
     )
     p.add_argument("--quiet", action="store_true")
     return p
@@ -214,6 +282,12 @@ def build_parser() -> argparse.ArgumentParser:
 @boundary("tiwm-sim")
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.compare:
+        from .compare import compare_main
+
+        return compare_main(*args.compare)
+    if args.latency_ms < 0 or (args.latency_ms and args.clock == "wall"):
+        raise TiwmError("--latency-ms is a lockstep run's declared latency: 0 or more, and not with --clock wall")
     bad = [pl for pl in args.planners if pl not in PLANNERS] + [m for m in args.modes if m not in ("NR", "R")]
     if bad:
         raise TiwmError(f"unknown planner or mode {bad}")
@@ -237,7 +311,8 @@ def main(argv: list[str] | None = None) -> int:
     config_path.write_text(json.dumps(config, indent=1))
     t0 = time.monotonic()
     logs = args.out.resolve() / "logs"
-    scenarios = plan_scenarios(args, logs)
+    pool, map_fn = _engine(args.ray)
+    scenarios = plan_scenarios(args, logs, map_fn)
     done = {s.name: done[s.name] for s in scenarios if done.get(s.name, {}).get("scenario") == s.to_dict()}
     kept = f", {len(done)} kept from the earlier run" if args.resume else ""
     print(f"tiwm-sim: {len(scenarios)} runs of {args.scenarios} held-out scenarios{kept} -> {args.out}", flush=True)
@@ -251,6 +326,8 @@ def main(argv: list[str] | None = None) -> int:
         not args.quiet,
         logs=logs,
         done=done,
+        clock=Clock(args.clock, args.latency_ms),
+        executor=pool,
     )
     bases = {(s.seed, s.start, s.duration_s): s for s in scenarios if not s.fault}
     expert_log = {key: score_log(replace(s, planner="expert"), logs) for key, s in bases.items()}
@@ -262,6 +339,7 @@ def main(argv: list[str] | None = None) -> int:
         "wall_s": time.monotonic() - t0,
         "kept_from_earlier_run": len(done),
         "cpu": _cpu_flags(),
+        "clock": {"kind": args.clock, "latency_ms": args.latency_ms},
     }
     (args.out / "results.json").write_text(json.dumps(results))
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
@@ -274,6 +352,21 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
     return 0 if all("error" not in r for r in results) else 1
+
+
+def _engine(ray_address: str | None) -> tuple[Callable, Callable]:
+    """The executor factory and the map for the candidates' logs: threads here, or Ray's tasks."""
+    if ray_address is None:
+        return (lambda n, cpus: threads(n)), map
+    try:
+        from . import cluster
+
+        cluster.connect(ray_address)
+    except ImportError:
+        raise TiwmError("--ray needs Ray: pip install 'tiwm-edge[ray]'") from None
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        raise TiwmError(f"--ray {ray_address}: {exc}") from None
+    return cluster.executor, cluster.map_tasks
 
 
 def pin_engine(bundle: Path, runtime_args: list[str], earlier: dict | None) -> list[str]:
@@ -309,6 +402,8 @@ def run_config(args) -> dict:
     return {
         "model_manifest_sha256": sha256_file(manifest) if manifest.is_file() else None,
         "runtime_args": list(args.runtime_arg),
+        "clock": args.clock,
+        "latency_ms": args.latency_ms,
     }
 
 

@@ -12,9 +12,11 @@ the scenes, as nuPlan hands a planner the scenario's history) and then the score
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import pickle
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -196,17 +198,36 @@ class ExpertLog:
 
 
 def held_out(
-    count: int, start_from: int = SEEDS_FROM, stop_share: float = 0.5, logs: Path | None = None, **kw
+    count: int,
+    start_from: int = SEEDS_FROM,
+    stop_share: float = 0.5,
+    logs: Path | None = None,
+    map_fn: Callable = map,
+    **kw,
 ) -> list[Scenario]:
     """`count` scenarios from consecutive seeds whose expert keeps one route for the whole run: the
     first stop_share of them start close before the stop line, the rest anywhere on the approach.
-    Each expert log is kept in `logs` if given (ExpertLog.cached)."""
+    Each expert log is kept in `logs` if given (ExpertLog.cached). `map_fn(fn, scenarios)` records
+    the candidates' logs: the builtin map one by one, a cluster's map (tiwm.sim.cluster) in batches;
+    the scenarios chosen are the same."""
+    n_stop = int(round(count * stop_share))
     out: list[Scenario] = []
     seed = start_from
-    n_stop = int(round(count * stop_share))
-    while len(out) < count:
-        scenario = Scenario(seed, start="stop" if len(out) < n_stop else "approach", **kw)
-        if ExpertLog.cached(scenario, logs).valid:
-            out.append(scenario)
-        seed += 1
+    for start, wanted in (("stop", n_stop), ("approach", count - n_stop)):
+        chosen = 0
+        while chosen < wanted:
+            need = wanted - chosen
+            batch = [Scenario(seed + i, start=start, **kw) for i in range(need + need // 4 + 2)]
+            for scenario, valid in zip(batch, map_fn(functools.partial(has_valid_log, logs=logs), batch)):
+                seed = scenario.seed + 1
+                if valid:
+                    out.append(scenario)
+                    chosen += 1
+                    if chosen == wanted:
+                        break
     return out
+
+
+def has_valid_log(scenario: Scenario, logs: Path | None) -> bool:
+    """Whether the expert keeps one route for the scenario's run (its log recorded into `logs`)."""
+    return ExpertLog.cached(scenario, logs).valid

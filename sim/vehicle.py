@@ -11,7 +11,8 @@ which is the pose a scene carries (nuPlan's convention: its ego raster, ours too
 
 When no fresh target arrives (the caller decides: tiwm.sim.closed_loop), the vehicle runs the
 minimal-risk manoeuvre: a bounded deceleration to standstill (Autoware's emergency stop operator:
--2.5 m/s^2 reached at -1.5 m/s^3), keeping its lane by pure pursuit along the route.
+-2.5 m/s^2 reached at -1.5 m/s^3), holding the steering angle it had (the operator keeps the last
+steering command: it knows no route, so neither does this one).
 """
 
 from __future__ import annotations
@@ -19,8 +20,6 @@ from __future__ import annotations
 import collections
 import math
 from dataclasses import dataclass, replace
-
-import numpy as np
 
 SUBSTEP_S = 0.005  # integration step: 10x finer than the world's
 
@@ -42,7 +41,6 @@ class VehicleParams:
     speed_gain_per_s: float = 1.0  # the low-level controller's pull towards the target speed
     mrm_decel_mps2: float = 2.5  # Autoware's emergency stop operator: target acceleration -2.5 m/s^2 ...
     mrm_jerk_mps3: float = 1.5  # ... at a jerk of -1.5 m/s^3
-    mrm_lookahead_s: float = 1.0  # pure pursuit lookahead: max(5 m, 1 s of travel)
 
     def slower(self, delay_s: float = 0.4, lag_factor: float = 2.0) -> VehicleParams:
         """A slower actuator: longer dead times and lags than the runtime compensates."""
@@ -79,16 +77,15 @@ class Vehicle:
         self._targets: collections.deque[Target] = collections.deque(maxlen=64)  # 6 s at 10 Hz
         self.mrm_since: float | None = None  # the minimal-risk manoeuvre, and when it began
         self._mrm_accel = 0.0
-        self._route: np.ndarray | None = None
+        self._mrm_steer = 0.0
 
     # --- inputs -----------------------------------------------------------------------------------
     def command(self, target: Target) -> None:
         self._targets.append(target)
 
-    def start_mrm(self, route_points: np.ndarray) -> None:
+    def start_mrm(self) -> None:
         if self.mrm_since is None:
-            self.mrm_since, self._mrm_accel = self.t, min(self.a, 0.0)
-        self._route = route_points
+            self.mrm_since, self._mrm_accel, self._mrm_steer = self.t, min(self.a, 0.0), self.delta
 
     def end_mrm(self) -> None:
         self.mrm_since = None
@@ -116,9 +113,9 @@ class Vehicle:
         """(acceleration, steering angle) asked of the plant now."""
         p = self.p
         if self.mrm_since is not None:
-            # ramp to the bounded deceleration, hold it to standstill, keep the lane
+            # ramp to the bounded deceleration, hold it to standstill, hold the wheel
             self._mrm_accel = max(-p.mrm_decel_mps2, self._mrm_accel - p.mrm_jerk_mps3 * SUBSTEP_S)
-            return (self._mrm_accel if self.v > 0.0 else 0.0), self._lane_keeping_steer()
+            return (self._mrm_accel if self.v > 0.0 else 0.0), self._mrm_steer
         accel, steer = 0.0, self.delta  # before the first target takes effect: coast, hold the wheel
         lon = self._newest(p.accel_delay_s)
         if lon is not None:
@@ -135,18 +132,6 @@ class Vehicle:
             if tgt.time_s + delay_s <= self.t:
                 return tgt
         return None
-
-    def _lane_keeping_steer(self) -> float:
-        if self._route is None or len(self._route) < 2:
-            return self.delta
-        p = self.p
-        lookahead = max(5.0, p.mrm_lookahead_s * self.v)
-        d = np.hypot(self._route[:, 0] - self.x, self._route[:, 1] - self.y)
-        i = int(np.argmin(d))
-        ahead = np.nonzero((d >= lookahead) & (np.arange(len(d)) >= i))[0]
-        gx, gy = self._route[ahead[0]] if len(ahead) else self._route[-1]
-        alpha = math.atan2(gy - self.y, gx - self.x) - self.yaw
-        return math.atan2(2.0 * p.wheelbase_m * math.sin(alpha), max(lookahead, 1e-3))
 
     def _step(self, dt: float) -> None:
         p = self.p

@@ -64,11 +64,10 @@ def test_acceleration_follows_the_target_after_its_dead_time_and_saturates():
     assert np.diff(steer).max() <= p.steer_rate_max_rad_s * 0.01 + 1e-9  # steering rate
 
 
-def test_the_minimal_risk_manoeuvre_stops_within_its_bounds_and_keeps_the_lane():
+def test_the_minimal_risk_manoeuvre_stops_within_its_bounds_and_holds_the_wheel():
     p = VehicleParams()
     v = Vehicle(p, 0.0, 0.0, 0.0, 12.0, 0.0)
-    route = np.stack([np.arange(-10, 200.0), 0.3 * np.ones(210)], axis=1)  # the lane centre, 0.3 m to the left
-    v.start_mrm(route)
+    v.start_mrm()
     rows = []
     for k in range(1200):
         v.advance((k + 1) * 0.01)
@@ -76,7 +75,12 @@ def test_the_minimal_risk_manoeuvre_stops_within_its_bounds_and_keeps_the_lane()
     rows = np.array(rows)
     assert rows[-1, 4] == 0.0 and rows[:, 5].min() >= -p.mrm_decel_mps2 - 1e-9
     assert np.diff(rows[:, 5]).min() >= -p.mrm_jerk_mps3 * 0.01 - 1e-9  # the jerk bound
-    assert abs(rows[-1, 2] - 0.3) < 0.15  # on the lane centre
+    assert np.abs(rows[:, 2]).max() == 0.0 and np.abs(rows[:, 3]).max() == 0.0  # straight on, as it was steered
+    turning = Vehicle(p, 0.0, 0.0, 0.0, 8.0, 0.0)
+    turning.delta = 0.05  # Autoware's emergency stop keeps the last steering: it follows no route
+    turning.start_mrm()
+    turning.advance(10.0)
+    assert turning.v == 0.0 and turning.delta == 0.05 and turning.yaw > 0.1
     ramp = p.mrm_decel_mps2 / p.mrm_jerk_mps3  # the deceleration ramps in at the jerk bound, then holds
     v_ramped = 12.0 - p.mrm_decel_mps2 * ramp / 2
     expected = 12.0 * ramp - p.mrm_jerk_mps3 * ramp**3 / 6 + v_ramped**2 / (2 * p.mrm_decel_mps2)
@@ -177,6 +181,27 @@ def test_progress_ratio_and_its_thresholds():
     assert M.progress_ratio(60.0, 40.0) == 1.0
 
 
+def test_no_progress_is_counted_off_the_route(lane):
+    _, path, s0 = lane
+    speeds = np.full(100, 8.0)
+    on = M.progress_along(path, *_ego(path, s0, speeds).center())
+    beside = M.progress_along(path, *_ego(path, s0, speeds, lateral=3.5).center())  # the next lane over
+    assert on == pytest.approx(79.2, abs=0.5) and beside == 0.0  # nuPlan: none outside the route's roadblocks
+
+
+def test_the_yaw_derivatives_take_nuplans_window_of_five():
+    """extract_ego_yaw_rate passes no window on, so nuPlan differentiates the heading over 5 samples:
+    a quarter turn in 1.5 s reaches 3.1 rad/s^2 there (over 15 samples it would read 1.8, under the
+    1.93 bound)."""
+    t = np.arange(200) * 0.1
+    yaw = np.clip((t - 5.0) / 1.5, 0.0, 1.0)
+    yaw = np.pi / 4 * (1 - np.cos(np.pi * yaw))
+    z = np.zeros_like(t)
+    track = M.EgoTrack(t, z, z, yaw, np.full_like(t, 5.0), z, z, 5.176, 2.297, 1.461)
+    peak = M.comfort(track)["yaw_acceleration"][1]
+    assert peak == pytest.approx(3.10, abs=0.02) and peak > M.COMFORT["yaw_acceleration"][1]
+
+
 def test_speed_limit_compliance_integrates_the_overspeed(lane):
     geo, path, s0 = lane
     at = _ego(path, s0, np.full(101, SPEED_LIMIT_MPS))
@@ -227,6 +252,132 @@ def test_a_cached_expert_log_is_the_recorded_one(tmp_path):
     assert np.array_equal(second.ego, ExpertLog.record(scenario).ego) and second.agents == first.agents
 
 
+# --- lockstep and paired comparisons ----------------------------------------------------------------------
+def test_the_simulated_control_cycle_starts_at_capture_plus_latency_and_keeps_the_period():
+    from tiwm.io.plan import Plan, Status
+    from tiwm.sim.lockstep import SimulatedSender
+
+    cruise = np.stack([np.arange(1, 81) * 0.1 * 8.0, np.zeros(80)], axis=1)  # 8 m/s straight on
+    sender = SimulatedSender(fd=False, latency_s=0.05)
+    assert sender.due(10.0) == []  # no plan yet
+    sender.take(Plan(0, 7, 0, Status.OK, cruise, 0.1, 30.0), capture_s=2.0)
+    assert sender.due(2.04) == []
+    first = sender.due(2.05)
+    assert [t.time_s for t in first] == [2.05] and first[0].speed == pytest.approx(8.0, abs=0.05)
+    times = [t.time_s for t in sender.due(2.45)]
+    assert times == pytest.approx([2.15, 2.25, 2.35, 2.45])  # the DBC's 100 ms cycle, on simulated time
+    late = [t.time_s for t in sender.due(5.0)]
+    assert late and max(late) <= 2.0 + sender.max_plan_age_s  # never a target from a plan past its hard age
+    sender.take(Plan(1, 8, 0, Status.INVALID, cruise, 0.1, 30.0), capture_s=6.0)
+    assert {t.status for t in sender.due(6.1)} == {Status.INVALID}  # the car decides what it follows
+    sender.withdraw()
+    assert sender.due(7.0) == []
+
+
+def _fake_run(root, planner: str, scores: dict[int, float], at_fault: int = 0) -> None:
+    from tiwm.sim.scenario import Scenario
+
+    for seed, score in scores.items():
+        s = Scenario(seed, planner=planner)
+        d = root / s.name
+        d.mkdir(parents=True)
+        collisions = [{"at_fault": True}] * at_fault
+        (d / "result.json").write_text(
+            json.dumps({"name": s.name, "scenario": s.to_dict(), "score": score, "collisions": collisions, "mrm": []})
+        )
+
+
+def test_a_paired_comparison_says_which_is_better_only_when_its_interval_excludes_zero(tmp_path):
+    from tiwm.errors import TiwmError
+    from tiwm.sim.compare import compare
+
+    base = {seed: 0.3 + 0.01 * (seed % 7) for seed in range(20)}
+    _fake_run(tmp_path / "a", "runtime", {k: v + 0.05 + 0.002 * (k % 3) for k, v in base.items()}, at_fault=1)
+    _fake_run(tmp_path / "a", "stand_still", {k: v + (0.1 if k % 2 else -0.1) for k, v in base.items()})
+    _fake_run(tmp_path / "b", "runtime", base)
+    two_runs = compare(str(tmp_path / "a"), str(tmp_path / "b"))
+    assert list(two_runs) == ["runtime classic NR"]  # stand_still is in A only: nothing to pair it with
+    g = two_runs["runtime classic NR"]
+    assert g["pairs"] == 20 and g["delta"] == pytest.approx(0.052, abs=1e-3) and g["a_better"] == 20
+    assert 0 < g["delta_ci95"][0] <= g["delta"] <= g["delta_ci95"][1] and g["verdict"] == "A better"
+    assert g["at_fault_collisions"] == [20, 0]
+    mixed = compare(f"{tmp_path / 'a'}:stand_still classic NR", f"{tmp_path / 'b'}:runtime classic NR")
+    g = next(iter(mixed.values()))
+    assert g["pairs"] == 20 and g["a_better"] == g["b_better"] == 10 and g["delta_ci95"][0] < 0 < g["delta_ci95"][1]
+    assert g["verdict"].startswith("no difference shown")
+    with pytest.raises(TiwmError, match="has no configuration 'expert classic NR'; it has: runtime classic NR"):
+        compare(str(tmp_path / "a"), f"{tmp_path / 'b'}:expert classic NR")
+    with pytest.raises(TiwmError, match="no finished closed-loop runs"):
+        compare(str(tmp_path / "a"), str(tmp_path / "nothing"))
+
+
+def test_lockstep_repeats_bit_for_bit_and_a_killed_runtime_ends_in_the_minimal_risk_manoeuvre(int8_bundle, tmp_path):
+    """The same scenario twice through the real runtime process and CAN bus gives the same history,
+    element for element: the world waits for each plan and the targets come on simulated time."""
+    from dataclasses import replace
+
+    from tiwm.io.host.netns import namespace_unavailable
+    from tiwm.sim.runner import run_one
+    from tiwm.sim.scenario import held_out
+
+    why = namespace_unavailable()
+    if why:
+        pytest.skip(why)
+    bundle, _ = int8_bundle
+    scenario = replace(held_out(1, duration_s=6.0)[0], reactive=True)
+    runs = [run_one(scenario, bundle, tmp_path / f"run{i}", ("--engine=cpu",), tmp_path / "logs") for i in (1, 2)]
+    for r in runs:
+        assert "error" not in r, r.get("error")
+        assert r["clock"] == {"kind": "lockstep", "latency_s": 0.0} and r["lockstep_misses"] == 0
+        assert r["plans_received"] == r["planner"]["counters"]["planned"] > 40 and r["targets_followed"] > 80
+    first, second = (np.load(tmp_path / f"run{i}" / "history.npz") for i in (1, 2))
+    assert first.files == second.files
+    for key in first.files:
+        assert np.array_equal(first[key], second[key], equal_nan=True), key
+    assert runs[0]["score"] == runs[1]["score"] and runs[0]["metrics"] == runs[1]["metrics"]
+
+    killed = run_one(
+        replace(scenario, fault="runtime_killed"), bundle, tmp_path / "k", ("--engine=cpu",), tmp_path / "logs"
+    )
+    assert killed["faults"] == ["killed"] and [m["why"] for m in killed["mrm"]] == ["no fresh target"]
+    start = killed["mrm"][0]["start_s"]  # a dead runtime answers nothing: FRESH_S after its last target
+    assert scenario.fault_at_s < start <= scenario.fault_at_s + 0.5 + 0.15 and killed["lockstep_misses"] == 0
+
+
+def test_a_ray_cluster_gives_the_local_executors_results_in_lockstep(int8_bundle, tmp_path):
+    """tiwm-sim --ray local (a 2-CPU cluster here) against the thread pool: the same three scenarios
+    through the runtime and the expert, the same histories and scores."""
+    pytest.importorskip("ray")
+    from tiwm.io.host.netns import namespace_unavailable
+
+    why = namespace_unavailable()
+    if why:
+        pytest.skip(why)
+    bundle, _ = int8_bundle
+
+    def tiwm_sim(out, *extra: str) -> dict[str, dict]:
+        res = subprocess.run(
+            [sys.executable, "-m", "tiwm.sim.runner", "--model", str(bundle), "--scenarios", "3", "--duration", "3"]
+            + ["--planners", "runtime,expert", "--modes", "NR", "--runtime-arg=--engine=cpu", "--out", str(out)]
+            + ["--quiet", *extra],
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+        assert res.returncode == 0, res.stderr[-3000:]
+        return {r["name"]: r for r in json.loads((out / "results.json").read_text())}
+
+    local, on_ray = tiwm_sim(tmp_path / "local"), tiwm_sim(tmp_path / "ray", "--ray", "local")
+    assert sorted(local) == sorted(on_ray) and len(local) == 6
+    for name, r in local.items():
+        assert (r["score"], r["metrics"]) == (on_ray[name]["score"], on_ray[name]["metrics"]), name
+        a, b = (np.load(d / name / "history.npz") for d in (tmp_path / "local", tmp_path / "ray"))
+        assert all(np.array_equal(a[k], b[k], equal_nan=True) for k in a.files), name
+        if r["scenario"]["planner"] == "runtime":  # stopped by its SIGINT, though a Ray worker blocks it
+            assert on_ray[name]["planner"]["rc"] == 0 and on_ray[name]["planner"]["latency_ms"]
+    assert len(list((tmp_path / "ray" / "logs").glob("*.pickle"))) >= 3  # recorded as tasks
+
+
 # --- tiwm-sim end to end ----------------------------------------------------------------------------------
 def test_every_scenario_of_a_run_gets_the_same_engine(random_fp32_bundle):
     """auto may measure another engine fastest in each runtime process: the run settles it once."""
@@ -268,7 +419,7 @@ def test_tiwm_sim_scores_the_runtime_and_the_expert_and_the_vehicle_stops_when_t
     def tiwm_sim(*extra: str) -> subprocess.CompletedProcess:
         return subprocess.run(
             [sys.executable, "-m", "tiwm.sim.runner", "--model", str(bundle), "--scenarios", "3", "--duration", "8"]
-            + ["--modes", "NR", "--faults", "1", "--out", str(out), "--quiet", *extra],
+            + ["--modes", "NR", "--faults", "1", "--clock", "wall", "--out", str(out), "--quiet", *extra],
             capture_output=True,
             text=True,
             timeout=900,

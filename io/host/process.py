@@ -24,6 +24,9 @@ def stop_event() -> threading.Event:
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, handler)
+    # a mask is inherited across exec: a launcher that blocks them (a Ray worker blocks SIGINT) must not
+    # leave this process unstoppable but by SIGKILL
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
     return stop
 
 
