@@ -16,6 +16,7 @@ from .geometry import box_corners
 from .metrics import MULTIPLIERS
 from .runner import finished_runs
 from .scenario import ExpertLog, Scenario
+from .world import EGO_LENGTH_M, EGO_REAR_AXLE_TO_CENTER_M, EGO_WIDTH_M
 
 PX_PER_M = 6.0
 MARGIN_M = 25.0
@@ -61,9 +62,9 @@ def draw_run(run_dir: Path, out_png: Path) -> None:
     for a in log.agents[step] if not scenario.reactive else []:
         corners = box_corners(a.x, a.y, a.yaw, a.length, a.width)
         cv2.fillPoly(img, [px(corners)], (60, 60, 230) if a.type == "pedestrian" else (90, 90, 90), cv2.LINE_AA)
-    c = 1.461  # the box centre ahead of the rear axle, the pose a row holds
+    c = EGO_REAR_AXLE_TO_CENTER_M  # the box centre ahead of the rear axle, the pose a row holds
     yaw = rows[step, 3]
-    ego = box_corners(rows[step, 1] + c * np.cos(yaw), rows[step, 2] + c * np.sin(yaw), yaw, 5.176, 2.297)
+    ego = box_corners(rows[step, 1] + c * np.cos(yaw), rows[step, 2] + c * np.sin(yaw), yaw, EGO_LENGTH_M, EGO_WIDTH_M)
     cv2.polylines(img, [px(ego)], True, (220, 80, 0), 2, cv2.LINE_AA)
     label = f"{result['name']}  CLS {result['score'] * 100:.0f}  t={t_mark:.1f} s"
     cv2.putText(img, label, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)

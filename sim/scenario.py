@@ -111,11 +111,12 @@ class Scenario:
 
 @dataclass
 class ExpertLog:
-    """The open-loop world, one row per world step from the start of the lead-in: the ego (box
-    centre), its route state, and every other agent as the scenes carry them."""
+    """The open-loop world, one row per world step from the start of the lead-in: the ego (its rear
+    axle, and its box centre's arc length along its route), its route state, and every other agent
+    as the scenes carry them."""
 
     world: WorldMap
-    ego: np.ndarray  # [T, 5] x, y, yaw, speed, arc length along its route
+    ego: np.ndarray  # [T, 5] x, y, yaw (the rear axle), speed, arc length of the box centre along its route
     ego_state: list[str]  # approach, wait, cross, free
     agents: list[list]  # [T] lists of tiwm.io.scene.schema.Agent
     route_index: int  # the ego's lane path in world.paths
@@ -170,9 +171,9 @@ class ExpertLog:
         return "yield" if waited > STOP_DWELL_S + 0.6 else "stop"
 
     def expert_future(self, step: float, pose: tuple[float, float, float]) -> np.ndarray:
-        """The rule driver's next 8 s from where the ego is, in the frame of `pose` (box centre): the
+        """The rule driver's next 8 s from where the ego is, in the frame of `pose` (rear axle): the
         log's own advance along the route from `step` on (its stops, waits and starts), steered back
-        onto the lane centre by pure pursuit from the ego's position and heading, so that the plan
+        onto the lane centre by pure pursuit from the ego's rear axle and heading, so that the plan
         starts where and as the ego points."""
         path = self.world.paths[self.route_index]
         idx = np.arange(len(self.ego))

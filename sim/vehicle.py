@@ -21,13 +21,15 @@ import collections
 import math
 from dataclasses import dataclass, replace
 
+from .world import EGO_REAR_AXLE_TO_CENTER_M
+
 SUBSTEP_S = 0.005  # integration step: 10x finer than the world's
 
 
 @dataclass(frozen=True)
 class VehicleParams:
     wheelbase_m: float = 2.8
-    rear_axle_to_center_m: float = 1.461  # nuPlan's ego: the box centre this far ahead of the rear axle
+    rear_axle_to_center_m: float = EGO_REAR_AXLE_TO_CENTER_M  # nuPlan's ego: 1.461 m
     # dead times: the runtime's default actuator.delay_s is 0.2 s; a vehicle whose delay differs is a
     # sensitivity case, not the default
     accel_delay_s: float = 0.2

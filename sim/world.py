@@ -5,6 +5,11 @@ stop lines, crosswalks and lane connectors. Vehicles follow lane paths with IDM 
 following and stop at stop lines; pedestrians walk the crosswalks; the ego is vehicle 0
 and follows its route. The world is simulated at 20 Hz, so it can be sampled at any rate
 that divides 20 Hz; every sample carries the ego's true 80-point future in its ego frame.
+
+One pose convention, nuPlan's and Autoware's base_link: the ego's pose is its rear axle. Every
+vehicle moves along its lane path by its box centre; the ego's pose (`ego_pose()`, what a scene
+carries, what the logs store, what `set_ego` takes) is that centre EGO_REAR_AXLE_TO_CENTER_M behind,
+so the raster's ego box, the world's and the metrics' are one box.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from tiwm.io.bundle.spec import EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M
 from tiwm.io.scene.schema import (
     SCHEMA_VERSION,
     Agent,
@@ -38,7 +44,8 @@ IDM_A, IDM_B, IDM_T, IDM_S0, IDM_DELTA = 1.5, 2.0, 1.2, 2.5, 4
 LAT_ACCEL = 2.0  # m/s^2, caps speed on curved paths
 STOP_DWELL_S = 1.0
 SPEED_LIMIT_MPS = 13.41  # the town's legal limit on every lane (30 mph); no vehicle's desired speed exceeds it
-EGO_LENGTH_M, EGO_WIDTH_M = 5.176, 2.297  # nuPlan's ego (a Chrysler Pacifica)
+EGO_LENGTH_M = EGO_FRONT_M + EGO_REAR_M  # nuPlan's ego (a Chrysler Pacifica), as the raster draws it
+EGO_REAR_AXLE_TO_CENTER_M = EGO_LENGTH_M / 2 - EGO_REAR_M
 
 
 def _resample(points: np.ndarray, step: float = 1.0) -> np.ndarray:
@@ -446,12 +453,15 @@ class Simulator:
 
     # --- closed loop --------------------------------------------------------------------------
     def set_ego(self, x: float, y: float, yaw: float, speed: float) -> None:
-        """Place the ego where a vehicle model drove it: the other vehicles see it there, as a leader
-        and at the all-way stop (waiting once stopped at its line, crossing once past it)."""
+        """Place the ego where a vehicle model drove it (its rear axle's pose): the other vehicles see
+        its box there, as a leader and at the all-way stop (waiting once stopped at its line, crossing
+        once past it)."""
         ego = self.ego
-        ego.s, _ = ego.path.project(x, y, ego.s)
+        c = EGO_REAR_AXLE_TO_CENTER_M
+        cx, cy = x + c * math.cos(yaw), y + c * math.sin(yaw)
+        ego.s, _ = ego.path.project(cx, cy, ego.s)
         ego.v = speed
-        self.external_ego = (x, y, yaw)
+        self.external_ego = (cx, cy, yaw)
         front_to_line = ego.path.stop_s - (ego.s + ego.length / 2)
         if ego.state == "approach" and front_to_line < 1.5 and speed < 0.5:
             ego.state, ego.arrival = "wait", self.t
@@ -461,13 +471,17 @@ class Simulator:
             ego.state = "free"
 
     def pose_of(self, veh: _Vehicle) -> tuple[float, float, float]:
+        """A vehicle's box centre and heading."""
         if veh is self.ego and self.external_ego is not None:
             return self.external_ego
         return veh.path.at(veh.s)
 
     # --- observation ------------------------------------------------------------------------
     def ego_pose(self) -> tuple[float, float, float]:
-        return self.pose_of(self.ego)
+        """The ego's rear axle and heading: the pose a scene carries."""
+        cx, cy, yaw = self.pose_of(self.ego)
+        c = EGO_REAR_AXLE_TO_CENTER_M
+        return cx - c * math.cos(yaw), cy - c * math.sin(yaw), yaw
 
     def observe(self, seq: int, vehicle_id: str) -> Scene:
         ex, ey, eyaw = self.ego_pose()

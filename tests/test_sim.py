@@ -87,6 +87,41 @@ def test_the_minimal_risk_manoeuvre_stops_within_its_bounds_and_holds_the_wheel(
     assert rows[-1, 1] == pytest.approx(expected, rel=0.01)  # 38.5 m
 
 
+# --- one pose convention ------------------------------------------------------------------------------------
+def test_the_raster_the_world_and_the_metrics_see_one_ego_box():
+    """The rear axle is the pose everywhere: the box the raster draws about a scene's pose, the box the
+    world moves (the one the other vehicles see) and the box the metrics score are one box."""
+    from tiwm.io.bundle.spec import DEFAULT_PRESET, preset
+    from tiwm.io.scene.raster import Rasterizer, ego_to_pixel
+    from tiwm.sim.geometry import box_corners
+    from tiwm.sim.world import EGO_LENGTH_M, EGO_WIDTH_M, world_to_ego
+
+    sim = Simulator(seed=5)
+    for _ in range(40):
+        sim.step()
+    scene = sim.observe(0, "ego")
+    pose = (scene.ego.x, scene.ego.y, scene.ego.yaw)
+    world_box = box_corners(*sim.pose_of(sim.ego), EGO_LENGTH_M, EGO_WIDTH_M)
+    one = lambda v: np.array([v], float)  # noqa: E731
+    track = M.EgoTrack(one(0), one(pose[0]), one(pose[1]), one(pose[2]), one(5), one(0), one(0), EGO_LENGTH_M,
+                       EGO_WIDTH_M, VehicleParams().rear_axle_to_center_m)  # fmt: skip
+    assert np.allclose(track.corners()[0], world_box, atol=1e-9)
+    spec = preset(DEFAULT_PRESET)
+    ego = next(i for i, c in enumerate(spec.raster.channels) if c.source == "ego")
+    rows, cols = np.nonzero(Rasterizer(spec).rasterize(scene)[ego] > 0.5)
+    drawn = np.array([[cols.min(), rows.min()], [cols.max(), rows.max()]], float) + [[-0.5], [0.5]]  # pixel edges
+    pix = ego_to_pixel(world_to_ego(world_box, pose), spec.raster)
+    box = np.array([pix.min(axis=0), pix.max(axis=0)])
+    # nuPlan draws the ego on whole pixels (0.5 m here): within 1.5 of them, where 1.461 m is 2.9
+    assert np.abs(drawn - box).max() <= 1.5
+    # the vehicle model hands the world a rear axle: the world's box moves there, and the scene says so
+    moved = (pose[0] + 3.0, pose[1] - 1.0, pose[2] + 0.1)
+    sim.set_ego(*moved, 4.0)
+    assert np.allclose(sim.ego_pose(), moved) and np.allclose(
+        sim.pose_of(sim.ego)[:2], np.array(moved[:2]) + 1.461 * np.array([math.cos(moved[2]), math.sin(moved[2])])
+    )
+
+
 # --- the metrics, on a real synthetic map ------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def lane():

@@ -38,6 +38,11 @@ class Channel(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     layers: tuple[MapLayerValue, ...] = ()  # map channels: painted in this order, later over earlier
 
 
+# nuPlan's ego (a Chrysler Pacifica) about its rear axle, the pose a scene carries: the box reaches this
+# far ahead of it and behind it, so its centre is (front - rear) / 2 = 1.461 m ahead
+EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M = 4.049, 1.127, 2.297
+
+
 class RasterSpec(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     height: int
     width: int
@@ -49,9 +54,9 @@ class RasterSpec(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     dtype: Literal["float32"]
     value_range: tuple[float, float]
     channels: tuple[Channel, ...]
-    ego_length_m: float = 4.049 + 1.127  # nuPlan's Pacifica: front 4.049 m, rear 1.127 m
-    ego_rear_m: float = 1.127
-    ego_width_m: float = 2.297
+    ego_length_m: float = EGO_FRONT_M + EGO_REAR_M
+    ego_rear_m: float = EGO_REAR_M
+    ego_width_m: float = EGO_WIDTH_M
     route_thickness_px: int = 1
 
     @property
