@@ -128,10 +128,11 @@ def build_parser() -> argparse.ArgumentParser:
         "0 disables it, e.g. to replay a recording with its original capture times)",
     )
     p.add_argument(
-        "--status-every-scene",
+        "--lockstep",
         action="store_true",
-        help="publish the status after every scene as well as every 100 ms: its counters then say what became "
-        "of each scene (tiwm-sim's lockstep steps its world on them)",
+        help="a simulator's scenes are the clock (tiwm-sim): the status after every scene as well as every 100 ms "
+        "(its counters say what became of each scene), no staleness check and no silence watchdog against the "
+        "wall clock; a gap in the capture times still resets the ring",
     )
     p.add_argument(
         "--realtime",
@@ -311,14 +312,14 @@ def _open(args, log, parts: Parts) -> Runtime:
         publish = Publishers(parts.session, keys)
         parts.io = [scenes, publish]
         maps = MapCache(parts.session, keys.map, log)  # fetched off the loop's thread: never stalls a tick
-    max_age = args.max_scene_age_ms / 1e3 if args.max_scene_age_ms > 0 else None
+    max_age = args.max_scene_age_ms / 1e3 if args.max_scene_age_ms > 0 and not args.lockstep else None
     config = RuntimeConfig(
         vehicle=args.vehicle,
         budget_ms=args.budget_ms,
         max_rate_hz=args.max_rate,
         limits=limits,
         max_scene_age_s=max_age,
-        status_every_scene=args.status_every_scene,
+        lockstep=args.lockstep,
     )
     supervisor = Supervisor()  # systemd's READY, watchdog and STOPPING where NOTIFY_SOCKET is set
     parts.runtime = Runtime(

@@ -63,7 +63,9 @@ class RuntimeConfig:
     warmup_runs: int = 5
     freeze_gc: bool = True
     max_scene_age_s: float | None = 1.0  # a scene captured longer ago (wall clock) is stale
-    status_every_scene: bool = False  # a lockstep simulator reads each scene's outcome off the status
+    # a simulator's lockstep: the scenes are the clock. The status after every scene (its outcome), and
+    # no silence watchdog on the wall clock (a simulator that pauses is not a silent stream)
+    lockstep: bool = False
     keep_records: int = 100_000
     limits: VehicleLimits = field(default_factory=load_limits)
 
@@ -470,7 +472,7 @@ class Runtime:
             last = self.stream.last_accept_s  # the stream's watchdog starts with the first accepted scene
             watchdog_s = STALE_PERIODS * self.expected_period_s
             deadline = min(self._next_status, self.supervisor.next_beat())
-            if last is not None:
+            if last is not None and not self.cfg.lockstep:
                 deadline = min(deadline, last + watchdog_s)
             item = self.sub.get(timeout=max(0.0, deadline - now))
             if item is not None:
@@ -478,11 +480,11 @@ class Runtime:
                 if self.stream.last_accept_s != last:  # accepted: a stream that was silent is back
                     self._on(Event.RESUMED)
             self._update_heartbeat()
-            if item is not None and self.cfg.status_every_scene:
+            if item is not None and self.cfg.lockstep:
                 self._next_status = 0.0  # the outcome of this scene goes out now
             now = time.monotonic()
             last = self.stream.last_accept_s
-            if last is not None and now - last >= watchdog_s:
+            if last is not None and now - last >= watchdog_s and not self.cfg.lockstep:
                 self._on(Event.SILENT)
             if now >= self._next_status:
                 self.publish_status()

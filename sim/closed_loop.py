@@ -154,8 +154,8 @@ class RuntimePlanner:
         self.stats_path = out_dir / "runtime.json"
         args = [str(BIN / "tiwm-runtime"), "--zenoh", ENDPOINT, "--model", str(bundle), "-i", "udp_multicast"]
         args += ["-c", GROUP, "--stats-json", str(self.stats_path), *(["--fd"] if fd else []), *extra_args]
-        if lockstep:  # each scene's outcome on the status; simulated capture times are not the wall clock's
-            args += ["--status-every-scene", "--max-scene-age-ms=0"]
+        if lockstep:  # each scene's outcome on the status; the scenes' simulated time is its clock
+            args += ["--lockstep"]
         self.proc = subprocess.Popen(
             args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1")
         )
@@ -347,7 +347,8 @@ class _Loop:
             elif kind == "heartbeat" and "STATE" in value:
                 self.last_heartbeat = (arrival, names["STATE"][int(value["STATE"])])
             elif kind == "plan":
-                self.plans_by_seq[value.scene_seq] = value
+                if self.lockstep is not None:
+                    self.plans_by_seq[value.scene_seq] = value
                 self.received_plans.append(
                     {"t_s": arrival, "scene_seq": value.scene_seq, "status": str(value.status), "points": value.points}
                 )
@@ -613,6 +614,9 @@ class _Loop:
             "planner": planner_out,
             "late_steps": self._late_steps(rows),
             "lockstep_misses": self.misses if self.lockstep is not None else None,
+            # lockstep: the gate that bounded the targets the car followed (the runtime's own, in
+            # planner.gate_clamps, bounded its wall-clock targets, which the car did not follow)
+            "sim_gate": self.lockstep.gate_stats() if self.lockstep is not None else None,
         }
 
 

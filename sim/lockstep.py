@@ -2,7 +2,7 @@
 propagate) and openpilot's process replay feeds its processes.
 
 - After publishing scene k, the world waits for what the planner made of it. tiwm-runtime says so on
-  its status topic (`--status-every-scene`: its counters after every scene); a baseline plans every
+  its status topic (`--lockstep`: its counters after every scene); a baseline plans every
   scene. The plan itself is taken off the CAN bus, as the car receives it.
 - No answer within OUTCOME_TIMEOUT_S of wall time is a miss, and counted.
 - The car's side of the control cycle runs here, on the simulated clock: the first control target from
@@ -16,6 +16,8 @@ nothing but misses.
 
 from __future__ import annotations
 
+import collections
+import math
 from dataclasses import dataclass
 
 from tiwm.io.can.bus import command_gate
@@ -27,6 +29,7 @@ OUTCOME_TIMEOUT_S = 10.0  # the runtime answers a scene in tens of ms: seconds o
 PLAN_FRAMES_TIMEOUT_S = 0.5  # a plan's frames follow its status within ms: longer only when the bus refuses them
 # the runtime's states in which its sender withdraws the last plan's targets (tiwm.runtime.state.SERVES_NO_PLAN)
 SERVES_NO_PLAN = ("WARMING", "STALE", "FAULT")
+EPS_S = 1e-9
 
 
 @dataclass(frozen=True)
@@ -41,35 +44,51 @@ class SimTarget:
 
 
 class SimulatedSender:
-    """The control cycle of tiwm.io.can.bus.CanSender on simulated time: the newest plan's targets at
-    its capture + latency_s, then every control period, sampled actuator_delay_s ahead and bounded by
-    the command gate, until a newer plan, a withdrawal, or the plan's hard age limit."""
+    """The control cycle of tiwm.io.can.bus.CanSender on simulated time. A plan takes over at its
+    capture + latency_s (until then the one before keeps the car), and its targets follow every
+    control period, sampled actuator_delay_s ahead and bounded by the command gate, until a newer plan
+    takes over, a withdrawal, or the plan's hard age limit."""
 
     def __init__(self, fd: bool, latency_s: float, max_plan_age_s: float = 1.0):
         proto, limits = Protocol(fd), load_limits()
         self.gate = command_gate(proto, limits)
         self.cycle_s, self.actuator_delay_s = proto.control_cycle_s, limits.actuator.delay_s
         self.latency_s, self.max_plan_age_s = latency_s, max_plan_age_s
+        self._pending: collections.deque[tuple[float, Plan, float]] = (
+            collections.deque()
+        )  # (takes over at, plan, capture)
         self._plan: Plan | None = None
         self._capture_s = self._next_s = 0.0
 
     def take(self, plan: Plan, capture_s: float) -> None:
-        self._plan, self._capture_s, self._next_s = plan, capture_s, capture_s + self.latency_s
+        self._pending.append((capture_s + self.latency_s, plan, capture_s))
 
     def withdraw(self) -> None:
         self._plan = None
+        self._pending.clear()
 
     def due(self, now_s: float) -> list[SimTarget]:
         """The targets whose time has come by now_s, oldest first."""
         out: list[SimTarget] = []
-        p = self._plan
-        while p is not None and self._next_s <= now_s + 1e-9:
-            t = self._next_s
+        while True:
+            takeover = self._pending[0][0] if self._pending else math.inf
+            target = self._next_s if self._plan is not None else math.inf
+            if min(takeover, target) > now_s + EPS_S:
+                return out
+            if takeover <= target + EPS_S:  # a newer plan's first target, now
+                _, self._plan, self._capture_s = self._pending.popleft()
+                self._next_s = takeover
+                continue
+            p, t = self._plan, self._next_s
+            assert p is not None
             since_capture = t - self._capture_s
             if since_capture > self.max_plan_age_s:  # never a target from a plan older than the hard limit
-                self._plan = p = None
-                break
+                self._plan = None
+                continue
             cmd = self.gate.target(p.points, p.point_dt, since_capture + self.actuator_delay_s, t)
             out.append(SimTarget(t, p.status, cmd.speed, cmd.accel, cmd.curvature))
             self._next_s += self.cycle_s
-        return out
+
+    def gate_stats(self) -> dict:
+        g = self.gate
+        return {"commands": g.commands, "clamped": g.commands_clamped, "clamps": dict(g.clamps)}

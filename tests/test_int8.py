@@ -168,21 +168,30 @@ def _export_demo(out, *extra):
     )
 
 
-def test_the_default_search_takes_the_first_calibration_that_passes(tmp_path):
-    """minmax made to fail (the gate set just below its own drift), and the search goes on to pass."""
-    res = _export_demo(tmp_path / "minmax", "--calib-method", "minmax", "--allow-drift")
+def _drift_alone(out, method: str) -> float:
+    """The worst drift over the engines auto may pick, of `method` alone (exported whatever its drift)."""
+    res = _export_demo(out, "--calib-method", method, "--allow-drift")
     assert res.returncode == 0, res.stderr[-3000:]
-    alone = json.loads((tmp_path / "minmax" / "manifest.json").read_text())["quantization"]
-    assert alone["calibration"]["method"] == "minmax" and alone["calibration"]["searched"] is False
-    minmax_drift = max(alone["calibration"]["drift_by_engine_m"].values())  # the worst engine auto may pick
-    gate = round(minmax_drift * 0.99, 6)
+    alone = json.loads((out / "manifest.json").read_text())["quantization"]
+    assert alone["calibration"]["method"] == method and alone["calibration"]["searched"] is False
+    return max(alone["calibration"]["drift_by_engine_m"].values())
+
+
+def test_the_default_search_takes_the_first_calibration_that_passes(tmp_path):
+    """minmax made to fail, and the search goes on to pass: the gate set halfway between minmax's
+    drift and percentile's (the search's second step), each measured alone on the same sets."""
+    minmax_drift = _drift_alone(tmp_path / "minmax", "minmax")
+    percentile_drift = _drift_alone(tmp_path / "percentile", "percentile")
+    assert percentile_drift < minmax_drift, "on these sets percentile does not beat minmax: the search has no step"
+    gate = round((minmax_drift + percentile_drift) / 2, 6)
     res = _export_demo(tmp_path / "auto", "--max-drift-m", str(gate))
     assert res.returncode == 0, res.stderr[-3000:]
     q = json.loads((tmp_path / "auto" / "manifest.json").read_text())["quantization"]
     tried = q["calibration"]["attempts"]
     assert tried[0]["method"] == "minmax" and not tried[0]["float_nodes"] and tried[0]["passed"] is False
     assert tried[0]["drift_mean_m"] == pytest.approx(minmax_drift, rel=1e-3)  # the same calibration, measured again
-    assert [a["passed"] for a in tried] == [False] * (len(tried) - 1) + [True]  # it stops at the first pass
+    assert [a["passed"] for a in tried] == [False, True]  # it stops at the first pass
+    assert tried[1]["method"] == "percentile" and tried[1]["drift_mean_m"] == pytest.approx(percentile_drift, rel=1e-3)
     kept = tried[-1]
     assert (q["calibration"]["method"], q["calibration"]["float_nodes"]) == (kept["method"], kept["float_nodes"])
     assert q["calibration"]["searched"] is True and q["gate"]["passed"] is True

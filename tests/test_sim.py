@@ -307,6 +307,14 @@ def test_the_simulated_control_cycle_starts_at_capture_plus_latency_and_keeps_th
     assert {t.status for t in sender.due(6.1)} == {Status.INVALID}  # the car decides what it follows
     sender.withdraw()
     assert sender.due(7.0) == []
+    slow = SimulatedSender(fd=False, latency_s=0.2)  # a latency longer than the 0.1 s between plans
+    held = []
+    for k in range(10):  # as the loop runs: a plan at each scene, the targets due by the next step
+        slow.take(Plan(k, k, 0, Status.OK, cruise * (1 + k / 10), 0.1, 30.0), capture_s=k * 0.1)
+        held += slow.due(k * 0.1 + 0.05)
+    held += slow.due(1.15)
+    assert [round(t.time_s, 3) for t in held] == pytest.approx([0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1])
+    assert held[-1].speed > held[0].speed  # each plan took over at its own capture + latency
 
 
 def _fake_run(root, planner: str, scores: dict[int, float], at_fault: int = 0) -> None:
