@@ -34,6 +34,15 @@ SECONDS, OBJECTS_HZ = 10.0, 10.0
 BAG_EPOCH_NS = 1_767_225_600 * 10**9  # 2026-01-01: a bag recorded in the past
 
 
+def quiet_for(count, quiet_s: float, limit_s: float) -> None:
+    """Wait until count() has not changed for quiet_s (at most limit_s): every answer to the inputs is in."""
+    deadline, last, since = time.monotonic() + limit_s, count(), time.monotonic()
+    while time.monotonic() < deadline and time.monotonic() - since < quiet_s:
+        time.sleep(0.05)
+        if count() != last:
+            last, since = count(), time.monotonic()
+
+
 def _sdk():
     import zenoh_ros2_sdk as Z
 
@@ -160,7 +169,7 @@ def main() -> None:
                     pubs["objects"].publish(**W.objects_fields(ns, t))
                 if k in (40, 41):
                     pubs["other"].publish(**W.objects_fields(ns, t))
-        time.sleep(1.0)
+        quiet_for(lambda: len(sdk_msgs), 1.0, 15.0)  # the runtime's backlog drained (a loaded machine lags)
         tokens = [str(r.ok.key_expr) for r in session.liveliness().get("@ros2_lv/0/**", timeout=2.0) if r.ok]
         tokens = [t for t in tokens if "/tiwm_runtime" in t]
         sdk_sub.close() if hasattr(sdk_sub, "close") else None
