@@ -54,9 +54,8 @@ class SimulatedSender:
         self.gate = command_gate(proto, limits)
         self.cycle_s, self.actuator_delay_s = proto.control_cycle_s, limits.actuator.delay_s
         self.latency_s, self.max_plan_age_s = latency_s, max_plan_age_s
-        self._pending: collections.deque[tuple[float, Plan, float]] = (
-            collections.deque()
-        )  # (takes over at, plan, capture)
+        # (takes over at, plan, its capture), oldest first
+        self._pending: collections.deque[tuple[float, Plan, float]] = collections.deque()
         self._plan: Plan | None = None
         self._capture_s = self._next_s = 0.0
 
