@@ -50,7 +50,7 @@ from tiwm.io.zenoh.transport import BoundedSubscriber, Keys, MapServer, make_con
 
 from . import baselines
 from .geometry import MapGeometry
-from .lockstep import OUTCOME_TIMEOUT_S, PLAN_FRAMES_TIMEOUT_S, SERVES_NO_PLAN, SimulatedSender
+from .lockstep import CLOCKS, OUTCOME_TIMEOUT_S, PLAN_FRAMES_TIMEOUT_S, SERVES_NO_PLAN, SimulatedSender
 from .metrics import Agents, EgoTrack, score_scenario
 from .scenario import CAN_REFUSAL_S, SCENE_STALL_S, ExpertLog, Scenario
 from .vehicle import Target, Vehicle, VehicleParams
@@ -65,7 +65,6 @@ FRESH_S = 0.5  # Autoware vehicle_cmd_gate: a command older than this is a timeo
 FOLLOWED = (Status.OK, Status.DEGRADED, Status.LATE)
 SCENE_EVERY = 2  # world steps per scene: 10 Hz
 READY_TIMEOUT_S = 120.0
-CLOCKS = ("lockstep", "wall")
 EGO_SCHEMA = {
     "type": "object",
     "title": "tiwm.sim.Ego",
@@ -460,8 +459,9 @@ class _Loop:
                     time.sleep(delay)
                 self.step_starts.append(time.monotonic() - self.t0)
                 self._flush_scenes(time.monotonic() - self.t0)
-            self._take_events()
-            if self.lockstep is not None:
+                self._take_events()
+            else:
+                self._take_events()
                 for tgt in self.lockstep.due(now):
                     self._follow(tgt.time_s, tgt.status, tgt.speed, tgt.accel, tgt.curvature)
             engaged = step >= engage

@@ -25,6 +25,7 @@ from tiwm.io.can.protocol import Protocol
 from tiwm.io.plan import Plan, Status
 from tiwm.safety.limits import load_limits
 
+CLOCKS = ("lockstep", "wall")  # simulated time (the default for scoring), or real time
 OUTCOME_TIMEOUT_S = 10.0  # the runtime answers a scene in tens of ms: seconds only when it hangs
 PLAN_FRAMES_TIMEOUT_S = 0.5  # a plan's frames follow its status within ms: longer only when the bus refuses them
 # the runtime's states in which its sender withdraws the last plan's targets (tiwm.runtime.state.SERVES_NO_PLAN)

@@ -28,6 +28,7 @@ from tiwm.io.host import netns
 from tiwm.io.host.progress import Progress
 
 from .cluster import BASELINE_CPUS, RUNTIME_CPUS
+from .lockstep import CLOCKS
 from .scenario import FAULTS, PLANNERS, SEEDS_FROM, ExpertLog, Scenario, held_out
 
 DEFAULT_BUNDLE = Path("build/tiwm-int8")
@@ -240,7 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--clock",
-        choices=("lockstep", "wall"),
+        choices=CLOCKS,
         default="lockstep",
         help="lockstep (default): the world waits for each plan and runs on simulated time, so a run repeats; "
         "wall: real time, as on a vehicle (late steps measured)",
