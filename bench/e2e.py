@@ -35,7 +35,7 @@ from tiwm.io.host import netns
 from tiwm.io.host.netns import wait_listening
 from tiwm.io.scene.schema import encode
 from tiwm.io.zenoh.transport import Keys, MapServer, make_config, open_session
-from tiwm.sim.world import iter_scenes
+from tiwm.world.synthetic import iter_scenes
 
 BIN = Path(sys.executable).parent
 GROUP = "239.74.163.2"

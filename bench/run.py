@@ -31,7 +31,7 @@ import numpy as np
 from tiwm.calibration.timing import interleaved, pinned
 from tiwm.errors import TiwmError, boundary
 from tiwm.io.bundle.spec import Spec
-from tiwm.sim.dataset import synthetic_sequences
+from tiwm.world.dataset import synthetic_sequences
 
 from . import e2e
 from .report import markdown, plots, soak_markdown
@@ -244,7 +244,7 @@ def engine_startup(bundle: Path) -> dict:
 def raster_benchmark(spec: Spec, reps: int) -> dict:
     """Rasterizing on one core: 64 agents, ~300 map polygons, the route (the issue's target case)."""
     from tiwm.io.scene.raster import Rasterizer
-    from tiwm.sim.world import generate
+    from tiwm.world.synthetic import generate
 
     world, samples = generate(seed=5, count=8, rate_hz=2, vehicles=48, pedestrians=16, map_polygons=300)
     rz = Rasterizer(spec)

@@ -20,7 +20,7 @@ from tiwm.io.bundle.spec import Spec
 from tiwm.io.recording import RecordingError, read_recording
 from tiwm.io.scene.raster import Rasterizer
 from tiwm.io.scene.schema import SceneError, decode_map, decode_scene
-from tiwm.sim.dataset import synthetic_sequences
+from tiwm.world.dataset import synthetic_sequences
 
 CALIBRATION_SEEDS_FROM = 3_000_000
 EVALUATION_SEEDS_FROM = 4_000_000

@@ -109,7 +109,7 @@ def _export(args) -> int:
     import onnxruntime
     import torch
 
-    from tiwm.sim.dataset import synthetic_sequences
+    from tiwm.world.dataset import synthetic_sequences
 
     from . import onnx_export
     from .checkpoint import load_checkpoint

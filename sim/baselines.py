@@ -21,13 +21,15 @@ from tiwm.io.can.protocol import Heartbeat, Protocol
 from tiwm.io.plan import EngineKind, Plan, State, Status
 from tiwm.io.scene.schema import Scene
 from tiwm.safety.limits import load_limits
+from tiwm.world.synthetic import FUTURE_DT, FUTURE_POINTS, SIM_HZ
 
 from .scenario import ExpertLog
-from .world import FUTURE_DT, FUTURE_POINTS, SIM_HZ
 
 
 class Baseline:
     """A planner fed scenes in-process, sending like the runtime does."""
+
+    reports_status = False  # it plans every scene it is given
 
     def __init__(self, log: ExpertLog, group: str, fd: bool):
         self.log = log

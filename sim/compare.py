@@ -18,7 +18,7 @@ import numpy as np
 
 from tiwm.errors import TiwmError
 
-from .runner import configuration, finished_runs
+from .results import configuration, finished_runs
 
 BOOTSTRAP = 10_000
 TIE = 1e-9

@@ -12,8 +12,7 @@ import shapely
 from shapely.geometry import LineString, Point, Polygon
 
 from tiwm.io.scene.schema import points_from_bytes
-
-from .world import WorldMap
+from tiwm.world.synthetic import WorldMap
 
 
 @dataclass

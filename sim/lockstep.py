@@ -18,12 +18,16 @@ from __future__ import annotations
 
 import collections
 import math
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from tiwm.io.can.bus import command_gate
 from tiwm.io.can.protocol import Protocol
-from tiwm.io.plan import Plan, Status
+from tiwm.io.plan import Plan, State, Status
 from tiwm.safety.limits import load_limits
+
+from .mrm import FRESH_S
 
 CLOCKS = ("lockstep", "wall")  # simulated time (the default for scoring), or real time
 OUTCOME_TIMEOUT_S = 10.0  # the runtime answers a scene in tens of ms: seconds only when it hangs
@@ -92,3 +96,95 @@ class SimulatedSender:
     def gate_stats(self) -> dict:
         g = self.gate
         return {"commands": g.commands, "clamped": g.commands_clamped, "clamps": dict(g.clamps)}
+
+
+class LockstepClock:
+    """The closed loop's clock in lockstep: a step begins when the one before has ended; a scene is
+    put on Zenoh at once and its plan awaited (`poll(wait_s)` takes the bus's events and the
+    runtime's outputs meanwhile); the targets come from the SimulatedSender. The runtime's health is
+    what its status said after the newest scene; a dead planner's heartbeat stops, which the car
+    notices FRESH_S of simulated time later."""
+
+    kind = "lockstep"
+    follows_bus_targets = False
+
+    def __init__(self, sender: SimulatedSender, planner, put: Callable, poll: Callable[[float], None]):
+        self.sender, self.planner, self.put, self.poll = sender, planner, put, poll
+        self.plans_by_seq: dict[int, Plan] = {}  # the plans off the bus, by scene
+        self.status = None  # the runtime's newest
+        self.scenes_published = self.planned_seen = self.misses = 0
+        self.died_at: float | None = None  # when the planner was first seen dead (simulated s)
+
+    def begin_step(self, now: float) -> None:
+        pass
+
+    def due(self, now: float) -> list[SimTarget]:
+        return self.sender.due(now)
+
+    def heartbeat(self, arrival_s: float, state: str) -> None:
+        pass  # the status after each scene says it
+
+    def on_plan(self, plan: Plan) -> None:
+        self.plans_by_seq[plan.scene_seq] = plan
+
+    def on_status(self, status) -> None:
+        self.status = status
+
+    def publish(self, step: int, now: float, scene, payload: bytes) -> None:
+        """The scene, then what the planner made of it, handed to the simulated control cycle."""
+        self.put(payload, scene, step)
+        self.scenes_published += 1
+        plan = self._await_plan(scene.header.seq)
+        if plan is not None:
+            self.sender.take(plan, now)
+        if not self.planner.alive() or self.runtime_state(now) in SERVES_NO_PLAN:  # as its sender would
+            self.sender.withdraw()
+
+    def runtime_state(self, now: float) -> str:
+        if not self.planner.alive():
+            self.died_at = now if self.died_at is None else self.died_at
+            if now - self.died_at > FRESH_S:
+                return "NO_HEARTBEAT"
+        if self.planner.reports_status:
+            return self.status.state if self.status is not None else str(State.INIT)
+        return str(State.ACTIVE)
+
+    def result(self, rows) -> dict:
+        # the gate that bounded the targets the car followed (the runtime's own, in planner.gate_clamps,
+        # bounded its wall-clock targets, which the car did not follow)
+        return {"late_steps": None, "lockstep_misses": self.misses, "sim_gate": self.sender.gate_stats()}
+
+    def _await_plan(self, seq: int) -> Plan | None:
+        """The plan the planner made of scene seq, as the bus delivered it; None when it made none
+        (warming, a rejected scene, dead) or missed (no answer in time: counted)."""
+        if not self.planner.alive():
+            return None
+        if self.planner.reports_status:
+            deadline = time.monotonic() + OUTCOME_TIMEOUT_S
+            while not self._runtime_done(self.scenes_published):
+                if not self.planner.alive():
+                    return None
+                if time.monotonic() > deadline:
+                    self.misses += 1
+                    return None
+                self.poll(0.01)
+            assert self.status is not None  # _runtime_done read it
+            planned = self.status.counters["planned"]
+            made, self.planned_seen = planned > self.planned_seen, planned
+            if not made:
+                return None
+        deadline = time.monotonic() + PLAN_FRAMES_TIMEOUT_S
+        while seq not in self.plans_by_seq:
+            if time.monotonic() > deadline:
+                self.misses += 1
+                return None
+            time.sleep(0.001)
+            self.poll(0.0)
+        plan = self.plans_by_seq[seq]
+        self.plans_by_seq = {k: p for k, p in self.plans_by_seq.items() if k > seq}
+        return plan
+
+    def _runtime_done(self, scenes: int) -> bool:
+        """Whether the runtime's newest status counts `scenes` scenes taken and finished."""
+        c = self.status.counters if self.status is not None else None
+        return c is not None and c["received"] - c["pending"] >= scenes

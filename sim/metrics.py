@@ -26,8 +26,9 @@ import shapely
 from scipy.signal import savgol_filter
 from shapely.geometry import LineString, Point
 
+from tiwm.world.synthetic import SPEED_LIMIT_MPS, LanePath
+
 from .geometry import MapGeometry, box_corners, boxes
-from .world import SPEED_LIMIT_MPS, LanePath
 
 WEIGHTS = {"ego_progress_along_expert_route": 5.0, "time_to_collision_within_bound": 5.0}
 WEIGHTS |= {"speed_limit_compliance": 4.0, "ego_is_comfortable": 2.0}

@@ -11,12 +11,12 @@ import cv2
 import numpy as np
 
 from tiwm.io.scene.schema import points_from_bytes
+from tiwm.world.synthetic import EGO_LENGTH_M, EGO_REAR_AXLE_TO_CENTER_M, EGO_WIDTH_M
 
 from .geometry import box_corners
 from .metrics import MULTIPLIERS
-from .runner import finished_runs
+from .results import finished_runs
 from .scenario import ExpertLog, Scenario
-from .world import EGO_LENGTH_M, EGO_REAR_AXLE_TO_CENTER_M, EGO_WIDTH_M
 
 PX_PER_M = 6.0
 MARGIN_M = 25.0

@@ -29,6 +29,7 @@ from tiwm.io.host.progress import Progress
 
 from .cluster import BASELINE_CPUS, RUNTIME_CPUS
 from .lockstep import CLOCKS
+from .results import configuration, finished_runs
 from .scenario import FAULTS, PLANNERS, SEEDS_FROM, ExpertLog, Scenario, held_out
 
 DEFAULT_BUNDLE = Path("build/tiwm-int8")
@@ -122,19 +123,6 @@ def run_all(
                     results.append(f.result())
                     bar.update(1)
     return results
-
-
-def configuration(r: dict) -> str:
-    """What a result belongs to in the table: planner, CAN set, mode and any sweep case."""
-    s = r["scenario"]
-    parts = [s["planner"], "FD" if s["fd"] else "classic", "R" if s["reactive"] else "NR"]
-    if s["extra_latency_s"]:
-        parts.append(f"+{s['extra_latency_s'] * 1e3:.0f} ms")
-    if s["slow_actuator"]:
-        parts.append("slow actuator")
-    if s["fault"]:
-        parts.append(s["fault"])
-    return " ".join(parts)
 
 
 def summarize(results: list[dict]) -> dict:
@@ -408,23 +396,11 @@ def run_config(args) -> dict:
     }
 
 
-def finished_runs(out: Path) -> dict[str, dict]:
-    """The finished runs in `out`, by name; a run that failed or never wrote its result is not kept."""
-    kept = {}
-    for path in out.glob("*/result.json"):
-        try:
-            r = json.loads(path.read_text())
-        except (OSError, ValueError):
-            continue
-        if "error" not in r and "name" in r:
-            kept[r["name"]] = r
-    return kept
-
-
 def score_log(scenario: Scenario, logs: Path | None = None) -> dict:
     """The expert's own open-loop run, scored like any other: the world's rule driver, no vehicle model."""
-    from .closed_loop import agents_of, expert_track
+    from .closed_loop import expert_track
     from .geometry import MapGeometry
+    from .history import agents_of
     from .metrics import score_scenario
 
     log = ExpertLog.cached(scenario, logs)

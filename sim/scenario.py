@@ -22,14 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .world import FUTURE_DT, FUTURE_POINTS, SIM_DT, SIM_HZ, STOP_DWELL_S, Simulator, WorldMap
+from tiwm.world.synthetic import FUTURE_DT, FUTURE_POINTS, SIM_DT, SIM_HZ, STOP_DWELL_S, Simulator, WorldMap
 
 SEEDS_FROM = (
     6_000_000  # disjoint from training (0..), validation (1e6), evaluation (2e6), int8 (3e6, 4e6), stop lines (5e6)
 )
 DURATION_S = 20.0
 LEAD_IN_S = 3.0  # the runtime's 1.5 s history, its first plan and the map fetch, with margin
-WARMUP_S = 5.0  # as tiwm.sim.world.generate
+WARMUP_S = 5.0  # as tiwm.world.synthetic.generate
 NEAR_STOP_M = (60.0, 110.0)  # a "stop" start: this far before the stop line, at the end of the warm-up 8 s earlier
 PLANNERS = ("runtime", "expert", "constant_velocity", "stand_still")
 FAULTS = ("runtime_killed", "scene_stall", "can_refusal")

@@ -21,7 +21,7 @@ import collections
 import math
 from dataclasses import dataclass, replace
 
-from .world import EGO_REAR_AXLE_TO_CENTER_M
+from tiwm.world.synthetic import EGO_REAR_AXLE_TO_CENTER_M
 
 SUBSTEP_S = 0.005  # integration step: 10x finer than the world's
 

@@ -13,7 +13,7 @@ import pytest
 from tiwm import engine as engines
 from tiwm.calibration.accuracy import sqnr_db
 from tiwm.io.bundle.manifest import load_bundle
-from tiwm.sim.dataset import synthetic_sequences
+from tiwm.world.dataset import synthetic_sequences
 
 HAVE_OPENVINO = engines.openvino_device()[0] is not None
 needs_openvino = pytest.mark.skipif(not HAVE_OPENVINO, reason=f"no OpenVINO EP here: {engines.openvino_device()[1]}")

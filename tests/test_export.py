@@ -13,7 +13,7 @@ torch = pytest.importorskip("torch")
 ort = pytest.importorskip("onnxruntime")
 
 from tiwm.io.bundle.manifest import BundleError, load_bundle, sha256_file  # noqa: E402
-from tiwm.sim.dataset import synthetic_sequences  # noqa: E402
+from tiwm.world.dataset import synthetic_sequences  # noqa: E402
 
 
 def test_manifest(random_fp32_bundle):

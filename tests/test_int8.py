@@ -129,7 +129,7 @@ def test_calibration_and_evaluation_are_disjoint(int8_bundle):
 def test_recording_split_is_disjoint_in_time(tmp_path):
     from tiwm.io.recording import RecordingWriter
     from tiwm.io.scene.schema import encode
-    from tiwm.sim.world import generate
+    from tiwm.world.synthetic import generate
 
     world, samples = generate(seed=8, count=60, rate_hz=10)
     path = tmp_path / "rec.mcap"

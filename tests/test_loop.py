@@ -18,7 +18,7 @@ from tiwm.io.scene.schema import encode
 from tiwm.io.zenoh import messages as plan_msg
 from tiwm.runtime.loop import BUDGET_AROUND_TICK_MS, BUDGET_TICK_FACTOR, Runtime, RuntimeConfig, TickProbe, budget
 from tiwm.safety.limits import load_limits
-from tiwm.sim.world import iter_scenes
+from tiwm.world.synthetic import iter_scenes
 
 
 class FakeModel:

@@ -9,7 +9,7 @@ torch = pytest.importorskip("torch")
 from tiwm.export.checkpoint import CheckpointError, load_checkpoint, save_checkpoint  # noqa: E402
 from tiwm.export.model import TIWM, ModelConfig, count_parameters, intent_alignment_loss, trajectory_loss  # noqa: E402
 from tiwm.io.bundle.spec import preset  # noqa: E402
-from tiwm.sim.dataset import synthetic_sequences  # noqa: E402
+from tiwm.world.dataset import synthetic_sequences  # noqa: E402
 
 PAPER_PARAMS = 12.45e6
 

@@ -21,7 +21,7 @@ def _run(code: str, cwd: Path, env: dict | None = None) -> str:
 def test_runtime_and_io_import_without_torch(tmp_path):
     code = (
         "import sys, tiwm.runtime, tiwm.io, tiwm.io.scene.schema, tiwm.io.scene.raster, tiwm.io.bundle.manifest, "
-        "tiwm.sim.world, tiwm.io.can.protocol, tiwm.io.zenoh.transport, tiwm.engine, tiwm.safety.gate; "
+        "tiwm.world.synthetic, tiwm.io.can.protocol, tiwm.io.zenoh.transport, tiwm.engine, tiwm.safety.gate; "
         "print('torch' in sys.modules)"
     )
     assert _run(code, tmp_path) == "False"

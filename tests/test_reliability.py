@@ -27,7 +27,7 @@ from tiwm.io.can.receiver import PlanReceiver
 from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
 from tiwm.io.scene.schema import SceneError, decode_scene, encode
 from tiwm.io.zenoh.transport import BoundedSubscriber, Keys, MapServer, Publishers, make_config, open_session
-from tiwm.sim.world import iter_scenes
+from tiwm.world.synthetic import iter_scenes
 
 HERE = Path(__file__).parent
 sys.path.insert(0, str(HERE))

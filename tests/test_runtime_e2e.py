@@ -18,7 +18,7 @@ from tiwm.io.scene.raster import Rasterizer
 from tiwm.io.scene.schema import decode_scene
 from tiwm.runtime.postprocess import postprocess
 from tiwm.runtime.stream import CONFIRM_SCENES
-from tiwm.sim.world import iter_scenes
+from tiwm.world.synthetic import iter_scenes
 
 pytestmark = pytest.mark.system  # real processes, sessions and buses
 

@@ -20,7 +20,7 @@ from tiwm.safety.control import control_target
 from tiwm.safety.gate import CHECK_GAP_CYCLES, ControlChecker, ControlCommand, violations
 from tiwm.safety.limits import LimitsError, load_limits
 from tiwm.safety.plan_check import PlanPose, check_plan
-from tiwm.sim.world import generate
+from tiwm.world.synthetic import generate
 
 HERE = Path(__file__).parent
 LIMITS = load_limits()

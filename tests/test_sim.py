@@ -17,7 +17,7 @@ pytest.importorskip("scipy")
 from tiwm.sim import metrics as M  # noqa: E402
 from tiwm.sim.geometry import MapGeometry  # noqa: E402
 from tiwm.sim.vehicle import Target, Vehicle, VehicleParams  # noqa: E402
-from tiwm.sim.world import SPEED_LIMIT_MPS, Simulator  # noqa: E402
+from tiwm.world.synthetic import SPEED_LIMIT_MPS, Simulator  # noqa: E402
 
 
 # --- the vehicle model ----------------------------------------------------------------------------------
@@ -94,7 +94,7 @@ def test_the_raster_the_world_and_the_metrics_see_one_ego_box():
     from tiwm.io.bundle.spec import DEFAULT_PRESET, preset
     from tiwm.io.scene.raster import Rasterizer, ego_to_pixel
     from tiwm.sim.geometry import box_corners
-    from tiwm.sim.world import EGO_LENGTH_M, EGO_WIDTH_M, world_to_ego
+    from tiwm.world.synthetic import EGO_LENGTH_M, EGO_WIDTH_M, world_to_ego
 
     sim = Simulator(seed=5)
     for _ in range(40):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tiwm.io.scene.schema import decode_map, decode_scene, encode
-from tiwm.sim.world import Simulator, generate, iter_scenes
+from tiwm.world.synthetic import Simulator, generate, iter_scenes
 
 
 def test_deterministic_by_seed():
@@ -99,8 +99,8 @@ def test_a_stream_that_waited_for_its_subscriber_is_stamped_from_its_first_publi
     process started, or a runtime that took seconds to start would reject every one as stale."""
     import time
 
-    from tiwm.sim.cli import _from_now
-    from tiwm.sim.world import iter_scenes
+    from tiwm.world.cli import _from_now
+    from tiwm.world.synthetic import iter_scenes
 
     _, gen = iter_scenes(seed=3, rate_hz=10, base_time_ns=time.time_ns() - 30 * 10**9)  # stamped 30 s ago
     stream = _from_now(gen)

@@ -169,8 +169,8 @@ def test_the_step_speedups_change_how_fast_not_what():
 
     from tiwm.export.model import TIWM, ModelConfig
     from tiwm.io.bundle.spec import preset
-    from tiwm.sim.dataset import RasterSequences
     from tiwm.train.train import StepOptions, make_batch, windows_forward
+    from tiwm.world.dataset import RasterSequences
 
     rng = np.random.default_rng(0)
     spec = preset("tiwm")

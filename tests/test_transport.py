@@ -19,7 +19,7 @@ from tiwm.io.zenoh.transport import (
     make_config,
     open_session,
 )
-from tiwm.sim.world import iter_scenes
+from tiwm.world.synthetic import iter_scenes
 
 KEYS = Keys("ego")
 
@@ -187,7 +187,7 @@ def test_record_and_replay_reproduce_the_stream(tmp_path):
 def _small_recording(path, kinds=("scene", "map")):
     from tiwm.io.recording import RecordingWriter
     from tiwm.io.scene.schema import encode
-    from tiwm.sim.world import generate
+    from tiwm.world.synthetic import generate
 
     world, samples = generate(seed=4, count=20, rate_hz=10)
     with RecordingWriter(path, "ego", 1_700_000_000 * 10**9, kinds) as rec:

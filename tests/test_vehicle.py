@@ -92,7 +92,7 @@ def test_the_loop_feeds_the_watchdog_and_stops_when_a_tick_hangs(tmp_path, monke
     from tiwm.io.scene.schema import encode
     from tiwm.io.zenoh.transport import SourceQueues
     from tiwm.runtime.loop import Runtime, RuntimeConfig
-    from tiwm.sim.world import iter_scenes
+    from tiwm.world.synthetic import iter_scenes
 
     release, hung = threading.Event(), threading.Event()
     hung_at = []

@@ -12,7 +12,7 @@ import numpy as np
 from tiwm.errors import boundary
 from tiwm.io.bundle.spec import Spec
 from tiwm.io.host.progress import Progress
-from tiwm.sim.dataset import synthetic_sequences
+from tiwm.world.dataset import synthetic_sequences
 
 EVAL_SEEDS_FROM = 2_000_000  # disjoint from training (0..), validation (1e6..) and int8 (3e6.., 4e6..)
 EVAL_FRAMES = 16

@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from tiwm.io.host.progress import Progress
-from tiwm.sim import world as sim_world
-from tiwm.sim.world import FUTURE_DT, FUTURE_POINTS, SIM_HZ, Simulator, world_to_ego
+from tiwm.world import synthetic as sim_world
+from tiwm.world.synthetic import FUTURE_DT, FUTURE_POINTS, SIM_HZ, Simulator, world_to_ego
 
 from .evaluate import EVAL_FRAMES, EVAL_SEEDS_FROM, situations
 
@@ -97,7 +97,7 @@ def _observable(sim: Simulator, hidden: list, seed: int) -> Simulator:
 
 def measure(scenes: int, seeds_from: int = EVAL_SEEDS_FROM, progress=None) -> dict:
     stride = int(round(STRIDE_S * SIM_HZ))
-    warmup = int(5.0 * SIM_HZ)  # as tiwm.sim.world.generate
+    warmup = int(5.0 * SIM_HZ)  # as tiwm.world.synthetic.generate
     gt_all, ambiguous, pairs, truth_first, replay_err, observable = [], [], [], [], [], []
     for seed in range(seeds_from, seeds_from + scenes):
         _, samples = sim_world.generate(seed=seed, count=EVAL_FRAMES, rate_hz=1 / STRIDE_S)

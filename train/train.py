@@ -24,7 +24,7 @@ from tiwm.errors import boundary
 from tiwm.export.checkpoint import load_checkpoint, save_checkpoint, training_record
 from tiwm.export.model import TIWM, ModelConfig, intent_alignment_loss, trajectory_loss
 from tiwm.io.bundle.spec import DEFAULT_PRESET, PRESETS, preset
-from tiwm.sim.dataset import RasterSequences, synthetic_sequences
+from tiwm.world.dataset import RasterSequences, synthetic_sequences
 
 TRAIN_SEEDS_FROM = 0  # scene seeds [0, N) train; validation and evaluation use disjoint ranges
 VAL_SEEDS_FROM = 1_000_000  # tiwm-eval uses 2_000_000.. (export/evaluate.py)

@@ -12,7 +12,7 @@ import numpy as np
 from tiwm.errors import TiwmError, boundary
 from tiwm.io.scene.picture import composite
 from tiwm.io.scene.raster import ego_to_pixel
-from tiwm.sim.dataset import synthetic_sequences
+from tiwm.world.dataset import synthetic_sequences
 
 
 def _draw(fig, spec, raster, planned, truth, attention, title):

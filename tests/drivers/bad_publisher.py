@@ -18,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).parents[1]))
 from helpers import bad_payloads, expected_rejection, zenoh_session  # noqa: E402
 
 from tiwm.io.zenoh.transport import Keys  # noqa: E402
-from tiwm.sim.world import iter_scenes  # noqa: E402
+from tiwm.world.synthetic import iter_scenes  # noqa: E402
 
 INTERLEAVED_PERIOD_S = 0.045  # with the 10 Hz valid stream, well within what the loop drains
 FLOOD = 2000

@@ -30,7 +30,7 @@ def sh(cmd: str) -> None:
 def make_recording(path: Path) -> None:
     from tiwm.io.recording import RecordingWriter
     from tiwm.io.scene.schema import encode
-    from tiwm.sim.world import generate
+    from tiwm.world.synthetic import generate
 
     world, samples = generate(seed=21, count=SCENES, rate_hz=2)
     with RecordingWriter(path, "ego", 10**18) as rec:

@@ -19,7 +19,7 @@ from helpers import wait_for, zenoh_session  # noqa: E402
 
 from tiwm.io.scene.schema import encode  # noqa: E402
 from tiwm.io.zenoh.transport import Keys, MapServer  # noqa: E402
-from tiwm.sim.world import iter_scenes  # noqa: E402
+from tiwm.world.synthetic import iter_scenes  # noqa: E402
 
 RATE_HZ = 10.0
 

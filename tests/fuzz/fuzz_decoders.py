@@ -22,7 +22,7 @@ with atheris.instrument_imports():
     from tiwm.io.can.receiver import PlanReceiver
     from tiwm.io.plan import Plan, Status
     from tiwm.io.scene import schema as scene
-    from tiwm.sim.world import generate
+    from tiwm.world.synthetic import generate
 
 TARGET, RUNS, OUT = sys.argv[1], int(sys.argv[2]), sys.argv[3]
 counts: Counter = Counter()

@@ -11,7 +11,7 @@ import numpy as np
 
 from tiwm.io.bundle.spec import Spec
 from tiwm.io.scene.raster import Rasterizer
-from tiwm.sim.world import generate
+from tiwm.world.synthetic import generate
 
 
 @dataclass

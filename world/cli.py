@@ -137,7 +137,7 @@ def scenes_main(argv: list[str] | None = None) -> int:
         items = (((r.t_ns - t_first) / 1e9 / args.speed, payload) for r, payload in zip(scenes, payloads))
         map_payload = maps[-1]
     else:
-        from tiwm.sim.world import iter_scenes
+        from tiwm.world.synthetic import iter_scenes
 
         vehicles = max(0, args.agents - args.agents // 4)
         world, gen = iter_scenes(
