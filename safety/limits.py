@@ -7,6 +7,7 @@ their sources are named in the file and in docs/safety.md.
 from __future__ import annotations
 
 import hashlib
+import math
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Literal
@@ -17,7 +18,7 @@ import numpy as np
 from tiwm.errors import TiwmError
 
 LIMITS_FORMAT = "tiwm-vehicle-limits"
-LIMITS_VERSION = 1
+LIMITS_VERSION = 2  # 2: [steering] replaced [curvature], whose limits now follow from it
 DEFAULT_LIMITS = "vehicle_limits.toml"
 
 Positive = Annotated[float, msgspec.Meta(gt=0)]
@@ -59,12 +60,24 @@ class Longitudinal(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 class Lateral(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     accel_max_mps2: Positive
     jerk_max_mps3: Positive
+    min_speed_mps: Positive = 1.0  # below it, the speed-dependent limits use this speed
 
 
-class Curvature(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    max_per_m: Positive
-    rate_max_per_m_s: Positive
-    min_speed_mps: Positive = 1.0
+class Steering(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The bicycle model's steering: the curvature limits follow from it (curvature = tan(angle) / wheelbase)."""
+
+    wheelbase_m: Positive
+    angle_max_rad: Annotated[float, msgspec.Meta(gt=0, lt=1.5)]
+    rate_max_rad_s: Positive
+
+    @property
+    def curvature_max(self) -> float:
+        return math.tan(self.angle_max_rad) / self.wheelbase_m
+
+    @property
+    def curvature_rate_max(self) -> float:
+        """d(tan(angle) / wheelbase)/dt is at least rate / wheelbase: the bound at every angle."""
+        return self.rate_max_rad_s / self.wheelbase_m
 
 
 class Actuator(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -91,23 +104,19 @@ class VehicleLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     speed: Speed
     longitudinal: Longitudinal
     lateral: Lateral
-    curvature: Curvature
+    steering: Steering
     actuator: Actuator
     plan_check: PlanCheck
 
-    def __post_init__(self):
-        if self.version != LIMITS_VERSION:
-            raise ValueError(f"version {self.version}; this build reads version {LIMITS_VERSION}")
-
     def curvature_max(self, speed: float) -> float:
-        """|curvature| limit at `speed`: the turning radius, or the lateral acceleration v^2 k."""
-        v = max(speed, self.curvature.min_speed_mps)
-        return min(self.curvature.max_per_m, self.lateral.accel_max_mps2 / v**2)
+        """|curvature| limit at `speed`: the steering lock, or the lateral acceleration v^2 k."""
+        v = max(speed, self.lateral.min_speed_mps)
+        return min(self.steering.curvature_max, self.lateral.accel_max_mps2 / v**2)
 
     def curvature_rate_max(self, speed: float) -> float:
         """|d curvature / dt| limit at `speed`: the steering rate, or the lateral jerk v^2 dk/dt."""
-        v = max(speed, self.curvature.min_speed_mps)
-        return min(self.curvature.rate_max_per_m_s, self.lateral.jerk_max_mps3 / v**2)
+        v = max(speed, self.lateral.min_speed_mps)
+        return min(self.steering.curvature_rate_max, self.lateral.jerk_max_mps3 / v**2)
 
     def to_dict(self) -> dict:
         return msgspec.to_builtins(self)
@@ -123,11 +132,19 @@ class VehicleLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         return self.sha256[:8]
 
 
+class _Versioned(msgspec.Struct):
+    format: str = ""
+    version: int = 0
+
+
 def _decode(data: bytes, suffix: str, where: str) -> VehicleLimits:
+    decode = msgspec.json.decode if suffix == ".json" else msgspec.toml.decode
     try:
-        if suffix == ".json":
-            return msgspec.json.decode(data, type=VehicleLimits)
-        return msgspec.toml.decode(data, type=VehicleLimits)
+        head = decode(data, type=_Versioned)
+        if head.format == LIMITS_FORMAT and head.version != LIMITS_VERSION:
+            hint = " (version 1's [curvature] limits now follow from [steering])" if head.version == 1 else ""
+            raise LimitsError(f"{where}: version {head.version}; this build reads version {LIMITS_VERSION}{hint}")
+        return decode(data, type=VehicleLimits)
     except msgspec.ValidationError as exc:
         raise LimitsError(f"{where}: {exc}") from None
     except msgspec.DecodeError as exc:

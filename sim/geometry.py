@@ -23,6 +23,7 @@ class RouteObject:
     kind: str  # "lane" or "connector"
     polygon: Polygon
     baseline: LineString
+    speed_limit: float  # m/s: its arm's (a connector: the lower of the two arms')
     outgoing: set[str] = field(default_factory=set)
 
 
@@ -42,15 +43,20 @@ class MapGeometry:
                 f"lane:out:{path.lane_out[0]}:{path.lane_out[1]}",
             )
             conn = f"connector:{path.index}"
+            limit_in, limit_out = (world.speed_limits[path.lane_in[0]], world.speed_limits[path.lane_out[0]])
             parts = {
-                lane_in: ("lane", path.points[path.s <= s_in + 1e-6]),
-                conn: ("connector", path.points[(path.s >= s_in - 1e-6) & (path.s <= s_out + 1e-6)]),
-                lane_out: ("lane", path.points[path.s >= s_out - 1e-6]),
+                lane_in: ("lane", path.points[path.s <= s_in + 1e-6], limit_in),
+                conn: (
+                    "connector",
+                    path.points[(path.s >= s_in - 1e-6) & (path.s <= s_out + 1e-6)],
+                    min(limit_in, limit_out),
+                ),
+                lane_out: ("lane", path.points[path.s >= s_out - 1e-6], limit_out),
             }
-            for oid, (kind, pts) in parts.items():
+            for oid, (kind, pts, limit) in parts.items():
                 if oid not in objects and len(pts) >= 2:
                     line = LineString(pts)
-                    objects[oid] = RouteObject(oid, kind, line.buffer(w / 2, cap_style="flat"), line)
+                    objects[oid] = RouteObject(oid, kind, line.buffer(w / 2, cap_style="flat"), line, limit)
             objects[lane_in].outgoing.add(conn)
             objects[conn].outgoing.add(lane_out)
         self.objects = objects

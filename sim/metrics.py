@@ -26,7 +26,7 @@ import shapely
 from scipy.signal import savgol_filter
 from shapely.geometry import LineString, Point
 
-from tiwm.world.synthetic import SPEED_LIMIT_MPS, LanePath
+from tiwm.world.synthetic import LanePath
 
 from .geometry import MapGeometry, box_corners, boxes
 
@@ -331,10 +331,10 @@ def progress_ratio(ego_progress: float, expert_progress: float) -> float:
     return min(1.0, max(ego_progress, PROGRESS_THRESHOLD_M) / max(expert_progress, PROGRESS_THRESHOLD_M))
 
 
-def speed_limit_compliance(ego: EgoTrack, route: list[list], limit: float = SPEED_LIMIT_MPS) -> float:
+def speed_limit_compliance(ego: EgoTrack, route: list[list]) -> float:
     """1 - (overspeed integrated over time) / (2.23 m/s x the scenario's duration), at least 0; only
-    where the ego is on a lane or connector."""
-    over = np.array([max(0.0, v - limit) if objs else 0.0 for v, objs in zip(ego.v, route)])
+    where the ego is on a lane or connector, against the lowest limit of those holding its centre."""
+    over = np.array([max(0.0, v - min(o.speed_limit for o in objs)) if objs else 0.0 for v, objs in zip(ego.v, route)])
     duration = float(ego.t[-1] - ego.t[0])
     if duration <= 0 or not over.any():
         return 1.0

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tiwm.safety.limits import load_limits
 from tiwm.world.synthetic import FUTURE_DT, FUTURE_POINTS, SIM_DT, SIM_HZ, STOP_DWELL_S, Simulator, WorldMap
 
 SEEDS_FROM = (
@@ -36,7 +37,7 @@ FAULTS = ("runtime_killed", "scene_stall", "can_refusal")
 FAULT_AT_SHARE = 0.4  # a fault strikes this far into the scored run (8 s of 20)
 SCENE_STALL_S, CAN_REFUSAL_S = 1.0, 2.0
 EXPERT_LOOKAHEAD_M, EXPERT_LOOKAHEAD_S = 4.0, 1.0  # the expert's pure pursuit: max(4 m, 1 s of travel) ahead
-EXPERT_CURVATURE_MAX = 0.2  # the vehicle limits' tightest curvature
+EXPERT_CURVATURE_MAX = load_limits().steering.curvature_max  # no tighter than the car can steer
 
 
 @dataclass(frozen=True)

@@ -49,7 +49,7 @@ def test_a_bad_can_configuration_is_one_line_and_exit_code_2(random_fp32_bundle,
 
 def test_a_bad_limits_file_is_one_line_and_exit_code_2(random_fp32_bundle, tmp_path):
     bad = tmp_path / "limits.toml"
-    bad.write_text("format = 'tiwm-vehicle-limits'\nversion = 1\n")
+    bad.write_text("format = 'tiwm-vehicle-limits'\nversion = 2\n")
     rc, err, _ = _refused_at_start("--vehicle-limits", str(bad), bundle=random_fp32_bundle)
     assert rc == 2 and err.strip().count("\n") == 0 and "vehicle limits" in err and "name" in err, err
 

@@ -34,14 +34,17 @@ def test_default_limits_are_the_documented_iso_anchors():
     assert lo.at(3.0) == (4.0, 5.0, 5.0)  # ISO 22179 below 5 m/s
     assert lo.at(12.5) == pytest.approx((3.0, 4.25, 3.75))  # linear between anchors
     assert (LIMITS.lateral.accel_max_mps2, LIMITS.lateral.jerk_max_mps3) == (3.0, 5.0)  # ISO 11270
-    assert LIMITS.curvature_max(0.5) == 0.2 and LIMITS.curvature_max(20.0) == pytest.approx(3.0 / 400)
+    # the steering's lock and rate at walking pace (tan(0.61) / 2.8, 1.0 / 2.8), the lateral limits above it
+    assert LIMITS.curvature_max(0.5) == pytest.approx(0.2496, abs=1e-4)
+    assert LIMITS.curvature_max(20.0) == pytest.approx(3.0 / 400)
+    assert LIMITS.curvature_rate_max(0.5) == pytest.approx(1.0 / 2.8)
     assert LIMITS.curvature_rate_max(20.0) == pytest.approx(5.0 / 400)
     assert len(LIMITS.short_hash) == 8 and LIMITS.short_hash == load_limits().short_hash
 
 
 def test_docs_table_states_the_defaults_and_their_sources():
     doc = (Path(__file__).parents[1] / "docs" / "safety.md").read_text()
-    for value in ("36.1", "4.0", "5.0", "2.0", "3.5", "2.5", "3.0", "0.2", "0.1"):
+    for value in ("36.1", "4.0", "5.0", "2.0", "3.5", "2.5", "3.0", "2.8", "0.61", "1.0", "0.249", "0.357"):
         assert value in doc
     for source in ("ISO 15622", "ISO 22179", "ISO 11270"):
         assert source in doc and source in DEFAULTS_TOML
@@ -53,7 +56,9 @@ def test_docs_table_states_the_defaults_and_their_sources():
         (("decel_max_mps2 = [5.0, 5.0, 3.5]", "decel_max_mps2 = [5.0, -1.0, 3.5]"), "$.longitudinal.decel_max_mps2[1]"),
         (("jerk_max_mps3 = [5.0, 5.0, 2.5]", "jerk_max_mps3 = [5.0, 2.5]"), "jerk_max_mps3 has 2 values for 3"),
         (("speed_mps = [0.0, 5.0, 20.0]", "speed_mps = [0.0, 20.0, 5.0]"), "strictly increasing"),
-        (("version = 1", "version = 2"), "this build reads version 1"),
+        (("version = 2", "version = 3"), "version 3; this build reads version 2"),
+        (("version = 2", "version = 1"), "version 1's [curvature] limits now follow from [steering]"),
+        (("angle_max_rad = 0.61", "angle_max_rad = 1.6"), "$.steering.angle_max_rad"),
         (("[speed]\n", "[speed]\nmin_mps = 1.0\n"), "unknown field `min_mps`"),
         (("max_mps = 36.1", 'max_mps = "fast"'), "$.speed.max_mps"),
         (("[lateral]", "[lateral"), "not valid TOML"),

@@ -127,6 +127,7 @@ def test_the_raster_the_world_and_the_metrics_see_one_ego_box():
 def lane():
     """A straight stretch of an inbound lane: (geometry, path, s0), 40 m before the stop line."""
     world = Simulator(seed=3).map
+    world.speed_limits = (SPEED_LIMIT_MPS,) * 4  # one limit everywhere: these tests isolate each metric
     geo = MapGeometry(world)
     path = next(p for p in world.paths if np.ptp(p.heading[p.s < p.stop_s]) < 0.05)
     return geo, path, path.stop_s - 60.0
@@ -245,6 +246,20 @@ def test_speed_limit_compliance_integrates_the_overspeed(lane):
     half = _ego(path, s0 - 30.0, speeds)
     score = M.speed_limit_compliance(half, M.driven_route(geo, half))
     assert score == pytest.approx(1.0 - 51 * 0.1 * 2.23 / (2.23 * 10.0), abs=1e-6)  # 0.49
+
+
+def test_speed_limits_differ_by_arm_and_bind_where_they_are_lower():
+    """Arms have their own legal limits, and the same speed complies on one and not on another."""
+    world = Simulator(seed=3).map
+    world.speed_limits = (8.94, 13.41, 13.41, 13.41)
+    geo = MapGeometry(world)
+    scores = {}
+    for arm in (0, 1):
+        path = next(p for p in world.paths if p.lane_in[0] == arm and p.turn == "straight")
+        ego = _ego(path, 20.0, np.full(51, 11.18))  # 25 mph for 5 s, 57 m of the inbound lane
+        scores[arm] = M.speed_limit_compliance(ego, M.driven_route(geo, ego))
+    assert scores[1] == 1.0
+    assert scores[0] == 0.0  # 2.24 m/s over for the whole run: past nuPlan's 2.23 m/s allowance
 
 
 def test_driving_backwards_against_the_lane(lane):

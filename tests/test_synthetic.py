@@ -7,8 +7,13 @@ import math
 import numpy as np
 import pytest
 
+from tiwm.io.bundle.spec import EGO_WIDTH_M
 from tiwm.io.scene.schema import decode_map, decode_scene, encode
-from tiwm.world.synthetic import Simulator, generate, iter_scenes
+from tiwm.safety.limits import load_limits
+from tiwm.sim.geometry import MapGeometry, box_corners
+from tiwm.world.synthetic import EGO_LENGTH_M, LAT_ACCEL, SIM_DT, Simulator, generate, iter_scenes
+
+LIMITS = load_limits()
 
 
 def test_deterministic_by_seed():
@@ -108,3 +113,49 @@ def test_a_stream_that_waited_for_its_subscriber_is_stamped_from_its_first_publi
     first, second = next(stream), next(stream)
     assert before <= first.header.capture_time_ns <= time.time_ns()
     assert second.header.capture_time_ns - first.header.capture_time_ns == 10**8  # the stream's own spacing
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_every_route_is_one_a_car_can_drive(seed):
+    """The ego's box along every route stays on the drivable area (the right turns sweep the kerb
+    fillets); no route is tighter than 60 % of the steering's lock; each turn is labelled by the way
+    it turns (right-hand traffic: right turns from the kerb lane, left turns from the inner lane)."""
+    world = Simulator(seed).map
+    geo = MapGeometry(world)
+    for p in world.paths:
+        s = np.arange(10.0, p.length - 10.0, 0.5)  # the far ends lie at the map's edge
+        x, y, yaw = np.array([p.at(v) for v in s]).T
+        corners = box_corners(x, y, yaw, EGO_LENGTH_M, EGO_WIDTH_M).reshape(-1, 2)
+        outside = max(geo.distance_to_drivable(cx, cy) for cx, cy in corners)
+        assert outside == 0.0, (p.index, p.turn, outside)
+        assert np.abs(p.curvature).max() <= 0.6 * LIMITS.steering.curvature_max, (p.index, p.turn)
+        inside = (p.s >= p.box_s[0]) & (p.s <= p.box_s[1])
+        turned = float(p.heading[inside][-1] - p.heading[inside][0])
+        expected = {"straight": 0.0, "left": math.pi / 2, "right": -math.pi / 2}[p.turn]
+        assert abs(turned - expected) < 0.1, (p.index, p.turn, turned)
+        if p.turn != "straight":
+            assert p.lane_in[1] == {"right": 1, "left": 0}[p.turn]  # the kerb lane, the inner lane
+    assert sorted(p.turn for p in world.paths).count("right") == 4 == sorted(p.turn for p in world.paths).count("left")
+
+
+def test_drivers_slow_for_curves_within_the_steering_and_the_ego_keeps_the_limit():
+    """Over a minute of traffic, on every route: lateral acceleration near the drivers' 2 m/s^2 at
+    most, curvature changing at half the rate the command gate allows at that speed or less, and the
+    ego (the expert) never above its lane's legal limit."""
+    worst_rate = worst_lateral = worst_over = 0.0
+    for seed in (0, 1):
+        sim = Simulator(seed)
+        last: dict[int, tuple] = {}
+        for _ in range(20 * 60):
+            sim.step()
+            for v in sim.vehicles:
+                k = float(np.interp(v.s, v.path.s, v.path.curvature))
+                worst_lateral = max(worst_lateral, v.v**2 * abs(k))
+                if v.id in last and last[v.id][0] is v.path:
+                    rate = abs(k - last[v.id][1]) / SIM_DT
+                    worst_rate = max(worst_rate, rate / LIMITS.curvature_rate_max(v.v))
+                last[v.id] = (v.path, k)
+            worst_over = max(worst_over, sim.ego.v - sim.ego.path.legal_at(sim.ego.s))
+    assert worst_lateral <= 1.05 * LAT_ACCEL
+    assert worst_rate <= 0.6
+    assert worst_over <= 0.05

@@ -2,9 +2,16 @@
 
 A 4-way all-way-stop intersection with multi-lane arms that run straight and then curve,
 stop lines, crosswalks and lane connectors. Vehicles follow lane paths with IDM car
-following and stop at stop lines; pedestrians walk the crosswalks; the ego is vehicle 0
-and follows its route. The world is simulated at 20 Hz, so it can be sampled at any rate
-that divides 20 Hz; every sample carries the ego's true 80-point future in its ego frame.
+following, slow for the curves ahead and stop at stop lines; pedestrians walk the crosswalks;
+the ego is vehicle 0, follows its route and keeps to each arm's speed limit.
+
+A car can drive every route: curvature changes along clothoids (into each arm's curve and into
+and out of each turn), so that its rate of change stays within the steering's, and no turn is
+tighter than RIGHT_TURN_RADIUS_M; the right turns, which start before the box, sweep a kerb
+fillet at each corner that the map draws as part of the intersection.
+
+The world is simulated at 20 Hz, so it can be sampled at any rate that divides 20 Hz; every sample
+carries the ego's true 80-point future in its ego frame.
 
 One pose convention, nuPlan's and Autoware's base_link: the ego's pose is its rear axle. Every
 vehicle moves along its lane path by its box centre; the ego's pose (`ego_pose()`, what a scene
@@ -41,9 +48,16 @@ DEFAULT_VEHICLE = "ego"
 
 # IDM parameters (Treiber et al.)
 IDM_A, IDM_B, IDM_T, IDM_S0, IDM_DELTA = 1.5, 2.0, 1.2, 2.5, 4
-LAT_ACCEL = 2.0  # m/s^2, caps speed on curved paths
+LAT_ACCEL = 2.0  # m/s^2: the lateral acceleration drivers take curves at, so a speed cap on curved paths
+LAT_JERK = 2.5  # m/s^3: and the lateral jerk they ease into them with (half ISO 11270's 5)
+CURVE_LOOKAHEAD_M = 60.0  # drivers brake for a cap this far ahead, to reach it as they get there
 STOP_DWELL_S = 1.0
-SPEED_LIMIT_MPS = 13.41  # the town's legal limit on every lane (30 mph); no vehicle's desired speed exceeds it
+SPEED_LIMITS_MPS = (8.94, 11.18, 13.41)  # each arm's legal limit, one of 20, 25 and 30 mph
+SPEED_LIMIT_MPS = max(SPEED_LIMITS_MPS)  # the town's highest
+ARM_CURVE_FROM_M, ARM_CURVE_RAMP_M = 25.0, 20.0  # arms run straight, then ease into their curve over 20 m
+RIGHT_TURN_RADIUS_M = 8.0  # the kerb-lane right turn's arc (of the box centre): 0.125 /m, half the lock's 0.25
+TURN_RAMP_M = 5.0  # the clothoid into and out of each turn
+LEFT_TURN_EARLY_M = 2.0  # left turns start this far before the box, for about the right turns' radius
 EGO_LENGTH_M = EGO_FRONT_M + EGO_REAR_M  # nuPlan's ego (a Chrysler Pacifica), as the raster draws it
 EGO_REAR_AXLE_TO_CENTER_M = EGO_LENGTH_M / 2 - EGO_REAR_M
 
@@ -72,18 +86,38 @@ class LanePath:
     index: int = -1
     lane_in: tuple[int, int] = (-1, -1)  # (arm, lane) it comes from and goes to: the map's lane graph
     lane_out: tuple[int, int] = (-1, -1)
+    turn: str = "straight"  # straight, left or right
     s: np.ndarray = field(init=False)
     heading: np.ndarray = field(init=False)
-    vmax: np.ndarray = field(init=False)
+    curvature: np.ndarray = field(init=False)  # signed, left positive
+    vmax: np.ndarray = field(init=False)  # the curve's speed at LAT_ACCEL and LAT_JERK
+    legal: np.ndarray = field(init=False)  # the legal speed limit (set_limits)
 
     def __post_init__(self):
         seg = np.linalg.norm(np.diff(self.points, axis=0), axis=1)
         self.s = np.concatenate([[0.0], np.cumsum(seg)])
         d = np.gradient(self.points, axis=0)
         self.heading = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
-        curv = np.abs(np.gradient(self.heading, self.s, edge_order=1))
-        curv = np.convolve(curv, np.ones(5) / 5, mode="same")
-        self.vmax = np.sqrt(LAT_ACCEL / np.maximum(curv, 1e-4))
+        self.curvature = np.convolve(np.gradient(self.heading, self.s, edge_order=1), np.ones(5) / 5, mode="same")
+        rate = np.abs(np.gradient(self.curvature, self.s))  # lateral jerk at speed v: v^3 dk/ds
+        curve = np.sqrt(LAT_ACCEL / np.maximum(np.abs(self.curvature), 1e-4))
+        self.vmax = np.minimum(curve, np.cbrt(LAT_JERK / np.maximum(rate, 1e-6)))
+        self.legal = np.full(len(self.s), SPEED_LIMIT_MPS)
+
+    def set_limits(self, limit_in: float, limit_out: float) -> None:
+        """The legal limit: the inbound arm's up to the box, the outbound arm's after it, the lower inside."""
+        s0, s1 = self.box_s
+        self.legal = np.where(self.s < s0, limit_in, np.where(self.s > s1, limit_out, min(limit_in, limit_out)))
+
+    def approach_accel(self, s: float, v: float, lawful: bool) -> float:
+        """The acceleration that brings speed v at arc length s down to every cap within
+        CURVE_LOOKAHEAD_M ahead (the curves', and the legal limit for a lawful driver) by the time it
+        gets there; +inf when no cap ahead is below v."""
+        ahead = (self.s > s) & (self.s <= s + CURVE_LOOKAHEAD_M)
+        if not ahead.any():
+            return math.inf
+        cap = np.minimum(self.vmax[ahead], self.legal[ahead]) if lawful else self.vmax[ahead]
+        return float(np.min((cap**2 - v * v) / (2.0 * np.maximum(self.s[ahead] - s, 1.0))))
 
     @property
     def length(self) -> float:
@@ -97,8 +131,8 @@ class LanePath:
             float(np.interp(s, self.s, self.heading)),
         )
 
-    def speed_limit(self, s: float) -> float:
-        return float(np.interp(s, self.s, self.vmax))
+    def legal_at(self, s: float) -> float:
+        return float(self.legal[min(int(np.searchsorted(self.s, s)), len(self.s) - 1)])
 
     def project(self, x: float, y: float, near_s: float | None = None, window_m: float = 40.0) -> tuple[float, float]:
         """(arc length, signed lateral offset, left positive) of the point's projection on the path,
@@ -127,6 +161,7 @@ class WorldMap:
     extent: float
     conflicts: np.ndarray | None = field(default=None)  # [P, P] paths whose box segments come close
     lane_width: float = 3.5
+    speed_limits: tuple[float, ...] = (SPEED_LIMIT_MPS,) * 4  # each arm's legal limit
 
     def __post_init__(self):
         for i, p in enumerate(self.paths):
@@ -143,6 +178,61 @@ class WorldMap:
         return MapData(schema_version=SCHEMA_VERSION, map_id=self.map_id, map_version=version, features=self.features)
 
 
+def _turn(turn_rad: float, radius: float, ramp: float = TURN_RAMP_M, step: float = 0.05) -> np.ndarray:
+    """A turn's points in its start frame (at the origin, heading +x): a clothoid of length `ramp` up
+    to the curvature 1/radius, an arc, and a clothoid back to straight, turning turn_rad (left +)."""
+    arc = abs(turn_rad) * radius - ramp  # the turn angle is kappa * (ramp + arc)
+    if arc < 0:
+        raise ValueError(f"a {math.degrees(turn_rad):.0f} degree turn of radius {radius} m has no room for its ramps")
+    total = 2 * ramp + arc
+    s = np.linspace(0.0, total, max(3, int(math.ceil(total / step)) + 1))
+    kappa = math.copysign(1.0 / radius, turn_rad) * np.clip(np.minimum(s, total - s) / ramp, 0.0, 1.0)
+    ds = np.diff(s)
+    heading = np.concatenate([[0.0], np.cumsum(0.5 * (kappa[1:] + kappa[:-1]) * ds)])
+    mid = 0.5 * (heading[1:] + heading[:-1])
+    x = np.concatenate([[0.0], np.cumsum(np.cos(mid) * ds)])
+    y = np.concatenate([[0.0], np.cumsum(np.sin(mid) * ds)])
+    return np.stack([x, y], axis=1)
+
+
+def _corner_distance(radius: float) -> float:
+    """From a square turn's start to the corner where its two straight lines meet."""
+    return float(_turn(math.pi / 2, radius)[-1, 0])
+
+
+def _radius_for(corner_m: float) -> float:
+    """The square turn's radius whose start lies corner_m before the corner (bisection)."""
+    lo, hi = TURN_RAMP_M / (math.pi / 2) + 1e-6, 4.0 * corner_m
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _corner_distance(mid) < corner_m else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+def _connect(lane_in: np.ndarray, lane_out: np.ndarray, turn: str, corner_m: float) -> tuple[np.ndarray, int, int]:
+    """A route through the box: lane_in, then a straight run or a square turn that starts corner_m
+    before the corner of the two lanes' lines, then lane_out. Returns the 1 m points and the indices
+    (in the points before resampling) where the turn starts and ends."""
+    p0, p3 = lane_in[-1], lane_out[0]
+    d0 = (lane_in[-1] - lane_in[-2]) / np.linalg.norm(lane_in[-1] - lane_in[-2])
+    d3 = (lane_out[1] - lane_out[0]) / np.linalg.norm(lane_out[1] - lane_out[0])
+    if turn == "straight":
+        start, end = p0, p3
+        link = p0 + (p3 - p0) * np.linspace(0.0, 1.0, max(2, int(np.linalg.norm(p3 - p0) / 0.25)))[:, None]
+    else:
+        # the corner: p0 + t d0 = p3 - u d3
+        t, _ = np.linalg.solve(np.stack([d0, d3], axis=1), p3 - p0)
+        corner = p0 + t * d0
+        start, end = corner - corner_m * d0, corner + corner_m * d3
+        local = _turn(math.pi / 2 if turn == "left" else -math.pi / 2, _radius_for(corner_m))
+        c, s = d0
+        link = start + local @ np.array([[c, s], [-s, c]])
+    before = lane_in[(lane_in - start) @ d0 < -1e-6]
+    after = lane_out[(lane_out - end) @ d3 > 1e-6]
+    raw = np.concatenate([before, link, after])
+    return raw, len(before), len(before) + len(link) - 1
+
+
 def build_map(
     rng: np.random.Generator,
     map_polygons: int = 300,
@@ -150,7 +240,7 @@ def build_map(
     lane_width: float = 3.5,
     arm_length: float = 150.0,
 ) -> WorldMap:
-    """An all-way-stop intersection; arms curve after 25 m. ~map_polygons polygons in all."""
+    """An all-way-stop intersection; arms ease into a curve after 25 m. ~map_polygons polygons in all."""
     k, w = lanes_per_dir, lane_width
     half = k * w  # intersection box half-size
     cw_in, cw_out, stop_at = half + 0.5, half + 3.5, half + 4.0
@@ -159,7 +249,9 @@ def build_map(
         theta = a * math.pi / 2
         kappa = float(rng.uniform(-1 / 90, 1 / 90)) if rng.random() < 0.7 else 0.0
         s = np.arange(0.0, arm_length + 1e-9, 1.0)
-        psi = theta + kappa * np.maximum(0.0, s - 25.0)
+        u = np.clip(s - ARM_CURVE_FROM_M, 0.0, None)
+        ramped = np.where(u < ARM_CURVE_RAMP_M, u**2 / (2 * ARM_CURVE_RAMP_M), u - ARM_CURVE_RAMP_M / 2)
+        psi = theta + kappa * ramped
         steps = np.stack([np.cos(psi), np.sin(psi)], axis=1)
         centre = np.concatenate(
             [
@@ -168,7 +260,8 @@ def build_map(
             ]
         )
         arms.append(centre)
-    fixed = 1 + 4 + 4 * k  # intersection, crosswalks, stop lines
+    limits = [float(v) for v in rng.choice(SPEED_LIMITS_MPS, size=4)]
+    fixed = 1 + 4 + 4 * k + 4  # intersection, crosswalks, stop lines, kerb fillets
     per_lane = max(1, math.ceil((map_polygons - fixed) / (4 * 2 * k)))
     features: list[MapFeature] = []
     fid = iter(range(1, 1 << 30))
@@ -216,28 +309,33 @@ def build_map(
                     ]
                 ),
             )
+    # Right-hand traffic: an arm's inbound lanes run towards -u, so arm a+1 lies to their right.
+    # Left turns leave from the inner lane (0), right turns from the kerb lane (k-1); both start
+    # before the box, far enough for a radius of about RIGHT_TURN_RADIUS_M.
+    left_corner = half + 0.5 * w + LEFT_TURN_EARLY_M  # from the turn's start to where the inner lanes' lines meet
+    right_corner = _corner_distance(RIGHT_TURN_RADIUS_M)
     paths = []
     for a in range(4):
         for i in range(k):
             lane_in = inbound[a][i]
-            for b, turn in (((a + 2) % 4, "straight"), ((a + 3) % 4, "right"), ((a + 1) % 4, "left")):
-                if turn == "right" and i != 0 or turn == "left" and i != k - 1:
+            for b, turn in (((a + 2) % 4, "straight"), ((a + 1) % 4, "right"), ((a + 3) % 4, "left")):
+                if turn == "right" and i != k - 1 or turn == "left" and i != 0:
                     continue
-                lane_out = outbound[b][i]
-                p0, p3 = lane_in[-1], lane_out[0]
-                d0 = lane_in[-1] - lane_in[-2]
-                d3 = lane_out[1] - lane_out[0]
-                d0, d3 = d0 / np.linalg.norm(d0), d3 / np.linalg.norm(d3)
-                chord = np.linalg.norm(p3 - p0)
-                tt = np.linspace(0, 1, max(8, int(chord * 1.5)))[:, None]
-                c1, c2 = p0 + d0 * chord * 0.45, p3 - d3 * chord * 0.45
-                conn = (1 - tt) ** 3 * p0 + 3 * (1 - tt) ** 2 * tt * c1 + 3 * (1 - tt) * tt**2 * c2 + tt**3 * p3
-                pts = _resample(np.concatenate([lane_in[:-1], conn, lane_out[1:]]), 1.0)
-                path = LanePath(pts, 0.0, (0.0, 0.0), lane_in=(a, i), lane_out=(b, i))
-                s_in = float(path.s[np.argmin(np.linalg.norm(pts - p0, axis=1))])
-                s_out = float(path.s[np.argmin(np.linalg.norm(pts - p3, axis=1))])
-                path.stop_s, path.box_s = s_in - (stop_at - half), (s_in, s_out)
+                raw, i0, i1 = _connect(lane_in, outbound[b][i], turn, right_corner if turn == "right" else left_corner)
+                pts = _resample(raw, 1.0)
+                path = LanePath(pts, 0.0, (0.0, 0.0), lane_in=(a, i), lane_out=(b, i), turn=turn)
+                s_in = float(path.s[np.argmin(np.linalg.norm(pts - raw[i0], axis=1))])
+                s_out = float(path.s[np.argmin(np.linalg.norm(pts - raw[i1], axis=1))])
+                from_centre = float(abs(raw[i0] @ np.array([math.cos(a * math.pi / 2), math.sin(a * math.pi / 2)])))
+                path.stop_s, path.box_s = s_in - (stop_at - from_centre), (s_in, s_out)
+                path.set_limits(limits[a], limits[b])
                 paths.append(path)
+                if turn == "right":  # the kerb fillet: the corner up to the turn's inner edge
+                    turn_pts = raw[i0 : i1 + 1]
+                    edge = turn_pts - _normals(turn_pts) * (w / 2)
+                    u_a = np.array([math.cos(a * math.pi / 2), math.sin(a * math.pi / 2)])
+                    u_b = np.array([math.cos(b * math.pi / 2), math.sin(b * math.pi / 2)])
+                    poly("INTERSECTION", np.concatenate([edge[::8], edge[-1:], [half * (u_a + u_b)]]))
     return WorldMap(
         map_id=f"synth-{int(rng.integers(1 << 30)):08x}",
         features=features,
@@ -245,6 +343,7 @@ def build_map(
         box_half=half,
         extent=arm_length + half,
         lane_width=w,
+        speed_limits=tuple(limits),
     )
 
 
@@ -307,7 +406,7 @@ class Simulator:
             0,
             ego_path,
             ego_s,
-            float(self.rng.uniform(4, 10)),
+            min(float(self.rng.uniform(4, 10)), ego_path.legal_at(ego_s)),
             float(self.rng.uniform(9, 12)),
             EGO_LENGTH_M,
             EGO_WIDTH_M,
@@ -414,7 +513,8 @@ class Simulator:
             if veh is self.ego and self.external_ego is not None:
                 continue  # driven from outside (set_ego); its right-of-way state follows its pose
             gap, v_lead = self._leader_gap(i, veh, obstacles)
-            v0 = min(veh.v0, veh.path.speed_limit(veh.s + max(veh.v, 2.0) * 1.5))
+            lawful = veh is self.ego  # the expert keeps to the limits; other drivers may not
+            v0 = min(veh.v0, veh.path.legal_at(veh.s)) if lawful else veh.v0
             if veh.state in ("approach", "wait"):
                 to_line = veh.path.stop_s - (veh.s + veh.length / 2)  # front bumper to stop line
                 if to_line + IDM_S0 < gap:  # the stop line acts as a standing leader
@@ -427,7 +527,7 @@ class Simulator:
                         veh.state = "cross"
                         crossing.append(veh)
                         gap, v_lead = self._leader_gap(i, veh, obstacles)
-            acc = self._idm(veh.v, v0, gap, v_lead)
+            acc = min(self._idm(veh.v, v0, gap, v_lead), veh.path.approach_accel(veh.s, veh.v, lawful))
             if veh.state == "wait":
                 acc = min(acc, -veh.v / SIM_DT)
             acc = float(np.clip(acc, -6.0, IDM_A))
