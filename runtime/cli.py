@@ -35,6 +35,7 @@ from tiwm.io.zenoh.transport import (
 )
 from tiwm.safety.limits import LimitsError, load_limits
 
+from .invalid import DEFAULT_POLICY, POLICIES, WithholdInvalid
 from .loop import BUDGET_AROUND_TICK_MS, BUDGET_TICK_FACTOR, QUEUE_CAPACITY, STAGES, Runtime, RuntimeConfig, reconcile
 from .maps import MapCache
 from .model import Model
@@ -112,6 +113,14 @@ def build_parser() -> argparse.ArgumentParser:
         "default: the packaged conservative passenger-car limits (docs/safety.md)",
     )
     p.add_argument(
+        "--invalid-plan",
+        choices=POLICIES,
+        default=DEFAULT_POLICY,
+        help="what every output does with a plan that fails the plan check (it is always marked INVALID): "
+        "last_valid (default) keeps CAN's targets and ROS 2's Trajectory on the last valid plan for its "
+        "validity; stop withholds both; stop_plan serves a standstill (docs/safety.md)",
+    )
+    p.add_argument(
         "--max-plan-age-ms",
         type=_number(float, 0.0),
         default=1000.0,
@@ -181,7 +190,8 @@ def _ros2_io(args, session, keys: Keys, log):
     node = Node(session, NodeName(domain=args.ros2_domain), args.ros2_attachment)
     topics = topics_from_args(args)
     source = AutowareInput(node, topics, args.vehicle, lanelet, QUEUE_CAPACITY, log)
-    publish = Outputs(Publishers(session, keys), AutowareOutput(node, topics))
+    trajectory = WithholdInvalid(AutowareOutput(node, topics), args.invalid_plan, args.max_plan_age_ms / 1e3)
+    publish = Outputs(Publishers(session, keys), trajectory)
     return source, publish, MapsFrom(source), node
 
 
@@ -320,6 +330,7 @@ def _open(args, log, parts: Parts) -> Runtime:
         limits=limits,
         max_scene_age_s=max_age,
         lockstep=args.lockstep,
+        invalid_policy=args.invalid_plan,
     )
     supervisor = Supervisor()  # systemd's READY, watchdog and STOPPING where NOTIFY_SOCKET is set
     parts.runtime = Runtime(

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from tiwm.io.bundle.spec import EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M
 from tiwm.io.can.protocol import Heartbeat, Protocol
 from tiwm.io.host.supervisor import Supervisor
 from tiwm.io.plan import EngineKind, Plan, Precision, State, Status
@@ -30,9 +31,10 @@ from tiwm.io.scene.raster import Rasterizer
 from tiwm.io.scene.schema import Header, Pose, Scene, SceneError, decode_scene, points_to_bytes
 from tiwm.io.zenoh import messages as plan_msg
 from tiwm.safety.limits import VehicleLimits, load_limits
-from tiwm.safety.plan_check import DEVIATION_BASE_S, PlanPose, check_plan
+from tiwm.safety.plan_check import DEVIATION_BASE_S, EgoMotion, Obstacle, PlanPose, Vehicle, check_plan
 
-from .postprocess import InvalidPlan, postprocess
+from .invalid import DEFAULT_POLICY, sender_targets
+from .postprocess import InvalidPlan, filter_plan, forward
 from .records import PlanRecords
 from .ring import TokenRing
 from .seams import MapSource, Outputs, PlanModel, SceneSource, Sender
@@ -51,6 +53,7 @@ DROP_EMA_ALPHA = 0.1
 STATUS_PERIOD_S = 0.1
 RATE_LIMIT_SHARE = 0.9  # scenes closer than 0.9 / max_rate to the last encoded one are not encoded
 QUEUE_CAPACITY = 8  # scenes waiting per source queue of the subscriber
+MOTION_MAX_GAP_S = 0.5  # the ego's speed from its last two poses only when they are this close in time
 HANDOVER_WAIT_S = 0.05  # the most the loop waits for a plan's frames to reach the bus driver (a classic
 #                        plan on a real 500 kbit/s bus takes about 20 ms) before it publishes anyway
 
@@ -68,6 +71,7 @@ class RuntimeConfig:
     lockstep: bool = False
     keep_records: int = 100_000
     limits: VehicleLimits = field(default_factory=load_limits)
+    invalid_policy: str = DEFAULT_POLICY  # what each output does with an INVALID plan (tiwm.runtime.invalid)
 
 
 @dataclass(frozen=True)
@@ -181,6 +185,9 @@ class Runtime:
         self.drop_ratio = 0.0
         self._plan_seq = 0
         self._last_valid: tuple[np.ndarray, PlanPose] | None = None  # the plan check's reference
+        self._last_ego: tuple[int, Pose] | None = None  # the previous scene's capture and ego: its speed
+        steer = config.limits.steering
+        self.vehicle = Vehicle(steer.wheelbase_m, steer.angle_max_rad, EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M)
         self._started = time.monotonic()
         self._next_status = 0.0
         heartbeat.state, heartbeat.bundle_hash = self.state, self.bundle_hash
@@ -288,8 +295,9 @@ class Runtime:
         planned = self._plan(history, sw)
         if planned is None:
             return
-        points, headings, replaced = planned
+        points, replaced = planned
         failed = self._check(scene, points, sw)
+        points, headings = forward(points)  # what goes out: forward only, after the check saw the model's own
         self._emit(scene, points, headings, replaced, failed, arrival_ns, seqs, sw)
 
     def _admit(self, payload: bytes, arrival_s: float, arrival_wall_ns: int, source: str | None) -> Scene | None:
@@ -323,6 +331,7 @@ class Runtime:
             self._periods.clear()
             self._last_capture_ns = None
             self._last_valid = None
+            self._last_ego = None
         return scene
 
     def _time(self, h: Header) -> bool:
@@ -374,12 +383,12 @@ class Runtime:
             return None
         return history, seqs
 
-    def _plan(self, history: np.ndarray, sw: Stopwatch) -> tuple[np.ndarray, np.ndarray, int] | None:
-        """Plan over the history and post-process it; None (and FAULT) when either fails."""
+    def _plan(self, history: np.ndarray, sw: Stopwatch) -> tuple[np.ndarray, int] | None:
+        """Plan over the history and filter it (finite, outliers replaced); None (and FAULT) when either fails."""
         try:
             raw = self.model.plan(history)
             sw.lap("plan")
-            planned = postprocess(raw)
+            planned = filter_plan(raw)
         except InvalidPlan as exc:
             self._fault("invalid_plan", f"plan rejected: {exc}")
             return None
@@ -389,14 +398,39 @@ class Runtime:
         sw.lap("post")
         return planned
 
+    def _motion(self, scene: Scene) -> EgoMotion | None:
+        """The ego's measured motion: the scene's twist (ROS 2 odometry), else its last two poses on
+        this stream when they are at most MOTION_MAX_GAP_S apart; None when neither."""
+        h, ego, last = scene.header, scene.ego, self._last_ego
+        self._last_ego = (h.capture_time_ns, ego)
+        if scene.twist is not None:
+            return EgoMotion(scene.twist.speed_mps, scene.twist.yaw_rate_rps)
+        if last is None or not 0 < h.capture_time_ns - last[0] <= MOTION_MAX_GAP_S * 1e9:
+            return None
+        dt = (h.capture_time_ns - last[0]) / 1e9
+        dx, dy = ego.x - last[1].x, ego.y - last[1].y
+        turned = (ego.yaw - last[1].yaw + math.pi) % (2 * math.pi) - math.pi
+        return EgoMotion((dx * math.cos(ego.yaw) + dy * math.sin(ego.yaw)) / dt, turned / dt)
+
     def _check(self, scene: Scene, points: np.ndarray, sw: Stopwatch) -> list:
-        """The plan's own physics (a plan that fails is sent flagged INVALID, never as OK)."""
+        """The plan's physics, and Autoware's validator checks against the ego's motion and the agents
+        (a plan that fails is flagged INVALID, never OK; the INVALID policy says what each output does)."""
         h, c = scene.header, self.counters
         pose = PlanPose(h.capture_time_ns, scene.ego.x, scene.ego.y, scene.ego.yaw)
         reference = self._last_valid
         if reference is not None and h.capture_time_ns - reference[1].capture_time_ns > DEVIATION_BASE_S * 1e9:
             reference = None
-        failed = check_plan(points, self.spec.trajectory.dt_s, self.cfg.limits.plan_check, pose, reference)
+        obstacles = [Obstacle(a.x, a.y, a.yaw, a.length, a.width, a.vx, a.vy) for a in scene.agents]
+        failed = check_plan(
+            points,
+            self.spec.trajectory.dt_s,
+            self.cfg.limits.plan_check,
+            pose,
+            reference,
+            self.vehicle,
+            self._motion(scene),
+            obstacles,
+        )
         for v in failed:
             c.plan_check[v.check] = c.plan_check.get(v.check, 0) + 1
         if not failed:
@@ -417,7 +451,8 @@ class Runtime:
         frames = self.proto.pack_plan(plan)
         sw.lap("pack")
         age_at_ready_s = (time.time_ns() - h.capture_time_ns) / 1e9  # capture to now by the wall clocks
-        self.sender.submit(plan, frames, ready_ns / 1e9, age_at_ready_s)
+        targets, target_plan = sender_targets(self.cfg.invalid_policy, plan)
+        self.sender.submit(plan, frames, ready_ns / 1e9, age_at_ready_s, targets, target_plan)
         self.sender.wait_handed(HANDOVER_WAIT_S)  # the sender sends with the interpreter to itself
         sw.lap("send")
         c.planned += 1

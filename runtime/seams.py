@@ -61,7 +61,15 @@ class Sender(Protocol):
     @property
     def last_control(self) -> dict: ...
 
-    def submit(self, plan: Plan, frames: list[Frame], ready_monotonic: float, age_at_ready_s: float = 0.0) -> None: ...
+    def submit(
+        self,
+        plan: Plan,
+        frames: list[Frame],
+        ready_monotonic: float,
+        age_at_ready_s: float = 0.0,
+        targets: str = "plan",
+        target_plan: Plan | None = None,
+    ) -> None: ...
 
     def wait_handed(self, timeout_s: float) -> bool: ...
 

@@ -95,6 +95,18 @@ class PlanCheck(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     heading_min_speed_mps: NonNegative
     deviation_max_m: Positive
     deviation_horizon_s: Positive
+    # Autoware's planning validator (planning_validator.param.yaml), on the points at least
+    # VALIDATOR_SPACING_M apart; the ego's measured speed where the scene source knows it
+    interval_max_m: Positive
+    relative_angle_max_rad: Positive
+    curvature_max_per_m: Positive
+    steering_rate_max_rad_s: Positive
+    velocity_deviation_max_mps: Positive
+    distance_deviation_max_m: Positive
+    longitudinal_deviation_max_m: Positive
+    forward_length_decel_mps2: Positive
+    collision_margin_m: NonNegative
+    collision_horizon_s: Positive
 
 
 class VehicleLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):

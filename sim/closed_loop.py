@@ -47,7 +47,7 @@ from . import baselines
 from .faults import Faults
 from .geometry import MapGeometry
 from .history import EGO_SCHEMA, History, agents_of
-from .lockstep import CLOCKS, LockstepClock, SimulatedSender
+from .lockstep import CLOCKS, INVALID_POLICY, LockstepClock, SimulatedSender
 from .metrics import EgoTrack, score_scenario
 from .mrm import Supervisor
 from .scenario import ExpertLog, Scenario
@@ -252,7 +252,8 @@ def run(
             history = History(rec, outputs, wall0, scenario.lead_in_s)
             loop = _Loop(scenario, log, world, params, listener, planner, pub, history, wall0)
             if clock == "lockstep":
-                sender = SimulatedSender(scenario.fd, latency_s + scenario.extra_latency_s)
+                policy = _runtime_option(runtime_args, "--invalid-plan") or INVALID_POLICY
+                sender = SimulatedSender(scenario.fd, latency_s + scenario.extra_latency_s, invalid_policy=policy)
                 loop.clock = LockstepClock(sender, planner, loop.put, loop.poll)
             else:
                 loop.clock = WallClock(t0, scenario.extra_latency_s, loop.put)
@@ -433,6 +434,16 @@ class _Loop:
             "faults": self.faults.log,
             "planner": planner_out,
         } | self.clock.result(rows)
+
+
+def _runtime_option(args: tuple[str, ...], name: str) -> str | None:
+    """The value of one of tiwm-runtime's options among its arguments (NAME=VALUE or NAME VALUE)."""
+    for i, a in enumerate(args):
+        if a.startswith(name + "="):
+            return a.split("=", 1)[1]
+        if a == name and i + 1 < len(args):
+            return args[i + 1]
+    return None
 
 
 def _path_curvature(path, s: float) -> float:

@@ -22,6 +22,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
+
 from tiwm.io.can.bus import command_gate
 from tiwm.io.can.protocol import Protocol
 from tiwm.io.plan import Plan, State, Status
@@ -34,6 +36,8 @@ OUTCOME_TIMEOUT_S = 10.0  # the runtime answers a scene in tens of ms: seconds o
 PLAN_FRAMES_TIMEOUT_S = 0.5  # a plan's frames follow its status within ms: longer only when the bus refuses them
 # the runtime's states in which its sender withdraws the last plan's targets (tiwm.runtime.state.SERVES_NO_PLAN)
 SERVES_NO_PLAN = ("WARMING", "STALE", "FAULT")
+# what tiwm-runtime's sender does with an INVALID plan (tiwm.runtime.invalid, --invalid-plan), mirrored here
+INVALID_POLICIES, INVALID_POLICY = ("last_valid", "stop", "stop_plan"), "last_valid"
 EPS_S = 1e-9
 
 
@@ -54,18 +58,36 @@ class SimulatedSender:
     control period, sampled actuator_delay_s ahead and bounded by the command gate, until a newer plan
     takes over, a withdrawal, or the plan's hard age limit."""
 
-    def __init__(self, fd: bool, latency_s: float, max_plan_age_s: float = 1.0):
+    def __init__(self, fd: bool, latency_s: float, max_plan_age_s: float = 1.0, invalid_policy: str = INVALID_POLICY):
         proto, limits = Protocol(fd), load_limits()
         self.gate = command_gate(proto, limits)
         self.cycle_s, self.actuator_delay_s = proto.control_cycle_s, limits.actuator.delay_s
-        self.latency_s, self.max_plan_age_s = latency_s, max_plan_age_s
-        # (takes over at, plan, its capture), oldest first
-        self._pending: collections.deque[tuple[float, Plan, float]] = collections.deque()
+        self.latency_s, self.max_plan_age_s, self.invalid_policy = latency_s, max_plan_age_s, invalid_policy
+        # (takes over at, plan or None for no targets, its capture), oldest first
+        self._pending: collections.deque[tuple[float, Plan | None, float]] = collections.deque()
         self._plan: Plan | None = None
         self._capture_s = self._next_s = 0.0
 
     def take(self, plan: Plan, capture_s: float) -> None:
-        self._pending.append((capture_s + self.latency_s, plan, capture_s))
+        """A plan off the bus. An INVALID one as the runtime's sender treats it: the plan before keeps the
+        car for its validity (last_valid), no more targets (stop), or a standstill's (stop_plan)."""
+        taken: Plan | None = plan
+        if plan.status == Status.INVALID:
+            if self.invalid_policy == "last_valid":
+                return
+            taken = None
+            if self.invalid_policy == "stop_plan":
+                stand = np.zeros_like(plan.points)
+                taken = Plan(
+                    plan.plan_seq,
+                    plan.scene_seq,
+                    plan.capture_time_ns,
+                    Status.DEGRADED,
+                    stand,
+                    plan.point_dt,
+                    plan.latency_ms,
+                )
+        self._pending.append((capture_s + self.latency_s, taken, capture_s))
 
     def withdraw(self) -> None:
         self._plan = None

@@ -399,6 +399,33 @@ def test_a_control_target_follows_each_sent_plan_at_the_dbc_cycle():
     assert [s["plan_seq"] for s in stamps] == list(range(10)) and all(s["control_ns"] >= s["handed_ns"] for s in stamps)
 
 
+@pytest.mark.parametrize("targets", ["keep", "none"])
+def test_an_invalid_plan_leaves_the_targets_with_the_last_valid_plan_or_stops_them(targets):
+    """The runtime's INVALID policy on CAN: the INVALID plan's frames go out flagged; its control targets
+    never do. keep (last_valid): targets go on from the plan before; none (stop): no more targets."""
+    bus = _RecordingBus(delay_s=0.0)
+    proto = Protocol(False)
+    sender = CanSender(proto, lambda: bus, _status(), _gate(proto))
+    sender.start()
+    valid = Plan(0, 0, 1_767_225_600_000_000_000, "OK", _plan(seed=1).points, 0.1, 5.0)
+    sender.submit(valid, proto.pack_plan(valid), time.monotonic())
+    time.sleep(0.25)
+    bad = Plan(1, 1, 1_767_225_600_100_000_000, "INVALID", _plan(seed=2).points, 0.1, 5.0)
+    sender.submit(bad, proto.pack_plan(bad), time.monotonic(), targets=targets)
+    time.sleep(0.05)
+    before = sender.stats.controls_sent
+    time.sleep(0.3)
+    sender.stop()
+    assert sender.stats.plans_sent == 2  # both plans' frames: the INVALID one flagged, for monitors
+    if targets == "keep":
+        assert sender.stats.controls_sent >= before + 2 and sender.last_control["plan_seq"] == 0
+        assert sender.last_control["status"] == "OK"
+    else:
+        assert sender.stats.controls_sent == before and sender.last_control["plan_seq"] == 0
+    with pytest.raises(ValueError, match="targets 'all'"):
+        sender.submit(valid, [], time.monotonic(), targets="all")
+
+
 def test_default_bus_is_virtual_without_config(monkeypatch, tmp_path):
     monkeypatch.setenv("HOME", str(tmp_path))
     monkeypatch.chdir(tmp_path)

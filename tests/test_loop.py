@@ -65,7 +65,7 @@ class FakeSender:
         self.stats, self.gate = SenderStats(), command_gate(Protocol(False), load_limits())
         self.plans, self.withdrawn, self.last_control = [], 0, {}
 
-    def submit(self, plan, frames, ready, age_at_ready_s=0.0):
+    def submit(self, plan, frames, ready, age_at_ready_s=0.0, targets="plan", target_plan=None):
         self.plans.append((plan, frames))
 
     def wait_handed(self, timeout_s):
@@ -96,7 +96,8 @@ class FakeMaps:
 
 
 def _rig(trajectory: np.ndarray):
-    world, gen = iter_scenes(seed=2, rate_hz=10, base_time_ns=time.time_ns())
+    # an empty town: the fake model's plan runs straight whatever the road, and would meet its agents
+    world, gen = iter_scenes(seed=2, rate_hz=10, vehicles=0, pedestrians=0, base_time_ns=time.time_ns())
     scenes, sender, publish, heartbeat = FakeScenes(), FakeSender(), FakePublish(), Heartbeat()
     rt = Runtime(
         FakeModel(trajectory),
@@ -145,8 +146,12 @@ def test_a_plan_that_fails_the_plan_check_goes_out_flagged_invalid():
     rt, sender, publish, _, feed = _rig(_straight(60.0))  # 60 m/s, 480 m in 8 s: beyond the plan check's 45, 300
     feed(20)
     assert [p.status for p, _ in sender.plans] == [Status.INVALID] * 5 and rt.counters.invalid == 5
-    assert rt.counters.plan_check == {"range": 5, "speed": 5} and rt.state == State.DEGRADED
-    assert publish.plans[0].failed_checks == ["range 480 > 300", "speed 60 > 45"]
+    # and the validator's: 6 m between points, and from the second plan on (the ego's speed from its
+    # last two poses) a start 54 m/s faster than the ego, 5.4 m ahead of where its speed takes it
+    want = {"range": 5, "speed": 5, "interval": 5, "velocity_deviation": 4, "longitudinal_deviation": 4}
+    assert rt.counters.plan_check == want and rt.state == State.DEGRADED
+    assert publish.plans[0].failed_checks == ["range 480 > 300", "speed 60 > 45", "interval 6 > 5"]
+    assert publish.plans[1].failed_checks[3:] == ["velocity_deviation 54.3 > 3", "longitudinal_deviation 5.43 > 1"]
 
 
 def test_a_nan_plan_is_a_fault_and_withdraws_the_control_target():

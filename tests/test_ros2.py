@@ -224,6 +224,26 @@ def test_an_rmw_zenoh_peer_drives_the_runtime_and_gets_a_trajectory_matching_the
 
 
 @pytest.mark.system
+def test_a_random_init_bundle_publishes_no_ordinary_trajectory(random_fp32_bundle, tmp_path):
+    """Every plan of random weights fails the plan check; under the default policy (last_valid) with no
+    valid plan ever made, the Autoware side receives no Trajectory at all, only the diagnostics."""
+    pytest.importorskip("zenoh_ros2_sdk")
+    from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
+
+    why = namespace_unavailable()
+    if why:
+        pytest.skip(why)
+    res = run_in_namespace(
+        f"{sys.executable} {HERE}/drivers/autoware_driver.py {random_fp32_bundle} {tmp_path}", timeout=300
+    )
+    assert res.returncode == 0, res.stderr[-4000:]
+    r = json.loads((tmp_path / "autoware.json").read_text())
+    c = r["runtime"]["counters"]
+    assert r["runtime"]["rc"] == 0 and c["planned"] >= 40 and c["plans_invalid"] == c["planned"]
+    assert r["sdk_trajectories"] == 0 and r["raw"]["count"] == 0 and r["diagnostics"] >= 5
+
+
+@pytest.mark.system
 def test_a_ros2_mcap_bag_of_autoware_messages_replays_into_the_runtime(fp32_bundle, tmp_path):
     from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
+import time
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ from helpers import endpoint, spawn, spawn_router, stop, wait_for, zenoh_session
 
 from tiwm.io.zenoh import messages as plan_msg
 from tiwm.io.zenoh.transport import Keys
-from tiwm.runtime.postprocess import InvalidPlan, headings, postprocess
+from tiwm.runtime.postprocess import InvalidPlan, forward_path, headings, postprocess
 from tiwm.runtime.ring import TokenRing
 
 
@@ -120,6 +121,70 @@ def test_postprocess_filters_outliers_and_takes_median_headings():
     assert np.allclose(headings(still), 0.0)
     with pytest.raises(InvalidPlan, match="NaN"):
         postprocess(np.full((80, 2), np.nan))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_a_noisy_near_standstill_plan_never_steps_backwards_nor_flips_its_heading(seed):
+    """The model's output near standstill: 1 cm per step forward under 3 cm of noise per point."""
+    rng = np.random.default_rng(seed)
+    creep = np.stack([0.01 * np.arange(1, 81), np.zeros(80)], axis=1)
+    noisy = creep + rng.normal(0.0, 0.03, (80, 2))
+    _, _, held = forward_path(noisy)
+    assert held > 0  # the noise does step backwards, so the rule has something to do
+    pts, hdg, _ = postprocess(noisy)
+    path = np.vstack([[0.0, 0.0], pts])
+    steps = np.diff(path, axis=0)
+    travel = np.stack([np.cos(hdg), np.sin(hdg)], axis=1)
+    assert (np.einsum("ij,ij->i", steps, travel) >= -1e-9).all()  # no step against its own heading
+    assert np.abs(hdg).max() < np.pi / 2  # no heading turned around from the ego's
+    assert (np.abs(np.diff(hdg)) < np.pi / 4).all()  # and none jumps by 45 degrees from one point to the next
+    moving = np.stack([5.0 * np.arange(1, 81) * 0.1, 0.2 * np.sin(np.arange(80) / 9)], axis=1)
+    assert forward_path(moving)[2] == 0 and np.array_equal(postprocess(moving)[0], moving)
+
+
+@pytest.mark.parametrize("policy", ["last_valid", "stop", "stop_plan"])
+def test_an_output_that_must_never_carry_an_invalid_plan_gets_what_the_policy_says(policy):
+    """ROS 2's Trajectory under tiwm.runtime.invalid.WithholdInvalid: an INVALID plan never reaches it
+    as itself; last_valid gives it the last valid plan again (within its validity), stop nothing,
+    stop_plan a standstill marked DEGRADED."""
+    from tiwm.io.scene.schema import Pose, points_from_bytes, points_to_bytes
+    from tiwm.runtime.invalid import WithholdInvalid
+
+    class Sink:
+        def __init__(self):
+            self.plans = []
+
+        def plan(self, message, ego):
+            self.plans.append((message, ego))
+
+        def status(self, message):
+            pass
+
+    def message(seq, status):
+        pts = np.stack([np.arange(1, 81) * 0.5, np.zeros(80)], axis=1)
+        return plan_msg.PlanMessage(
+            1, seq, seq, seq * 10**8, status, points_to_bytes(pts), bytes(320), 0.1, 5.0, 6.0, {}, 0, "h", []
+        )
+
+    sink = Sink()
+    out = WithholdInvalid(sink, policy, validity_s=60.0)
+    good, bad = message(0, "OK"), message(1, "INVALID")
+    out.plan(good, Pose(1.0, 2.0, 0.0))
+    out.plan(bad, Pose(3.0, 2.0, 0.0))
+    assert all(m.status != "INVALID" for m, _ in sink.plans) and out.withheld == 1
+    if policy == "last_valid":
+        assert sink.plans == [(good, Pose(1.0, 2.0, 0.0))] * 2  # the last valid Trajectory, where it was
+    elif policy == "stop":
+        assert sink.plans == [(good, Pose(1.0, 2.0, 0.0))]
+    else:
+        stop, ego = sink.plans[1]
+        assert stop.status == "DEGRADED" and ego == Pose(3.0, 2.0, 0.0)
+        assert np.array_equal(points_from_bytes(stop.points), np.zeros((80, 2)))
+    expired = WithholdInvalid(Sink(), "last_valid", validity_s=0.0)
+    expired.plan(good, Pose(1.0, 2.0, 0.0))
+    time.sleep(0.01)
+    expired.plan(bad, Pose(3.0, 2.0, 0.0))
+    assert len(expired.output.plans) == 1  # too old to stand in: nothing
 
 
 def test_plan_records_keep_the_newest_in_constant_memory():

@@ -19,7 +19,7 @@ from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
 from tiwm.safety.control import control_target
 from tiwm.safety.gate import CHECK_GAP_CYCLES, ControlChecker, ControlCommand, violations
 from tiwm.safety.limits import LimitsError, load_limits
-from tiwm.safety.plan_check import PlanPose, check_plan
+from tiwm.safety.plan_check import EgoMotion, Obstacle, PlanPose, Vehicle, check_plan
 from tiwm.world.synthetic import generate
 
 HERE = Path(__file__).parent
@@ -127,6 +127,66 @@ def test_the_plan_check_compares_with_the_previous_plan_at_the_same_times():
     assert [str(x) for x in check_plan(halved, 0.1, pc, p1, (straight, p0))] == ["deviation 5 > 3"]
 
 
+VEHICLE = Vehicle(2.8, 0.61, 4.049, 1.127, 2.297)
+
+
+def _checks(points, **kw) -> list[str]:
+    return [x.check for x in check_plan(points, 0.1, LIMITS.plan_check, vehicle=VEHICLE, **kw)]
+
+
+def test_autoware_validator_checks_find_what_a_controller_cannot_follow():
+    """The issue's plans: 8.45 m/s from a standing ego; a reversal; a turn past the lock; a plan into a
+    standing car; a plan that stops shorter than the validator's 3 m/s^2 from the ego's speed."""
+    cruise = _drive(np.full(80, 8.45))
+    assert _checks(cruise, motion=EgoMotion(8.4)) == []
+    assert _checks(cruise, motion=EgoMotion(0.0)) == ["velocity_deviation"]  # 0 to 8.45 m/s in 0.1 s
+    back = _drive(np.full(80, 3.0))
+    back[40:] = back[39] - (back[40:] - back[39])  # 3 m/s, then back the way it came
+    assert "relative_angle" in _checks(back, motion=EgoMotion(3.0))
+    t = np.arange(1, 81) * 0.1
+    r = 3.0  # 1 m/s on a 3 m radius: gentle, but tighter than the 4 m lock
+    circle = np.stack([r * np.sin(t / r), r * (1 - np.cos(t / r))], axis=1)
+    assert "steering" in _checks(circle) and "curvature" not in _checks(circle)
+    r = 20.0  # the same on 20 m: within the lock
+    assert _checks(np.stack([r * np.sin(t / r), r * (1 - np.cos(t / r))], axis=1)) == []
+    sideways = cruise + [0.0, 2.5]  # the plan starts 2.5 m to the ego's left
+    assert "distance_deviation" in _checks(sideways, motion=EgoMotion(8.45))
+    gap = cruise.copy()
+    gap[40:] += [6.0, 0.0]  # a 6 m jump between two points
+    assert "interval" in _checks(gap)
+    halt = _drive(np.concatenate([np.full(3, 12.0), np.zeros(77)]))  # stops in 3.6 m from 12 m/s
+    assert "forward_length" in _checks(halt, motion=EgoMotion(12.0))
+    ego = PlanPose(0, 50.0, 20.0, math.pi / 2)  # heading north
+    ahead = Obstacle(50.0, 20.0 + 20.0, math.pi / 2, 4.5, 1.9, 0.0, 0.0)  # a car standing 20 m ahead
+    assert _checks(cruise, pose=ego, obstacles=[ahead]) == ["collision"]
+    away = Obstacle(50.0, 20.0 + 20.0, math.pi / 2, 4.5, 1.9, 0.0, 10.0)  # the same car pulling away faster
+    beside = Obstacle(50.0 + 3.5, 20.0 + 20.0, math.pi / 2, 4.5, 1.9, 0.0, 0.0)  # standing in the next lane
+    late = Obstacle(50.0, 20.0 + 40.0, math.pi / 2, 4.5, 1.9, 0.0, 0.0)  # met after 4.1 s: past the horizon
+    assert _checks(cruise, pose=ego, obstacles=[away, beside, late]) == []
+    hit = check_plan(cruise, 0.1, LIMITS.plan_check, pose=ego, vehicle=VEHICLE, obstacles=[ahead])[0]
+    # the ego's front, 4.049 m ahead of its rear axle, meets the car's rear (17.75 m) after 1.62 s
+    assert str(hit) == "collision at 1.7 s"
+
+
+def test_the_simulators_own_futures_pass_the_validator_checks_from_the_egos_speed():
+    """The world's own drives, from the ego's true speed, among the scene's agents: none fails."""
+    from tiwm.world.synthetic import generate
+
+    failed, checked = {}, 0
+    for seed in range(2_000_000, 2_000_010):
+        _, samples = generate(seed=seed, count=16, rate_hz=2.0)
+        for a, b in zip(samples, samples[1:]):
+            e0, e1 = a.scene.ego, b.scene.ego
+            speed = math.hypot(e1.x - e0.x, e1.y - e0.y) / 0.5  # the ego's mean speed over the next 0.5 s
+            pose = PlanPose(a.scene.header.capture_time_ns, e0.x, e0.y, e0.yaw)
+            obstacles = [Obstacle(g.x, g.y, g.yaw, g.length, g.width, g.vx, g.vy) for g in a.scene.agents]
+            for name in _checks(np.asarray(a.future, float), motion=EgoMotion(speed), pose=pose, obstacles=obstacles):
+                failed[name] = failed.get(name, 0) + 1
+            checked += 1
+    assert checked == 150
+    assert failed == {}, failed
+
+
 # --- the gate, frame by frame ------------------------------------------------------------------------
 def _gates():
     return {fd: (Protocol(fd), command_gate(Protocol(fd), LIMITS)) for fd in (False, True)}
@@ -213,15 +273,19 @@ def test_curvature_keeps_up_with_speed():
 
 
 # --- the real runtime on a random-init bundle -------------------------------------------------------------
-def test_random_init_runtime_never_puts_a_target_beyond_the_limits_on_can(random_fp32_bundle, tmp_path):
+@pytest.mark.parametrize("policy", ["last_valid", "stop_plan"])
+def test_random_init_runtime_never_puts_a_target_beyond_the_limits_on_can(random_fp32_bundle, tmp_path, policy):
     """tiwm-runtime on random weights over the synthetic stream; tiwm-canmon, a separate process,
     decodes every control frame off udp_multicast and checks it against the same limits. The runtime
-    runs on ONNX Runtime's CPU EP here (forced), so that the engine's fallback path is a system test too."""
+    runs on ONNX Runtime's CPU EP here (forced), so that the engine's fallback path is a system test too.
+    Every plan is INVALID: by default (last_valid, no valid plan ever came) no control target goes out
+    at all; with stop_plan every target is a standstill's, DEGRADED, which the gate brings to 0."""
     why = namespace_unavailable()
     if why:
         pytest.skip(why)
+    args = f"--engine cpu --invalid-plan {policy}"
     res = run_in_namespace(
-        f"{sys.executable} {HERE}/drivers/gate_driver.py {random_fp32_bundle} {tmp_path} 60 --engine cpu", timeout=300
+        f"{sys.executable} {HERE}/drivers/gate_driver.py {random_fp32_bundle} {tmp_path} 60 {args}", timeout=300
     )
     assert res.returncode == 0, res.stderr[-4000:]
     out = json.loads((tmp_path / "gate.json").read_text())
@@ -229,17 +293,21 @@ def test_random_init_runtime_never_puts_a_target_beyond_the_limits_on_can(random
     summary = events[-1]
     controls = [e for e in events if e["event"] == "control"]
     plans = [e for e in events if e["event"] == "plan"]
-    assert summary["errors"] == {} and summary["limit_checks"] == len(controls) >= 20
+    assert summary["errors"] == {} and summary["limit_checks"] == len(controls)
     assert summary["limit_violations"] == {}
-    checker = ControlChecker(LIMITS, 0.1)
-    for c in controls:  # and once more here, from the decoded values
-        assert checker.feed(c["TARGET_SPEED"], c["TARGET_ACCEL"], c["TARGET_CURVATURE"], c["timestamp"]) == []
-    # random weights plan the impossible: every plan goes out flagged INVALID, the gate clamps its targets
+    # random weights plan the impossible: every plan goes out flagged INVALID
     assert plans and all(p["status"] == "INVALID" for p in plans)
-    assert all(c["STATUS"] == 6 for c in controls) and sum(c["CLAMPED"] for c in controls) >= len(controls) // 2
+    if policy == "last_valid":
+        assert controls == []  # no target from an INVALID plan: the car's own manoeuvre takes over
+    else:
+        checker = ControlChecker(LIMITS, 0.1)
+        for c in controls:  # and once more here, from the decoded values
+            assert checker.feed(c["TARGET_SPEED"], c["TARGET_ACCEL"], c["TARGET_CURVATURE"], c["timestamp"]) == []
+        assert len(controls) >= 20 and all(c["STATUS"] == 2 for c in controls)  # DEGRADED: the standstill's
+        assert all(c["TARGET_SPEED"] <= 1e-6 and c["TARGET_ACCEL"] <= 1e-6 for c in controls)
     stats = out["runtime_stats"]
     assert stats["counters"]["plans_invalid"] == stats["counters"]["planned"] > 0
-    assert stats["counters"]["controls_clamped"] > 0 and out["runtime"]["rc"] == 0
+    assert out["runtime"]["rc"] == 0
     config = [e for e in events if e["event"] == "heartbeat" and e["message"] == "TIWM_HEARTBEAT_CONFIG"]
     assert config and {e["ENGINE"] for e in config} == {0}  # CPU, as the DBC's value table names it
     assert "engine cpu (asked for" in out["runtime"]["stdout"]

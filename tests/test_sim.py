@@ -318,10 +318,20 @@ def test_the_simulated_control_cycle_starts_at_capture_plus_latency_and_keeps_th
     assert times == pytest.approx([2.15, 2.25, 2.35, 2.45])  # the DBC's 100 ms cycle, on simulated time
     late = [t.time_s for t in sender.due(5.0)]
     assert late and max(late) <= 2.0 + sender.max_plan_age_s  # never a target from a plan past its hard age
-    sender.take(Plan(1, 8, 0, Status.INVALID, cruise, 0.1, 30.0), capture_s=6.0)
-    assert {t.status for t in sender.due(6.1)} == {Status.INVALID}  # the car decides what it follows
+    sender.take(Plan(1, 8, 0, Status.OK, cruise, 0.1, 30.0), capture_s=6.0)
+    sender.take(Plan(2, 9, 0, Status.INVALID, cruise * 0.5, 0.1, 30.0), capture_s=6.1)
+    kept = sender.due(6.8)  # last_valid, the runtime's default: the plan before keeps the car ...
+    assert {t.status for t in kept} == {Status.OK} and kept[-1].speed == pytest.approx(8.0, abs=0.05)
+    assert max(t.time_s for t in sender.due(8.0)) <= 6.0 + sender.max_plan_age_s  # ... for its validity only
     sender.withdraw()
-    assert sender.due(7.0) == []
+    assert sender.due(9.0) == []
+    for policy, statuses in (("stop", set()), ("stop_plan", {Status.DEGRADED})):  # as tiwm-runtime's --invalid-plan
+        mirror = SimulatedSender(fd=False, latency_s=0.05, invalid_policy=policy)
+        mirror.take(Plan(0, 7, 0, Status.OK, cruise, 0.1, 30.0), capture_s=2.0)
+        mirror.take(Plan(1, 8, 0, Status.INVALID, cruise, 0.1, 30.0), capture_s=2.1)
+        after = [t for t in mirror.due(2.6) if t.time_s >= 2.15]
+        assert {t.status for t in after} == statuses
+        assert all(t.speed < 8.0 for t in after)  # a standstill's targets slow the car; a stop's are none
     slow = SimulatedSender(fd=False, latency_s=0.2)  # a latency longer than the 0.1 s between plans
     held = []
     for k in range(10):  # as the loop runs: a plan at each scene, the targets due by the next step

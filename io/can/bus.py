@@ -38,6 +38,7 @@ DEFAULT_CHANNEL = "tiwm"
 MULTICAST_GROUP = "239.74.163.2"  # for udp_multicast, only inside a private network namespace
 CONTROL_MIN_GAP_SHARE = 0.9  # a plan's control target waits until 0.9 cycles after the last one
 SEND_RECORDS = 100_000  # per-plan send stamps kept (a preallocated ring: constant memory)
+TARGETS = ("plan", "keep", "none")  # where control targets come from after a plan (CanSender.submit)
 
 
 def add_can_args(parser: argparse.ArgumentParser) -> None:
@@ -156,6 +157,8 @@ class _PendingPlan:
     frames: list[Frame]  # unsealed
     ready_monotonic: float
     age_at_ready_s: float  # capture time to ready: where the plan's time axis stood when it was made
+    targets: str = "plan"  # where the control targets come from once it is sent (CanSender.submit)
+    target_plan: Plan | None = None
 
 
 class CanSender:
@@ -211,14 +214,27 @@ class CanSender:
             self._open()
         self._thread.start()
 
-    def submit(self, plan: Plan, frames: list[Frame], ready_monotonic: float, age_at_ready_s: float = 0.0) -> None:
+    def submit(
+        self,
+        plan: Plan,
+        frames: list[Frame],
+        ready_monotonic: float,
+        age_at_ready_s: float = 0.0,
+        targets: str = "plan",
+        target_plan: Plan | None = None,
+    ) -> None:
         """Hand over a packed plan. age_at_ready_s is the time from its scene's capture to ready (at least
-        its latency): control targets are sampled at that age plus the time since, plus the actuator delay."""
+        its latency): control targets are sampled at that age plus the time since, plus the actuator delay.
+        Once it is sent, its control targets come from it (targets "plan", or from target_plan where
+        given), stay with the plan before it ("keep": until that one's hard age limit), or stop ("none"):
+        the runtime's INVALID policy (tiwm.runtime.invalid)."""
+        if targets not in TARGETS:
+            raise ValueError(f"targets {targets!r} is not one of {', '.join(TARGETS)}")
         with self._cond:
             if self._pending is not None:
                 self.stats.plans_superseded += 1
             age = max(age_at_ready_s, plan.latency_ms / 1e3)
-            self._pending = _PendingPlan(plan, frames, ready_monotonic, age)
+            self._pending = _PendingPlan(plan, frames, ready_monotonic, age, targets, target_plan)
             self._in_flight = True
             self._cond.notify_all()
 
@@ -314,7 +330,12 @@ class CanSender:
             self.sends.handed(p.plan.plan_seq)
         else:
             self.stats.plans_failed += 1
-        self._latest = p
+        if p.targets == "none":
+            self._latest = None
+        elif p.targets == "plan":
+            self._latest = (
+                p if p.target_plan is None else _PendingPlan(p.target_plan, [], p.ready_monotonic, p.age_at_ready_s)
+            )
         return ok
 
     def _send_heartbeat(self) -> None:

@@ -30,6 +30,7 @@ from tiwm.io.scene.schema import (
     MapFeature,
     Pose,
     Scene,
+    Twist,
     points_to_bytes,
 )
 
@@ -127,9 +128,13 @@ def scene(
     objects: list[Agent],
     route: np.ndarray,
     map_id: str,
+    motion: tuple[float, float] | None = None,
 ) -> Scene:
+    """The scene the runtime plans from; `motion` (odometry's speed and yaw rate) becomes its twist,
+    which the plan check compares the plan's start with (the raster never sees it)."""
     header = Header(SCHEMA_VERSION, vehicle, seq, capture_ns, map_id, MAP_VERSION)
-    return Scene(header, ego, objects, points_to_bytes(route))
+    twist = Twist(*motion) if motion is not None else None
+    return Scene(header, ego, objects, points_to_bytes(route), twist)
 
 
 # --- the Lanelet2 map ----------------------------------------------------------------------------------

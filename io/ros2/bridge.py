@@ -230,7 +230,7 @@ class AutowareInput:
             with self._lock:
                 self._route = route
         agents = autoware.agents(msg, tracked=self.topics.tracked)
-        scene = autoware.scene(self.vehicle, self._seq, stamp, ego, agents, route[1], m.map_id)
+        scene = autoware.scene(self.vehicle, self._seq, stamp, ego, agents, route[1], m.map_id, motion)
         self._seq += 1
         self.counts_.scenes += 1
         self.queues.put(encode(scene), f"ros2:{att.gid.hex()}")

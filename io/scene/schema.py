@@ -30,6 +30,7 @@ MAX_ID_LEN = 64
 MAX_WORLD_M = 1.0e6  # |x|, |y| in the world frame
 MAX_YAW_RAD = 4 * math.pi
 MAX_SPEED_MPS = 100.0
+MAX_YAW_RATE_RPS = 10.0
 MAX_LENGTH_M = 40.0
 MAX_WIDTH_M = 10.0
 MAX_STROKE_M = 20.0
@@ -73,11 +74,17 @@ class Agent(msgspec.Struct, forbid_unknown_fields=True):
     vy: float
 
 
-class Scene(msgspec.Struct, forbid_unknown_fields=True):
+class Twist(msgspec.Struct, forbid_unknown_fields=True):
+    speed_mps: float  # the ego's measured speed along its heading (odometry's twist.linear.x)
+    yaw_rate_rps: float = 0.0  # rad/s, counter-clockwise
+
+
+class Scene(msgspec.Struct, forbid_unknown_fields=True, omit_defaults=True):
     header: Header
     ego: Pose
     agents: list[Agent]
     route: bytes  # little-endian float32 (x, y) pairs, world frame: the route/baseline polyline
+    twist: Twist | None = None  # optional: the ego's measured motion, where the source has it (never rastered)
 
 
 class MapFeature(msgspec.Struct, forbid_unknown_fields=True):
@@ -200,6 +207,9 @@ def validate_scene(scene: Scene) -> Scene:
         _finite_in(a.vx, -MAX_SPEED_MPS, MAX_SPEED_MPS, f"{p}.vx")
         _finite_in(a.vy, -MAX_SPEED_MPS, MAX_SPEED_MPS, f"{p}.vy")
     _check_points(scene.route, MAX_ROUTE_POINTS, 0, "$.route")
+    if scene.twist is not None:
+        _finite_in(scene.twist.speed_mps, -MAX_SPEED_MPS, MAX_SPEED_MPS, "$.twist.speed_mps")
+        _finite_in(scene.twist.yaw_rate_rps, -MAX_YAW_RATE_RPS, MAX_YAW_RATE_RPS, "$.twist.yaw_rate_rps")
     return scene
 
 
