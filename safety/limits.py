@@ -106,7 +106,7 @@ class PlanCheck(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     longitudinal_deviation_max_m: Positive
     forward_length_decel_mps2: Positive
     collision_margin_m: NonNegative
-    collision_horizon_s: Positive
+    collision_horizon_s: NonNegative  # 0: the collision check is off
 
 
 class VehicleLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):

@@ -318,7 +318,7 @@ def check_plan(
             out.append(Violation("deviation", d, limits.deviation_max_m))
     start_speed = float(k["speed"][0]) if len(k["speed"]) else 0.0
     out += validator_checks(pts, dt, limits, vehicle, motion, start_speed)
-    if pose is not None and obstacles and vehicle is not None:
+    if pose is not None and obstacles and vehicle is not None and limits.collision_horizon_s > 0:
         hit_s = collision(pts, dt, pose, obstacles, vehicle, limits.collision_margin_m, limits.collision_horizon_s)
         if math.isfinite(hit_s):
             out.append(Violation("collision", hit_s, 0.0))

@@ -7,6 +7,7 @@ import math
 import sys
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, example, given, settings
@@ -130,8 +131,12 @@ def test_the_plan_check_compares_with_the_previous_plan_at_the_same_times():
 VEHICLE = Vehicle(2.8, 0.61, 4.049, 1.127, 2.297)
 
 
+# the collision check on, over nuPlan's 3 s (the defaults leave it off: docs/safety.md)
+WITH_COLLISION = msgspec.structs.replace(LIMITS.plan_check, collision_horizon_s=3.0)
+
+
 def _checks(points, **kw) -> list[str]:
-    return [x.check for x in check_plan(points, 0.1, LIMITS.plan_check, vehicle=VEHICLE, **kw)]
+    return [x.check for x in check_plan(points, 0.1, WITH_COLLISION, vehicle=VEHICLE, **kw)]
 
 
 def test_autoware_validator_checks_find_what_a_controller_cannot_follow():
@@ -163,7 +168,8 @@ def test_autoware_validator_checks_find_what_a_controller_cannot_follow():
     beside = Obstacle(50.0 + 3.5, 20.0 + 20.0, math.pi / 2, 4.5, 1.9, 0.0, 0.0)  # standing in the next lane
     late = Obstacle(50.0, 20.0 + 40.0, math.pi / 2, 4.5, 1.9, 0.0, 0.0)  # met after 4.1 s: past the horizon
     assert _checks(cruise, pose=ego, obstacles=[away, beside, late]) == []
-    hit = check_plan(cruise, 0.1, LIMITS.plan_check, pose=ego, vehicle=VEHICLE, obstacles=[ahead])[0]
+    hit = check_plan(cruise, 0.1, WITH_COLLISION, pose=ego, vehicle=VEHICLE, obstacles=[ahead])[0]
+    assert check_plan(cruise, 0.1, LIMITS.plan_check, pose=ego, vehicle=VEHICLE, obstacles=[ahead]) == []  # off
     # the ego's front, 4.049 m ahead of its rear axle, meets the car's rear (17.75 m) after 1.62 s
     assert str(hit) == "collision at 1.7 s"
 
