@@ -140,7 +140,8 @@ def test_the_foxglove_app_shows_every_view_channel_without_a_problem(int8_bundle
         x, y, w, h = (int(round(v * scale)) for v in (c["x"], c["y"], c["w"], c["h"]))
         region = image[y : y + h, x : x + w].reshape(-1, 3)
         colours.append(len(np.unique(region[:: max(1, len(region) // 20000)], axis=0)))
-    assert len(colours) >= 5 and sorted(colours)[-5] > 50, (seen["canvases"], colours)
+    # a blank panel has one to three colours; the plainest drawn one, the raster of a straight lane, 27
+    assert len(colours) >= 5 and sorted(colours)[-5] > 10, (seen["canvases"], colours)
     (tmp_path / "seen.json").write_text(json.dumps({"subscribed": sorted(subscribed), "colours": colours}))
     if os.environ.get("TIWM_APP_SCREENSHOT"):  # docs/view-app.png comes from here
         shutil.copy(shot, os.environ["TIWM_APP_SCREENSHOT"])
