@@ -25,9 +25,9 @@ import numpy as np
 from tiwm.io.plan import Plan, Status
 from tiwm.io.scene.schema import Pose, points_to_bytes
 
-POLICIES = ("last_valid", "stop", "stop_plan")
-DEFAULT_POLICY = "last_valid"
 SENDER_TARGETS = {"last_valid": "keep", "stop": "none", "stop_plan": "plan"}  # CanSender.submit's targets
+POLICIES = tuple(SENDER_TARGETS)
+DEFAULT_POLICY = "last_valid"
 
 
 def standstill(plan: Plan) -> Plan:

@@ -420,11 +420,14 @@ class Runtime:
         reference = self._last_valid
         if reference is not None and h.capture_time_ns - reference[1].capture_time_ns > DEVIATION_BASE_S * 1e9:
             reference = None
-        obstacles = [Obstacle(a.x, a.y, a.yaw, a.length, a.width, a.vx, a.vy) for a in scene.agents]
+        checks = self.cfg.limits.plan_check
+        # the agents only where the collision check is on: the tick need not copy them otherwise
+        agents = scene.agents if checks.collision_horizon_s > 0 else []
+        obstacles = [Obstacle(a.x, a.y, a.yaw, a.length, a.width, a.vx, a.vy) for a in agents]
         failed = check_plan(
             points,
             self.spec.trajectory.dt_s,
-            self.cfg.limits.plan_check,
+            checks,
             pose,
             reference,
             self.vehicle,

@@ -105,7 +105,7 @@ def kinematics(points: np.ndarray, dt: float, window_s: float, min_speed: float 
     lateral = np.divide(cross, s_mid, out=np.zeros_like(cross), where=s_mid > 1e-6)
     moving = vel[speed >= max(min_speed, 1e-6)]
     heading = np.concatenate([[0.0], np.arctan2(moving[:, 1], moving[:, 0])])
-    jumps = np.abs((np.diff(heading) + math.pi) % (2 * math.pi) - math.pi)
+    jumps = np.abs(_wrap(np.diff(heading)))
     return {"speed": speed, "accel": accel, "jerk": jerk, "lateral_accel": lateral, "heading_jump": jumps}
 
 

@@ -37,7 +37,7 @@ PLAN_FRAMES_TIMEOUT_S = 0.5  # a plan's frames follow its status within ms: long
 # the runtime's states in which its sender withdraws the last plan's targets (tiwm.runtime.state.SERVES_NO_PLAN)
 SERVES_NO_PLAN = ("WARMING", "STALE", "FAULT")
 # what tiwm-runtime's sender does with an INVALID plan (tiwm.runtime.invalid, --invalid-plan), mirrored here
-INVALID_POLICIES, INVALID_POLICY = ("last_valid", "stop", "stop_plan"), "last_valid"
+INVALID_POLICY = "last_valid"
 EPS_S = 1e-9
 
 

@@ -325,6 +325,10 @@ def test_the_simulated_control_cycle_starts_at_capture_plus_latency_and_keeps_th
     assert max(t.time_s for t in sender.due(8.0)) <= 6.0 + sender.max_plan_age_s  # ... for its validity only
     sender.withdraw()
     assert sender.due(9.0) == []
+    from tiwm.runtime.invalid import DEFAULT_POLICY
+    from tiwm.sim.lockstep import INVALID_POLICY
+
+    assert INVALID_POLICY == DEFAULT_POLICY  # the mirror's default is the runtime's
     for policy, statuses in (("stop", set()), ("stop_plan", {Status.DEGRADED})):  # as tiwm-runtime's --invalid-plan
         mirror = SimulatedSender(fd=False, latency_s=0.05, invalid_policy=policy)
         mirror.take(Plan(0, 7, 0, Status.OK, cruise, 0.1, 30.0), capture_s=2.0)
