@@ -155,7 +155,10 @@ def test_view_serves_raster_scene_plan_and_control_to_a_foxglove_client(fp32_bun
     kinds = {r.kind for r in records}
     assert header.vehicle == "ego" and {"scene", "map", "plan", "status"} <= kinds
     plan = decode_plan([r.payload for r in records if r.kind == "plan"][-1])  # the runtime's message, byte for byte
-    assert plan.status in ("OK", "LATE") and plan.scene_seq >= 15  # LATE: over budget on a busy machine
+    # any status the runtime stamps (LATE: over budget on a busy machine; INVALID: the demo model's own plan
+    # failed a check on this stream), and the stamp agrees with the plan check's findings
+    assert plan.status in ("OK", "LATE", "INVALID") and plan.scene_seq >= 15
+    assert (plan.status == "INVALID") == bool(plan.failed_checks), (plan.status, plan.failed_checks)
     assert sum(r.kind == "scene" for r in records) >= 10
 
 
