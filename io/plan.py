@@ -67,3 +67,11 @@ class Plan:
     points: np.ndarray  # [P, 2] metres, ego frame
     point_dt: float
     latency_ms: float
+
+    def standstill(self) -> Plan:
+        """This plan's stop, served in its place where it may not be followed: every point at the ego,
+        flagged DEGRADED (the command gate brings the car to it within the vehicle limits)."""
+        zeros = np.zeros_like(self.points)
+        return Plan(
+            self.plan_seq, self.scene_seq, self.capture_time_ns, Status.DEGRADED, zeros, self.point_dt, self.latency_ms
+        )

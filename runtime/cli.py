@@ -20,7 +20,7 @@ from tiwm.engine import config_from_args as engine_config
 from tiwm.errors import TiwmError
 from tiwm.io.bundle.manifest import BundleError, load_bundle
 from tiwm.io.bundle.signing import verify_signature
-from tiwm.io.can.bus import CanSender, add_can_args, bus_kwargs, command_gate, open_bus
+from tiwm.io.can.bus import add_can_args, bus_kwargs, open_bus
 from tiwm.io.can.protocol import Heartbeat, Protocol
 from tiwm.io.host.process import named, normal_scheduling, realtime, stop_event
 from tiwm.io.host.supervisor import Supervisor
@@ -33,12 +33,15 @@ from tiwm.io.zenoh.transport import (
     config_from_args,
     open_session,
 )
+from tiwm.safety.control import speed_profile
+from tiwm.safety.gate import command_gate
 from tiwm.safety.limits import LimitsError, load_limits
 
 from .invalid import DEFAULT_POLICY, POLICIES, WithholdInvalid
 from .loop import BUDGET_AROUND_TICK_MS, BUDGET_TICK_FACTOR, QUEUE_CAPACITY, STAGES, Runtime, RuntimeConfig, reconcile
 from .maps import MapCache
 from .model import Model
+from .sender import CanSender
 
 DEFAULT_BUNDLE = Path("build/tiwm")
 STOP_DEADLINE_S = 2.0  # SIGINT/SIGTERM end the process within this, in every state
@@ -190,7 +193,8 @@ def _ros2_io(args, session, keys: Keys, log):
     node = Node(session, NodeName(domain=args.ros2_domain), args.ros2_attachment)
     topics = topics_from_args(args)
     source = AutowareInput(node, topics, args.vehicle, lanelet, QUEUE_CAPACITY, log)
-    trajectory = WithholdInvalid(AutowareOutput(node, topics), args.invalid_plan, args.max_plan_age_ms / 1e3)
+    autoware = AutowareOutput(node, topics, speed_profile)
+    trajectory = WithholdInvalid(autoware, args.invalid_plan, args.max_plan_age_ms / 1e3)
     publish = Outputs(Publishers(session, keys), trajectory)
     return source, publish, MapsFrom(source), node
 

@@ -30,25 +30,12 @@ POLICIES = tuple(SENDER_TARGETS)
 DEFAULT_POLICY = "last_valid"
 
 
-def standstill(plan: Plan) -> Plan:
-    """The stop a stop_plan policy serves in an INVALID plan's place: every point at the ego."""
-    return Plan(
-        plan.plan_seq,
-        plan.scene_seq,
-        plan.capture_time_ns,
-        Status.DEGRADED,
-        np.zeros_like(plan.points),
-        plan.point_dt,
-        plan.latency_ms,
-    )
-
-
 def sender_targets(policy: str, plan: Plan) -> tuple[str, Plan | None]:
     """For CanSender.submit: where the control targets come from once this plan is sent, and the plan
     they come from when it is not this one."""
     if plan.status != Status.INVALID:
         return "plan", None
-    return SENDER_TARGETS[policy], standstill(plan) if policy == "stop_plan" else None
+    return SENDER_TARGETS[policy], plan.standstill() if policy == "stop_plan" else None
 
 
 class WithholdInvalid:

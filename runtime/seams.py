@@ -9,11 +9,12 @@ import numpy as np
 
 from tiwm.io.bundle.manifest import Bundle
 from tiwm.io.bundle.spec import Spec
-from tiwm.io.can.bus import SenderStats
 from tiwm.io.can.protocol import Frame
 from tiwm.io.plan import Plan
 from tiwm.io.scene.schema import MapData, Pose
 from tiwm.safety.gate import CommandGate
+
+from .sender import SenderStats
 
 
 class SceneSource(Protocol):
@@ -49,8 +50,8 @@ class Outputs(Protocol):
 
 
 class Sender(Protocol):
-    """The CAN side (tiwm.io.can.bus.CanSender): submit() never blocks the loop; wait_handed() does, boundedly,
-    while the plan's frames go to the bus driver."""
+    """The CAN side (tiwm.runtime.sender.CanSender): submit() never blocks the loop; wait_handed() does,
+    boundedly, while the plan's frames go to the bus driver."""
 
     @property
     def stats(self) -> SenderStats: ...

@@ -165,6 +165,12 @@ class CommandGate:
         return lo
 
 
+def command_gate(protocol, limits: VehicleLimits) -> CommandGate:
+    """The command gate for a wire's control target: its resolution and cycle from the DBC.
+    `protocol` has control_resolution() and control_cycle_s (tiwm.io.can.protocol.Protocol)."""
+    return CommandGate(limits, Resolution(**protocol.control_resolution()), protocol.control_cycle_s)
+
+
 def violations(
     previous: ControlCommand | None,
     current: ControlCommand,

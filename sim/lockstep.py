@@ -22,11 +22,9 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import numpy as np
-
-from tiwm.io.can.bus import command_gate
 from tiwm.io.can.protocol import Protocol
 from tiwm.io.plan import Plan, State, Status
+from tiwm.safety.gate import command_gate
 from tiwm.safety.limits import load_limits
 
 from .mrm import FRESH_S
@@ -50,10 +48,12 @@ class SimTarget:
     speed: float
     accel: float
     curvature: float
+    plan_seq: int = 0
+    clamped: bool = False  # the command gate changed it
 
 
 class SimulatedSender:
-    """The control cycle of tiwm.io.can.bus.CanSender on simulated time. A plan takes over at its
+    """The control cycle of tiwm.runtime.sender.CanSender on simulated time. A plan takes over at its
     capture + latency_s (until then the one before keeps the car), and its targets follow every
     control period, sampled actuator_delay_s ahead and bounded by the command gate, until a newer plan
     takes over, a withdrawal, or the plan's hard age limit."""
@@ -68,30 +68,26 @@ class SimulatedSender:
         self._plan: Plan | None = None
         self._capture_s = self._next_s = 0.0
 
-    def take(self, plan: Plan, capture_s: float) -> None:
-        """A plan off the bus. An INVALID one as the runtime's sender treats it: the plan before keeps the
-        car for its validity (last_valid), no more targets (stop), or a standstill's (stop_plan)."""
+    def take(self, plan: Plan, capture_s: float, ready_s: float | None = None) -> None:
+        """A plan off the bus, captured at capture_s; it takes over at ready_s, or else capture_s + latency_s.
+        An INVALID one as the runtime's sender treats it: the plan before keeps the car for its validity
+        (last_valid), no more targets (stop), or a standstill's (stop_plan)."""
         taken: Plan | None = plan
         if plan.status == Status.INVALID:
             if self.invalid_policy == "last_valid":
                 return
-            taken = None
-            if self.invalid_policy == "stop_plan":
-                stand = np.zeros_like(plan.points)
-                taken = Plan(
-                    plan.plan_seq,
-                    plan.scene_seq,
-                    plan.capture_time_ns,
-                    Status.DEGRADED,
-                    stand,
-                    plan.point_dt,
-                    plan.latency_ms,
-                )
-        self._pending.append((capture_s + self.latency_s, taken, capture_s))
+            taken = plan.standstill() if self.invalid_policy == "stop_plan" else None
+        takeover = capture_s + self.latency_s if ready_s is None else ready_s
+        self._pending.append((takeover, taken, capture_s))
 
     def withdraw(self) -> None:
         self._plan = None
         self._pending.clear()
+
+    def next_due_s(self) -> float:
+        """When the next target or takeover is due (inf when none is)."""
+        takeover = self._pending[0][0] if self._pending else math.inf
+        return min(takeover, self._next_s if self._plan is not None else math.inf)
 
     def due(self, now_s: float) -> list[SimTarget]:
         """The targets whose time has come by now_s, oldest first."""
@@ -112,7 +108,7 @@ class SimulatedSender:
                 self._plan = None
                 continue
             cmd = self.gate.target(p.points, p.point_dt, since_capture + self.actuator_delay_s, t)
-            out.append(SimTarget(t, p.status, cmd.speed, cmd.accel, cmd.curvature))
+            out.append(SimTarget(t, p.status, cmd.speed, cmd.accel, cmd.curvature, p.plan_seq, bool(cmd.clamped)))
             self._next_s += self.cycle_s
 
     def gate_stats(self) -> dict:

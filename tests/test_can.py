@@ -14,14 +14,15 @@ import cantools
 import numpy as np
 import pytest
 
-from tiwm.io.can.bus import CanSender, bus_kwargs, command_gate, open_bus
+from tiwm.io.can.bus import bus_kwargs, open_bus
 from tiwm.io.can.e2e import COUNTER_MODULO
 from tiwm.io.can.load import bus_load, plan_bus_time_ms
 from tiwm.io.can.protocol import MESSAGE_SETS, Heartbeat, Protocol, dbc_path, plan_crc
 from tiwm.io.can.receiver import PlanReceiver
 from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
 from tiwm.io.plan import Plan, State
-from tiwm.safety.gate import CommandGate
+from tiwm.runtime.sender import CanSender
+from tiwm.safety.gate import CommandGate, command_gate
 from tiwm.safety.limits import load_limits
 
 HERE = Path(__file__).parent
@@ -267,7 +268,7 @@ def test_sender_survives_a_closed_real_bus_and_reopens():
     sender = CanSender(proto, lambda: open_bus(kw), _status(), _gate(proto), backoff_s=(0.01, 0.05))
     sender.start()
     time.sleep(0.1)
-    sender._bus.shutdown()  # the bus closes under the sender (interface gone)
+    sender.writer._bus.shutdown()  # the bus closes under the sender (interface gone)
     time.sleep(0.3)
     plan = _plan(3)
     sender.submit(plan, proto.pack_plan(plan), time.monotonic())
@@ -460,7 +461,7 @@ def test_canmon_replays_a_recorded_log(tmp_path):
         [
             sys.executable,
             "-m",
-            "tiwm.io.can.monitor",
+            "tiwm.view.canmon",
             "--replay",
             str(log),
             "--json",
@@ -507,7 +508,7 @@ def test_cross_process_plans_over_udp_multicast_in_a_private_namespace(fd, tmp_p
     mon_out = tmp_path / "mon.json"
     fd_flag = "--fd" if fd else ""
     script = (
-        f"{py} -m tiwm.io.can.monitor -i udp_multicast -c 239.74.163.2 {fd_flag} --json --duration 4 "
+        f"{py} -m tiwm.view.canmon -i udp_multicast -c 239.74.163.2 {fd_flag} --json --duration 4 "
         f"--log {tmp_path}/bus.blf > {mon_out} & MON=$!; sleep 0.5; "
         f"{py} {HERE}/drivers/can_sender_proc.py udp_multicast 239.74.163.2 {'fd' if fd else 'classic'} 10; wait $MON"
     )
@@ -523,7 +524,7 @@ def test_cross_process_plans_over_udp_multicast_in_a_private_namespace(fd, tmp_p
         assert np.allclose(got["points"], want, atol=1e-6)
     # the recorded log decodes offline to the same plans
     res = subprocess.run(
-        [py, "-m", "tiwm.io.can.monitor", "--replay", str(tmp_path / "bus.blf"), "--json"] + (["--fd"] if fd else []),
+        [py, "-m", "tiwm.view.canmon", "--replay", str(tmp_path / "bus.blf"), "--json"] + (["--fd"] if fd else []),
         capture_output=True,
         text=True,
         timeout=60,

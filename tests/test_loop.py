@@ -11,12 +11,13 @@ import numpy as np
 import pytest
 
 from tiwm.io.bundle.spec import preset
-from tiwm.io.can.bus import SenderStats, command_gate
 from tiwm.io.can.protocol import Heartbeat, Protocol
 from tiwm.io.plan import State, Status
 from tiwm.io.scene.schema import encode
 from tiwm.io.zenoh import messages as plan_msg
 from tiwm.runtime.loop import BUDGET_AROUND_TICK_MS, BUDGET_TICK_FACTOR, Runtime, RuntimeConfig, TickProbe, budget
+from tiwm.runtime.sender import SenderStats
+from tiwm.safety.gate import command_gate
 from tiwm.safety.limits import load_limits
 from tiwm.world.synthetic import iter_scenes
 

@@ -62,3 +62,41 @@ def test_plain_install_layout(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(target))
     code = "import tiwm.io.bundle.spec as s; print(s.__file__)"
     assert _run(code, tmp_path, env).startswith(str(target))
+
+
+# What each folder may import of the others, as the README's dependency sentence says.
+ARROWS = {
+    "errors": set(),
+    "io": {"errors"},
+    "safety": {"errors"},
+    "engine": {"errors"},
+    "world": {"errors", "io"},
+    "runtime": {"errors", "io", "engine", "safety"},
+    "sim": {"errors", "io", "safety", "world"},
+    "view": {"errors", "io", "safety"},
+    "demo": {"errors", "io"},
+    "calibration": {"errors", "io", "world"},
+    "export": {"errors", "io", "engine", "world", "calibration"},
+    "train": {"errors", "io", "engine", "world", "safety", "export"},
+    "bench": {"errors", "io", "world", "export", "calibration"},
+}
+
+
+def _imported_rooms(folder: Path) -> set[str]:
+    import ast
+
+    rooms: set[str] = set()
+    for path in folder.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module]
+            rooms |= {n.split(".")[1] for n in names if n.startswith("tiwm.") and n.count(".") >= 1}
+    return rooms - {folder.name}
+
+
+def test_dependency_arrows_run_one_way():
+    """Every folder imports only what ARROWS allows it; nothing imports runtime/ (it runs as a process)."""
+    found = {room: _imported_rooms(ROOT / room) for room in ARROWS}
+    assert {room: rooms - ARROWS[room] for room, rooms in found.items()} == dict.fromkeys(ARROWS, set())
+    assert not any("runtime" in rooms for rooms in found.values())

@@ -21,12 +21,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tiwm.io.bundle.manifest import load_bundle
-from tiwm.io.can.bus import CanSender, command_gate, open_bus
+from tiwm.io.can.bus import open_bus
 from tiwm.io.can.protocol import Heartbeat, Protocol
 from tiwm.io.can.receiver import PlanReceiver
 from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
 from tiwm.io.scene.schema import SceneError, decode_scene, encode
 from tiwm.io.zenoh.transport import BoundedSubscriber, Keys, MapServer, Publishers, make_config, open_session
+from tiwm.runtime.sender import CanSender
+from tiwm.safety.gate import command_gate
 from tiwm.world.synthetic import iter_scenes
 
 HERE = Path(__file__).parent

@@ -13,12 +13,11 @@ import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from tiwm.io.can.bus import command_gate
 from tiwm.io.can.protocol import Protocol
 from tiwm.io.can.receiver import PlanReceiver
 from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
 from tiwm.safety.control import control_target
-from tiwm.safety.gate import CHECK_GAP_CYCLES, ControlChecker, ControlCommand, violations
+from tiwm.safety.gate import CHECK_GAP_CYCLES, ControlChecker, ControlCommand, command_gate, violations
 from tiwm.safety.limits import LimitsError, load_limits
 from tiwm.safety.plan_check import EgoMotion, Obstacle, PlanPose, Vehicle, check_plan
 from tiwm.world.synthetic import generate

@@ -1,44 +1,28 @@
-"""CAN buses and the sender thread.
+"""CAN buses: their configuration, and the writer that hands sealed frames to one.
 
 Bus selection follows python-can: -i/--interface, -c/--channel, --bitrate, --fd,
 --data-bitrate; only the flags given are passed to can.Bus, so python-can's configuration
 file (~/.canrc, can.ini) and environment (CAN_INTERFACE, CAN_CHANNEL, ...) fill the rest.
 With neither, the bus is `virtual` channel `tiwm` (in-process only).
 
-The sender never stalls the planning loop: the loop hands over packed, unsealed frames without
-waiting; a thread seals each frame (its E2E counter and CRC) as it hands it to the bus, with a
-bounded timeout per frame, counts every bus error, and reopens the bus with backoff. Heartbeats go
-out on the DBC's cycle. A control target goes out right after each new plan is sent (never sooner
-than CONTROL_MIN_GAP_SHARE of the DBC's cycle after the last one), and on the cycle from the latest
-plan while no new one comes. Every control target passes the command gate it is given
-(tiwm.safety.gate) between sampling the plan and packing the frame.
-
-Every plan handed to `submit` ends in exactly one count: sent, failed (the bus refused a frame),
-superseded (a newer plan came before it was sent), expired (older than the hard limit), or
-withdrawn (the runtime stopped serving plans, or the sender stopped, before it was sent).
+A FrameWriter seals each frame (its E2E counter and CRC) as it hands it to the bus, with a bounded
+timeout, counts every bus error, and reopens the bus with backoff. What goes out when (plans, control
+targets, heartbeats) is the sender's: tiwm.runtime.sender.CanSender for the runtime.
 """
 
 from __future__ import annotations
 
 import argparse
-import collections
-import threading
 import time
 from dataclasses import dataclass, field
 
 import can
-import numpy as np
 
-from tiwm.io.can.protocol import Frame, Heartbeat, Protocol
-from tiwm.io.host.process import named
-from tiwm.io.plan import Plan
+from tiwm.io.can.protocol import Frame, Protocol
 
 DEFAULT_INTERFACE = "virtual"
 DEFAULT_CHANNEL = "tiwm"
 MULTICAST_GROUP = "239.74.163.2"  # for udp_multicast, only inside a private network namespace
-CONTROL_MIN_GAP_SHARE = 0.9  # a plan's control target waits until 0.9 cycles after the last one
-SEND_RECORDS = 100_000  # per-plan send stamps kept (a preallocated ring: constant memory)
-TARGETS = ("plan", "keep", "none")  # where control targets come from after a plan (CanSender.submit)
 
 
 def add_can_args(parser: argparse.ArgumentParser) -> None:
@@ -85,13 +69,6 @@ def open_bus(kwargs: dict) -> can.BusABC:
     return can.Bus(**kwargs)
 
 
-def command_gate(protocol: Protocol, limits):
-    """The command gate for this protocol's control target: its wire resolution and cycle from the DBC."""
-    from tiwm.safety.gate import CommandGate, Resolution
-
-    return CommandGate(limits, Resolution(**protocol.control_resolution()), protocol.control_cycle_s)
-
-
 def to_message(frame: Frame, fd: bool) -> can.Message:
     return can.Message(
         arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False, is_fd=fd, bitrate_switch=fd
@@ -99,189 +76,51 @@ def to_message(frame: Frame, fd: bool) -> can.Message:
 
 
 @dataclass
-class SenderStats:
+class BusStats:
     frames_sent: int = 0
     frames_failed: int = 0  # the bus refused them (each one's counter is spent: a receiver sees the gap)
-    plans_sent: int = 0
-    plans_superseded: int = 0  # a newer plan arrived before the older one was sent
-    plans_expired: int = 0  # older than the hard limit before it could be sent: never sent
-    plans_failed: int = 0  # the bus refused one of its frames: the rest is not sent (receivers drop it)
-    plans_withdrawn: int = 0  # the runtime stopped serving plans (STALE, FAULT, WARMING) or the sender stopped
-    heartbeats_sent: int = 0
-    controls_sent: int = 0
     reopens: int = 0
     errors: dict = field(default_factory=dict)
     last_error: str = ""
-    control_ms: collections.deque = field(default_factory=lambda: collections.deque(maxlen=4096))  # sample+gate+pack
-
-    def to_dict(self) -> dict:
-        return {**self.__dict__, "control_ms": list(self.control_ms)}
-
-    def plans_ended(self) -> int:
-        """Plans that reached an end: each submitted plan lands in exactly one of these."""
-        return self.plans_sent + self.plans_failed + self.plans_superseded + self.plans_expired + self.plans_withdrawn
 
 
-class SendRecords:
-    """Per sent plan: when its last frame was handed to the bus driver and when the first control
-    target made from it was (wall clock, ns), in a preallocated ring."""
-
-    def __init__(self, capacity: int = SEND_RECORDS):
-        self._rows = np.zeros(capacity, dtype=[("plan_seq", "i8"), ("handed_ns", "i8"), ("control_ns", "i8")])
-        self._next = 0
-
-    def handed(self, plan_seq: int) -> None:
-        row = self._rows[self._next % len(self._rows)]
-        row["plan_seq"], row["handed_ns"], row["control_ns"] = plan_seq, time.time_ns(), 0
-        self._next += 1
-
-    def control(self, plan_seq: int) -> None:
-        """The first control target from the newest sent plan (later ones from it are not stamped)."""
-        if self._next:
-            row = self._rows[(self._next - 1) % len(self._rows)]
-            if row["plan_seq"] == plan_seq and not row["control_ns"]:
-                row["control_ns"] = time.time_ns()
-
-    def to_list(self) -> list[dict]:
-        n = min(self._next, len(self._rows))
-        idx = [i % len(self._rows) for i in range(self._next - n, self._next)]
-        return [
-            {"plan_seq": int(r["plan_seq"]), "handed_ns": int(r["handed_ns"]), "control_ns": int(r["control_ns"])}
-            for r in self._rows[idx]
-        ]
-
-
-@dataclass
-class _PendingPlan:
-    plan: Plan
-    frames: list[Frame]  # unsealed
-    ready_monotonic: float
-    age_at_ready_s: float  # capture time to ready: where the plan's time axis stood when it was made
-    targets: str = "plan"  # where the control targets come from once it is sent (CanSender.submit)
-    target_plan: Plan | None = None
-
-
-class CanSender:
-    """Sends plans as they come, a control target after each and on the DBC's cycle, and the heartbeat.
-
-    `heartbeat` (Heartbeat) is what the heartbeat says. `gate` has target(points, dt, t, now) -> a
-    command with speed, accel, curvature and clamped (tiwm.safety.gate.CommandGate): it samples the
-    plan and bounds every control target before it is packed. The cycles come from the DBC
-    (`protocol.control_cycle_s`, `protocol.heartbeat_cycle_s`).
-    """
+class FrameWriter:
+    """Seals frames and hands them to a bus opened by `bus_factory`, counting into `stats`. After
+    `reopen_after` refusals in a row it closes the bus and reopens it with backoff; until then, and
+    while it is closed, frames fail (and are counted) at once."""
 
     def __init__(
         self,
         protocol: Protocol,
         bus_factory,
-        heartbeat: Heartbeat,
-        gate,
+        stats: BusStats,
         send_timeout_s: float = 0.005,
-        max_plan_age_s: float = 1.0,
-        actuator_delay_s: float = 0.2,
         reopen_after: int = 3,
         backoff_s: tuple[float, float] = (0.1, 2.0),
     ):
-        self.proto = protocol
-        self._bus_factory = bus_factory
-        self.heartbeat = heartbeat
-        self.gate = gate
-        self.control_cycle_s, self.heartbeat_cycle_s = protocol.control_cycle_s, protocol.heartbeat_cycle_s
-        self.send_timeout_s = send_timeout_s
-        self.max_plan_age_s, self.actuator_delay_s = max_plan_age_s, actuator_delay_s
-        self.reopen_after, self.backoff_s = reopen_after, backoff_s
-        self.stats = SenderStats()
-        self.sends = SendRecords()
-        self.last_control: dict = {}  # the last control target sent, as the status topic shows it
+        self.proto, self._bus_factory, self.stats = protocol, bus_factory, stats
+        self.send_timeout_s, self.reopen_after, self.backoff_s = send_timeout_s, reopen_after, backoff_s
         self._bus: can.BusABC | None = None
         self._failures_in_row = 0
         self._next_reopen = 0.0
         self._backoff = backoff_s[0]
-        self._cond = threading.Condition()
-        self._pending: _PendingPlan | None = None
-        self._in_flight = False  # a submitted plan not yet handed over (or dropped): wait_handed() waits on it
-        self._latest: _PendingPlan | None = None  # the last plan sent: source of control targets
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=named(self._run, "tiwm-can-tx"), name="tiwm-can-tx", daemon=True)
-        self._start = time.monotonic()
 
-    # --- the planning loop's side: never blocks ---------------------------------------------
-    def start(self, bus: can.BusABC | None = None) -> None:
-        """Start sending, on `bus` if given (opened by the caller, who checked its configuration)."""
+    def open(self, bus: can.BusABC | None = None) -> None:
+        """Use `bus` if given (opened by the caller, who checked its configuration), else open one."""
         if bus is not None:
             self._bus = bus
-        else:
-            self._open()
-        self._thread.start()
-
-    def submit(
-        self,
-        plan: Plan,
-        frames: list[Frame],
-        ready_monotonic: float,
-        age_at_ready_s: float = 0.0,
-        targets: str = "plan",
-        target_plan: Plan | None = None,
-    ) -> None:
-        """Hand over a packed plan. age_at_ready_s is the time from its scene's capture to ready (at least
-        its latency): control targets are sampled at that age plus the time since, plus the actuator delay.
-        Once it is sent, its control targets come from it (targets "plan", or from target_plan where
-        given), stay with the plan before it ("keep": until that one's hard age limit), or stop ("none"):
-        the runtime's INVALID policy (tiwm.runtime.invalid)."""
-        if targets not in TARGETS:
-            raise ValueError(f"targets {targets!r} is not one of {', '.join(TARGETS)}")
-        with self._cond:
-            if self._pending is not None:
-                self.stats.plans_superseded += 1
-            age = max(age_at_ready_s, plan.latency_ms / 1e3)
-            self._pending = _PendingPlan(plan, frames, ready_monotonic, age, targets, target_plan)
-            self._in_flight = True
-            self._cond.notify_all()
-
-    def wait_handed(self, timeout_s: float) -> bool:
-        """Block until the plan submitted last has been handed to the bus driver (or refused, expired,
-        withdrawn), at most timeout_s. The loop calls it before its Zenoh publishing, so that the sender
-        thread has the interpreter to itself while it sends the plan's frames."""
-        with self._cond:
-            return self._cond.wait_for(lambda: not self._in_flight, timeout_s)
-
-    def withdraw(self) -> None:
-        """Stop control targets from the latest plan, and drop (and count) one not yet sent: the
-        runtime went stale, faulted or is warming up again."""
-        with self._cond:
-            self._latest = None
-            if self._pending is not None:
-                self.stats.plans_withdrawn += 1
-                self._pending = None
-            self._in_flight = False
-            self._cond.notify_all()
-
-    def stop(self, final_status: bool = True) -> None:
-        self._stop.set()
-        with self._cond:
-            self._cond.notify()
-        self._thread.join(timeout=0.25)
-        with self._cond:
-            if self._pending is not None:  # never sent: the sender stopped first
-                self.stats.plans_withdrawn += 1
-                self._pending = None
-        if final_status:
-            self._send_heartbeat()
-        self._close()
-
-    # --- the sender thread --------------------------------------------------------------------
-    def _open(self) -> None:
+            return
         try:
             self._bus = self._bus_factory()
             self._failures_in_row = 0
             self._backoff = self.backoff_s[0]
         except Exception as exc:  # python-can raises many types when an interface is missing
             self._bus = None
-            self._count_error(exc)
+            self.count_error(exc)
             self._next_reopen = time.monotonic() + self._backoff
             self._backoff = min(self._backoff * 2, self.backoff_s[1])
 
-    def _close(self) -> None:
+    def close(self) -> None:
         if self._bus is not None:
             try:
                 self._bus.shutdown()
@@ -289,17 +128,17 @@ class CanSender:
                 pass
             self._bus = None
 
-    def _count_error(self, exc: Exception) -> None:
+    def count_error(self, exc: Exception) -> None:
         kind = type(exc).__name__
         self.stats.errors[kind] = self.stats.errors.get(kind, 0) + 1
         self.stats.last_error = f"{kind}: {exc}"
 
-    def _send(self, frame: Frame) -> bool:
+    def send(self, frame: Frame) -> bool:
         """Seal the frame and hand it to the bus driver; a frame it refuses has spent its counter."""
         if self._bus is None:
             if time.monotonic() >= self._next_reopen:
                 self.stats.reopens += 1
-                self._open()
+                self.open()
             if self._bus is None:
                 self.stats.frames_failed += 1
                 return False
@@ -308,111 +147,13 @@ class CanSender:
             self._bus.send(to_message(sealed, self.proto.fd), timeout=self.send_timeout_s)
         except Exception as exc:  # CanError, OSError, ValueError from a closed or full bus
             self.stats.frames_failed += 1
-            self._count_error(exc)
+            self.count_error(exc)
             self._failures_in_row += 1
             if self._failures_in_row >= self.reopen_after:
-                self._close()
+                self.close()
                 self._next_reopen = time.monotonic() + self._backoff
                 self._backoff = min(self._backoff * 2, self.backoff_s[1])
             return False
         self._failures_in_row = 0
         self.stats.frames_sent += 1
         return True
-
-    def _send_plan(self, p: _PendingPlan) -> bool:
-        """True when every frame went to the bus."""
-        if time.monotonic() - p.ready_monotonic > self.max_plan_age_s:
-            self.stats.plans_expired += 1
-            return False
-        ok = all(self._send(f) for f in p.frames)  # stops at the first refused frame
-        if ok:
-            self.stats.plans_sent += 1
-            self.sends.handed(p.plan.plan_seq)
-        else:
-            self.stats.plans_failed += 1
-        if p.targets == "none":
-            self._latest = None
-        elif p.targets == "plan":
-            self._latest = (
-                p if p.target_plan is None else _PendingPlan(p.target_plan, [], p.ready_monotonic, p.age_at_ready_s)
-            )
-        return ok
-
-    def _send_heartbeat(self) -> None:
-        frames = self.proto.pack_heartbeat(
-            self.heartbeat,
-            plans_sent=self.stats.plans_sent,
-            uptime_s=time.monotonic() - self._start,
-            gate_clamps=self.gate.commands_clamped,
-        )
-        for frame in frames:
-            self._send(frame)
-        self.stats.heartbeats_sent += 1
-
-    def _send_control(self) -> bool:
-        """A control target from the latest plan, if there is one fresh enough; True if one was made."""
-        p = self._latest
-        if p is None:
-            return False
-        age = time.monotonic() - p.ready_monotonic
-        if age > self.max_plan_age_s:  # never resend a plan older than the hard limit
-            self._latest = None
-            return False
-        since_capture = p.age_at_ready_s + age
-        t0 = time.perf_counter()
-        cmd = self.gate.target(p.plan.points, p.plan.point_dt, since_capture + self.actuator_delay_s, time.monotonic())
-        frame = self.proto.pack_control(
-            p.plan.plan_seq,
-            p.plan.status,
-            cmd.speed,
-            cmd.accel,
-            cmd.curvature,
-            self.actuator_delay_s * 1e3,
-            clamped=bool(cmd.clamped),
-        )
-        self.stats.control_ms.append((time.perf_counter() - t0) * 1e3)
-        if self._send(frame):
-            self.sends.control(p.plan.plan_seq)
-        self.last_control = {
-            "plan_seq": p.plan.plan_seq,
-            "status": str(p.plan.status),
-            "speed_mps": cmd.speed,
-            "accel_mps2": cmd.accel,
-            "curvature_per_m": cmd.curvature,
-            "clamped": list(cmd.clamped),
-            "sent_wall_ns": time.time_ns(),
-        }
-        self.stats.controls_sent += 1
-        return True
-
-    def _run(self) -> None:
-        now = time.monotonic()
-        next_heartbeat = next_control = now
-        min_gap = CONTROL_MIN_GAP_SHARE * self.control_cycle_s
-        last_control = -float("inf")
-        while not self._stop.is_set():
-            with self._cond:
-                timeout = min(next_heartbeat, next_control) - time.monotonic()
-                if self._pending is None and timeout > 0:
-                    self._cond.wait(timeout)
-                pending, self._pending = self._pending, None
-            try:
-                if pending is not None:
-                    sent = self._send_plan(pending)
-                    with self._cond:
-                        self._in_flight = self._pending is not None  # a newer plan came meanwhile
-                        self._cond.notify_all()
-                    if sent:
-                        next_control = max(time.monotonic(), last_control + min_gap)  # its target, at once or soon
-                now = time.monotonic()
-                if now >= next_heartbeat:
-                    self._send_heartbeat()
-                    next_heartbeat += self.heartbeat_cycle_s
-                    if now > next_heartbeat:  # fell behind (starved): resync, never burst
-                        next_heartbeat = now + self.heartbeat_cycle_s
-                if time.monotonic() >= next_control:
-                    if self._send_control():
-                        last_control = time.monotonic()
-                    next_control = time.monotonic() + self.control_cycle_s
-            except Exception as exc:  # the thread must survive anything the status callback raises
-                self._count_error(exc)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import collections
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,7 +25,6 @@ import numpy as np
 
 from tiwm.io.scene.schema import Pose, encode, points_from_bytes
 from tiwm.io.zenoh.transport import SourceQueues
-from tiwm.safety.control import speed_profile
 
 from . import autoware
 from . import types as T
@@ -247,9 +247,12 @@ class MapsFrom:
 
 
 class AutowareOutput:
-    """Plans as Trajectory, status as DiagnosticArray, beside the runtime's other outputs."""
+    """Plans as Trajectory, status as DiagnosticArray, beside the runtime's other outputs.
+    `speed_profile(points, dt) -> (speeds, accels)` gives each point's velocity and acceleration: the
+    runtime hands in the one its control targets are sampled with (tiwm.safety.control.speed_profile)."""
 
-    def __init__(self, node: Node, topics: Topics):
+    def __init__(self, node: Node, topics: Topics, speed_profile: Callable):
+        self.speed_profile = speed_profile
         self.trajectory = node.publisher(topics.trajectory, T.TRAJECTORY, Qos(depth=1))
         self.diagnostics = node.publisher(topics.diagnostics, T.DIAGNOSTICS, Qos(depth=10))
         self.published = 0
@@ -257,7 +260,7 @@ class AutowareOutput:
     def plan(self, message, ego: Pose) -> None:
         points = points_from_bytes(message.points).astype(np.float64)
         headings = np.frombuffer(message.headings, "<f4").astype(np.float64)
-        speeds, accels = speed_profile(points, message.point_dt)
+        speeds, accels = self.speed_profile(points, message.point_dt)
         msg = autoware.trajectory(points, headings, message.point_dt, ego, message.capture_time_ns, speeds, accels)
         self.trajectory.put(T.serialize(msg, T.TRAJECTORY))
         self.published += 1

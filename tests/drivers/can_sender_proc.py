@@ -8,9 +8,11 @@ import time
 
 import numpy as np
 
-from tiwm.io.can.bus import CanSender, command_gate, open_bus
+from tiwm.io.can.bus import open_bus
 from tiwm.io.can.protocol import Heartbeat, Protocol
 from tiwm.io.plan import Plan, State
+from tiwm.runtime.sender import CanSender
+from tiwm.safety.gate import command_gate
 from tiwm.safety.limits import load_limits
 
 
