@@ -110,7 +110,7 @@ def test_liveliness_tokens_qos_and_gid():
 
 
 def test_cdr_round_trip_with_the_encapsulation_header():
-    fields = W.odometry_fields(1_767_225_600_500_000_000, 1.0)
+    fields = W.odometry_fields(1_767_225_600_500_000_000, 1.0, W.STRAIGHT)
     data = T.serialize(T.message(T.ODOMETRY)(**fields), T.ODOMETRY)
     assert data[:4] == T.CDR_HEADER
     back = T.deserialize(data, T.ODOMETRY)
@@ -127,14 +127,14 @@ def test_a_lanelet2_map_from_lanelet2s_own_writer_lands_where_it_says(tmp_path):
     from tiwm.io.scene.raster import Rasterizer
 
     path = tmp_path / "map.osm"
-    route = W.write_map(path)["route"]
+    route = W.write_map(path, W.STRAIGHT)["route"]
     m = autoware.Lanelet2Map.from_file(path, W.ORIGIN)
     layers = sorted({f.layer for f in m.data.features})
     assert layers == ["CROSSWALK", "LANE", "STOP_LINE"] and len(m.data.features) == 6 + 1 + 1
     spec = preset("tiwm")
     rz = Rasterizer(spec)
     rz.set_map(m.data)
-    ego = autoware.Pose(40.0, W.EGO_Y, 0.0)
+    ego = autoware.Pose(40.0, W.EGO_LANE, 0.0)
     raster = rz.rasterize(autoware.scene("ego", 0, 0, ego, [], m.route(_route(route)), m.map_id))
     ch = {c.name: i for i, c in enumerate(spec.raster.channels)}
 
@@ -150,24 +150,25 @@ def test_a_lanelet2_map_from_lanelet2s_own_writer_lands_where_it_says(tmp_path):
 
 
 def _route(lanelets):
-    return T.message(T.ROUTE)(**W.route_fields(0, lanelets))
+    return T.message(T.ROUTE)(**W.route_fields(0, lanelets, W.STRAIGHT))
 
 
 def test_autoware_objects_odometry_and_route_become_a_scene(tmp_path):
     path = tmp_path / "map.osm"
-    route = W.write_map(path)["route"]
+    route = W.write_map(path, W.STRAIGHT)["route"]
     m = autoware.Lanelet2Map.from_file(path, W.ORIGIN)
-    objects = T.message(T.PREDICTED_OBJECTS)(**W.objects_fields(10**18, 2.0))
+    objects = T.message(T.PREDICTED_OBJECTS)(**W.objects_fields(10**18, 2.0, W.STRAIGHT))
     agents = autoware.agents(objects)
     assert [a.type for a in agents] == ["vehicle", "pedestrian"]
     car = agents[0]
-    assert car.x == pytest.approx(W.ego_at(2.0)[0] + 30) and (car.length, car.width) == pytest.approx((4.5, 1.9))
-    assert car.vx == pytest.approx(W.EGO_SPEED) and car.vy == pytest.approx(0.0, abs=1e-9)
+    assert car.x == pytest.approx(W.STRAIGHT.ego_at(2.0)[0] + 30)
+    assert (car.length, car.width) == pytest.approx((4.5, 1.9))
+    assert car.vx == pytest.approx(W.STRAIGHT.ego_speed_mps) and car.vy == pytest.approx(0.0, abs=1e-9)
     ped = agents[1]
     assert ped.yaw == pytest.approx(math.pi / 2)
     line = m.route(_route(route))
     assert line[0, 0] == pytest.approx(-100.0) and line[-1, 0] == pytest.approx(200.0, abs=1e-3)
-    assert np.allclose(line[:, 1], W.EGO_Y) and np.allclose(np.diff(line[:, 0]), 1.0, atol=1e-3)
+    assert np.allclose(line[:, 1], W.EGO_LANE) and np.allclose(np.diff(line[:, 0]), 1.0, atol=1e-3)
     with pytest.raises(T.Ros2Error) as e:
         m.route(_route([route[0], 999999]))
     assert e.value.reason == "route"
@@ -221,6 +222,35 @@ def test_an_rmw_zenoh_peer_drives_the_runtime_and_gets_a_trajectory_matching_the
     assert any(t.endswith("/NN/%/%/tiwm_runtime") for t in tokens)
     assert sum("/MP/" in t for t in tokens) == 2 and sum("/MS/" in t for t in tokens) == 3
     assert r["diagnostics"] >= 5
+    # on the curve (not axis-aligned), as Autoware's planning validator sees each one: every check passes,
+    # collision with the published objects over 3 s included, and each starts at the ego's speed
+    assert [v["failed"] for v in r["validated"]] == [[] for _ in r["validated"]]
+    assert all(abs(v["first_speed_mps"] - r["ego_speed_mps"]) <= 3.0 for v in r["validated"])
+
+
+@pytest.mark.system
+@pytest.mark.parametrize("speed", [0.0, 5.0])
+def test_a_plan_that_ignores_the_egos_speed_never_reaches_autoware(fp32_bundle, tmp_path, speed):
+    """The ego standing, or at 5 m/s, on the curve. Every Trajectory Autoware receives passes every
+    validator check and starts at the ego's speed; a plan that does not start there is withheld, and
+    the velocity deviation check is what withheld it. (The demo model v3 plans about 8.4 m/s whatever
+    the ego's speed, so here it gets none through: the demo model v4's issue.)"""
+    pytest.importorskip("zenoh_ros2_sdk")
+    from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
+
+    why = namespace_unavailable()
+    if why:
+        pytest.skip(why)
+    cmd = f"{sys.executable} {HERE}/drivers/autoware_driver.py {fp32_bundle} {tmp_path} --speed {speed}"
+    res = run_in_namespace(cmd, timeout=300)
+    assert res.returncode == 0, res.stderr[-4000:]
+    r = json.loads((tmp_path / "autoware.json").read_text())
+    c, fired = r["runtime"]["counters"], r["runtime"]["plan_check"]
+    assert r["runtime"]["rc"] == 0 and c["planned"] >= 40
+    assert [v["failed"] for v in r["validated"]] == [[] for _ in r["validated"]]
+    assert all(abs(v["first_speed_mps"] - speed) <= 3.0 for v in r["validated"])
+    assert fired.get("velocity_deviation", 0) >= c["plans_invalid"] - r["sdk_trajectories"] >= 0
+    assert r["sdk_trajectories"] + c["plans_invalid"] >= c["planned"]
 
 
 @pytest.mark.system

@@ -199,7 +199,7 @@ def _resample(points: np.ndarray, step: float) -> np.ndarray:
     s = np.concatenate([[0.0], np.cumsum(seg)])
     if s[-1] <= 0:
         return points[:1]
-    si = np.linspace(0.0, s[-1], max(2, int(s[-1] / step) + 1))
+    si = np.linspace(0.0, s[-1], max(2, round(s[-1] / step) + 1))  # round: a map's float error never drops a point
     return np.stack([np.interp(si, s, points[:, 0]), np.interp(si, s, points[:, 1])], axis=1)
 
 

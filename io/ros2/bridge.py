@@ -73,7 +73,8 @@ def add_ros2_args(parser) -> None:
         type=lambda v: tuple(float(x) for x in v.split(",")),
         default=(0.0, 0.0),
         metavar="LAT,LON",
-        help="the OSM map's projection origin (a local Cartesian projection; default 0,0)",
+        help="the OSM map's projection origin (a local Cartesian projection; default 0,0); "
+        "a southern latitude takes the = form: --lanelet2-origin=-33.87,151.21",
     )
     g.add_argument("--ros2-objects", default=d.objects, help=f"PredictedObjects topic (default {d.objects})")
     g.add_argument("--ros2-tracked", action="store_true", help="the objects topic carries TrackedObjects")

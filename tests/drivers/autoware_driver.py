@@ -5,7 +5,10 @@ is the Autoware side: zenoh-ros2-sdk (an independent Python implementation of rm
 odometry, predicted objects and the route, and a second publisher sends objects of another type
 version; or, with --bag, a ROS 2 MCAP bag of the same messages is written with rosbags and played
 by tiwm-ros2-play. zenoh-ros2-sdk subscribes to the Trajectory; this process also reads the CAN bus,
-the raw Trajectory samples and the liveliness tokens, and writes one JSON document.
+the raw Trajectory samples and the liveliness tokens, and writes one JSON document. It checks every
+Trajectory it received as Autoware's planning validator would (tiwm.safety.plan_check, with the ego's
+odometry and the objects it published), on the road of tests/autoware_world.py: curved by default,
+straight with --straight, the ego at --speed m/s (8 by default; 0 stands).
 """
 
 from __future__ import annotations
@@ -50,7 +53,7 @@ def _sdk():
     return Z
 
 
-def _write_bag(path: Path, route_ids: list[int]) -> dict:
+def _write_bag(path: Path, route_ids: list[int], road: W.Road) -> dict:
     from rosbags.rosbag2 import StoragePlugin, Writer
 
     store = T.typestore()
@@ -67,14 +70,15 @@ def _write_bag(path: Path, route_ids: list[int]) -> dict:
         w.write(
             conns[T.ROUTE],
             BAG_EPOCH_NS,
-            T.serialize(T.message(T.ROUTE)(**W.route_fields(BAG_EPOCH_NS, route_ids)), T.ROUTE),
+            T.serialize(T.message(T.ROUTE)(**W.route_fields(BAG_EPOCH_NS, route_ids, road)), T.ROUTE),
         )
         for k in range(int(SECONDS * 20)):
             t = k / 20
             ns = BAG_EPOCH_NS + int(round(t * 1e9)) + 200_000_000
-            w.write(conns[T.ODOMETRY], ns, T.serialize(T.message(T.ODOMETRY)(**W.odometry_fields(ns, t)), T.ODOMETRY))
+            odom = T.message(T.ODOMETRY)(**W.odometry_fields(ns, t, road))
+            w.write(conns[T.ODOMETRY], ns, T.serialize(odom, T.ODOMETRY))
             if k % 2 == 0:
-                objs = T.message(T.PREDICTED_OBJECTS)(**W.objects_fields(ns, t))
+                objs = T.message(T.PREDICTED_OBJECTS)(**W.objects_fields(ns, t, road))
                 w.write(conns[T.PREDICTED_OBJECTS], ns, T.serialize(objs, T.PREDICTED_OBJECTS))
             n += 1 + (k % 2 == 0)
     return {"messages": n + 1, "topics": sorted(conns)}
@@ -83,12 +87,14 @@ def _write_bag(path: Path, route_ids: list[int]) -> dict:
 def main() -> None:
     bundle, out_dir = sys.argv[1], Path(sys.argv[2])
     bag_mode = "--bag" in sys.argv
+    speed = float(sys.argv[sys.argv.index("--speed") + 1]) if "--speed" in sys.argv else W.ROAD.ego_speed_mps
+    road = W.Road(curvature_per_m=0.0 if "--straight" in sys.argv else W.ROAD.curvature_per_m, ego_speed_mps=speed)
     map_path = out_dir / "map.osm"
-    route_ids = W.write_map(map_path)["route"]
+    route_ids = W.write_map(map_path, road)["route"]
     router = spawn_router(EP)
     stats = out_dir / "runtime.json"
     args = ["--zenoh", EP, "--model", bundle, "-i", "udp_multicast", "-c", GROUP, "--stats-json", str(stats)]
-    args += ["--input", "ros2", "--lanelet2-map", str(map_path), "--lanelet2-origin", f"{W.ORIGIN[0]},{W.ORIGIN[1]}"]
+    args += ["--input", "ros2", "--lanelet2-map", str(map_path), f"--lanelet2-origin={W.ORIGIN[0]},{W.ORIGIN[1]}"]
     if bag_mode:
         args += ["--max-scene-age-ms", "0"]
     runtime = spawn("tiwm-runtime", *args)
@@ -133,7 +139,7 @@ def main() -> None:
         t0_ns = time.time_ns()
         if bag_mode:
             bag = out_dir / "bag"
-            result["bag"] = _write_bag(bag, route_ids)
+            result["bag"] = _write_bag(bag, route_ids, road)
             play = subprocess.run(
                 [str(BIN / "tiwm-ros2-play"), str(bag), "--zenoh", EP], capture_output=True, text=True, timeout=120
             )
@@ -163,12 +169,12 @@ def main() -> None:
                     time.sleep(wait)
                 ns = t0_ns + int(round(t * 1e9))
                 if k % 20 == 0:
-                    pubs["route"].publish(**W.route_fields(ns, route_ids))
-                pubs["odom"].publish(**W.odometry_fields(ns, t))
+                    pubs["route"].publish(**W.route_fields(ns, route_ids, road))
+                pubs["odom"].publish(**W.odometry_fields(ns, t, road))
                 if k % 2 == 0:
-                    pubs["objects"].publish(**W.objects_fields(ns, t))
+                    pubs["objects"].publish(**W.objects_fields(ns, t, road))
                 if k in (40, 41):
-                    pubs["other"].publish(**W.objects_fields(ns, t))
+                    pubs["other"].publish(**W.objects_fields(ns, t, road))
         quiet_for(lambda: len(sdk_msgs), 1.0, 15.0)  # the runtime's backlog drained (a loaded machine lags)
         tokens = [str(r.ok.key_expr) for r in session.liveliness().get("@ros2_lv/0/**", timeout=2.0) if r.ok]
         tokens = [t for t in tokens if "/tiwm_runtime" in t]
@@ -180,13 +186,13 @@ def main() -> None:
     stop(router)
     bus.shutdown()
     runtime_stats = json.loads(stats.read_text()) if stats.is_file() else {}
-    matched = []
+    matched, validated = [], [validate(msg, road, t0_ns) for msg in sdk_msgs]
     for msg in sdk_msgs:
         ns = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
         pts = can_plans.get((ns // 1000) & 0xFFFFFFFF)
         if pts is None:
             continue
-        x, y, yaw = W.ego_at((ns - t0_ns) / 1e9)
+        x, y, yaw = road.ego_at((ns - t0_ns) / 1e9)
         c, s = math.cos(yaw), math.sin(yaw)
         world = np.stack([x + c * pts[:, 0] - s * pts[:, 1], y + s * pts[:, 0] + c * pts[:, 1]], axis=1)
         got = np.array([(p.pose.position.x, p.pose.position.y) for p in msg.points])
@@ -213,8 +219,11 @@ def main() -> None:
                 "stderr": err[-3000:],
                 "counters": runtime_stats.get("counters", {}),
                 "unreconciled": runtime_stats.get("unreconciled"),
+                "plan_check": runtime_stats.get("plan_check", {}),
             },
             "sdk_trajectories": len(sdk_msgs),
+            "validated": validated,
+            "ego_speed_mps": road.ego_speed_mps,
             "can_plans": len(can_plans),
             "matched": matched,
             "raw": {
@@ -230,6 +239,53 @@ def main() -> None:
         }
     )
     (out_dir / "autoware.json").write_text(json.dumps(result))
+
+
+def validate(msg, road: W.Road, t0_ns: int) -> dict:
+    """One received Trajectory as Autoware's planning validator sees it: in the ego frame of its stamp,
+    against the ego's odometry (speed, yaw rate) and the objects published at that stamp (the
+    collision check on, over nuPlan's 3 s)."""
+    import msgspec
+
+    from tiwm.io.bundle.spec import EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M
+    from tiwm.safety.limits import load_limits
+    from tiwm.safety.plan_check import EgoMotion, Obstacle, PlanPose, Vehicle, check_plan
+
+    ns = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+    t = (ns - t0_ns) / 1e9
+    x, y, yaw = road.ego_at(t)
+    c, s = math.cos(yaw), math.sin(yaw)
+    world = np.array([(p.pose.position.x - x, p.pose.position.y - y) for p in msg.points])
+    ego_frame = np.stack([c * world[:, 0] + s * world[:, 1], -s * world[:, 0] + c * world[:, 1]], axis=1)
+    ft = msg.points[0].time_from_start
+    dt = ft.sec + ft.nanosec / 1e9
+    limits = load_limits()
+    checks = msgspec.structs.replace(limits.plan_check, collision_horizon_s=3.0)
+    steer = limits.steering
+    vehicle = Vehicle(steer.wheelbase_m, steer.angle_max_rad, EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M)
+    obstacles = []
+    for o in W.objects_fields(ns, t, road)["objects"]:
+        k = o.kinematics
+        pose, v = k.initial_pose_with_covariance.pose, k.initial_twist_with_covariance.twist.linear.x
+        q = pose.orientation
+        heading = 2 * math.atan2(q.z, q.w)
+        size = o.shape.dimensions
+        obstacles.append(
+            Obstacle(
+                pose.position.x, pose.position.y, heading, size.x, size.y, v * math.cos(heading), v * math.sin(heading)
+            )
+        )
+    failed = check_plan(
+        ego_frame,
+        dt,
+        checks,
+        PlanPose(ns, x, y, yaw),
+        None,
+        vehicle,
+        EgoMotion(road.ego_speed_mps, road.yaw_rate()),
+        obstacles,
+    )
+    return {"failed": [str(v) for v in failed], "first_speed_mps": msg.points[0].longitudinal_velocity_mps}
 
 
 def _lines(proc) -> list[str]:
