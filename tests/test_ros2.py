@@ -249,8 +249,8 @@ def test_a_plan_that_ignores_the_egos_speed_never_reaches_autoware(fp32_bundle, 
     assert r["runtime"]["rc"] == 0 and c["planned"] >= 40
     assert [v["failed"] for v in r["validated"]] == [[] for _ in r["validated"]]
     assert all(abs(v["first_speed_mps"] - speed) <= 3.0 for v in r["validated"])
-    assert fired.get("velocity_deviation", 0) >= c["plans_invalid"] - r["sdk_trajectories"] >= 0
-    assert r["sdk_trajectories"] + c["plans_invalid"] >= c["planned"]
+    assert r["sdk_trajectories"] >= c["planned"] - c["plans_invalid"]  # every valid plan (last_valid may repeat one)
+    assert fired.get("velocity_deviation", 0) == c["plans_invalid"]  # each withheld plan: its start speed
 
 
 @pytest.mark.system
