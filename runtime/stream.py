@@ -13,7 +13,8 @@ The rule (docs/architecture.md, "One stream, one source"):
   one is silent) is adopted only when the stream it would leave has been silent for
   SILENCE_PERIODS and CONFIRM_SCENES consecutive scenes agree among themselves: seq +1, capture
   times evenly spaced (within PERIOD_TOLERANCE of their own first spacing, at most MAX_PERIOD_S),
-  and arriving no faster than that.
+  and arriving, over the run, no faster than ARRIVAL_MIN_SHARE of that (a flood does not; a pair
+  that a loaded host delivered back to back does).
 - A scene older than `max_age_s` against the wall clock is `stale`, whatever its source.
 """
 
@@ -28,7 +29,7 @@ SILENCE_PERIODS = 3  # the bound stream is silent after this many expected perio
 CONFIRM_SCENES = 5  # consecutive agreeing scenes that a new timeline needs
 PERIOD_TOLERANCE = 0.25  # agreeing scenes are evenly spaced within this share
 MAX_PERIOD_S = 2.0
-ARRIVAL_MIN_SHARE = 0.5  # ... and arrive at least this share of that spacing apart (a flood does not)
+ARRIVAL_MIN_SHARE = 0.5  # ... and arrive, over their run, at least this share of their spacing apart
 CONFLICT_WINDOW_S = 1.0  # a foreign source seen this recently is a conflict
 NEW_TIMELINE = ("bind", "rebind", "resync", "restart")
 
@@ -107,11 +108,12 @@ class LiveStream:
             last = run[-1]
             spacing_ns = t - last.time_ns
             ref_ns = run[1].time_ns - run[0].time_ns if len(run) > 1 else spacing_ns
+            first = run[0]  # the arrival rate over the run, not per gap: a loaded host delivers in pairs
             if not (
                 seq == last.seq + 1
                 and 0 < spacing_ns <= MAX_PERIOD_S * 1e9
                 and abs(spacing_ns - ref_ns) <= PERIOD_TOLERANCE * ref_ns
-                and arrival_s - last.arrival_s >= ARRIVAL_MIN_SHARE * spacing_ns / 1e9
+                and arrival_s - first.arrival_s >= ARRIVAL_MIN_SHARE * (t - first.time_ns) / 1e9
             ):
                 run.clear()
         run.append(_Candidate(seq, t, arrival_s))

@@ -67,6 +67,20 @@ def test_a_stepped_back_clock_is_followed_once_the_old_timeline_is_silent_and_fi
     assert got == ["replay"] * (CONFIRM_SCENES - 1) + ["resync"] and s.counts["resync"] == 1
 
 
+def test_a_stepped_back_clock_is_followed_though_a_loaded_host_delivers_two_scenes_back_to_back():
+    s = LiveStream()
+    for i in range(10):
+        admit(s, i, 10.0 + i * P, arrival_s=i * P)
+    arrivals = [1.0, 1.1, 1.2, 1.2005, 1.4]  # the third scene's delivery was held up by a busy core
+    got = [
+        admit(s, 10 + i, 7.0 + i * P, arrival_s=a)
+        if i == CONFIRM_SCENES - 1
+        else reason(s, 10 + i, 7.0 + i * P, arrival_s=a)
+        for i, a in enumerate(arrivals)
+    ]
+    assert got == ["replay"] * (CONFIRM_SCENES - 1) + ["resync"]
+
+
 def test_replays_interleaved_with_the_live_stream_never_resync():
     """Old scenes in order at the live rate, from the same (anonymous) source: the live stream's
     accepted scenes keep the old timeline alive, so the candidates never win."""
