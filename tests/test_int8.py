@@ -109,8 +109,8 @@ def test_report_recomputed_independently(int8_bundle):
 
 
 def test_gate_fails_on_an_impossible_threshold(tmp_path):
-    res = _export(tmp_path / "b", "--max-drift-m", "0")
-    assert res.returncode == 1 and "exceeds --max-drift-m 0" in res.stderr and "Hint" in res.stderr
+    res = _export(tmp_path / "b", "--max-drift-m", "0", "--calib-method", "minmax")  # the search's failure: below
+    assert res.returncode == 1 and "exceeds --max-drift-m 0" in res.stderr and "Hint: drop --calib-method" in res.stderr
     assert not (tmp_path / "b" / "manifest.json").exists()
     report = json.loads((tmp_path / "b" / "int8_report.json").read_text())
     assert report["gate"]["passed"] is False and "Traceback" not in res.stderr
@@ -156,12 +156,14 @@ def test_malformed_calibration_file_is_a_clear_error(tmp_path):
     assert res.returncode == 2 and "not a tiwm recording" in res.stderr and "Traceback" not in res.stderr
 
 
+DEMO_SETS = ("--calibration", "synthetic:8", "--eval-scenes", "4")  # a third of the Quick start's: the same branches
+
+
 def _export_demo(out, *extra):
-    """The embedded (trained) demo model on the default calibration and held-out sets, as the Quick start
-    exports it: drift figures mean something only for a trained model, and on the small sets of the
-    other tests no calibration beats minmax."""
+    """The embedded (trained) demo model, whose drift figures mean something (a random-init one's do not),
+    on sets a third of the Quick start's."""
     return subprocess.run(
-        [sys.executable, "-m", "tiwm.export.cli", "--int8", "--out", str(out), *extra],
+        [sys.executable, "-m", "tiwm.export.cli", "--int8", "--out", str(out), *DEMO_SETS, *extra],
         capture_output=True,
         text=True,
         timeout=900,
@@ -181,8 +183,7 @@ def test_the_default_search_takes_the_first_calibration_that_passes(tmp_path):
     """minmax made to fail (the gate just under its drift, measured alone on the same sets), and the
     search goes on: it keeps the first step that passes, every one before it failed; or, where none
     passes, it fails with the one-line error and a report of every attempt. Which happens depends on
-    the sets: on the rear-axle scenes of the drivable world no step beats minmax (percentile drifts
-    0.085 m, entropy and minmax with 2, 4 or 8 encoder nodes in float 0.078 m, as minmax)."""
+    the sets: on the Quick start's, on the drivable world, no step beats minmax (docs/int8.md)."""
     minmax_drift = _drift_alone(tmp_path / "minmax", "minmax")
     gate = round(minmax_drift * 0.99, 6)
     res = _export_demo(tmp_path / "auto", "--max-drift-m", str(gate))
