@@ -6,6 +6,7 @@ the CAN protocol reads (a test ties each enum to every table that carries it).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -71,7 +72,4 @@ class Plan:
     def standstill(self) -> Plan:
         """This plan's stop, served in its place where it may not be followed: every point at the ego,
         flagged DEGRADED (the command gate brings the car to it within the vehicle limits)."""
-        zeros = np.zeros_like(self.points)
-        return Plan(
-            self.plan_seq, self.scene_seq, self.capture_time_ns, Status.DEGRADED, zeros, self.point_dt, self.latency_ms
-        )
+        return dataclasses.replace(self, status=Status.DEGRADED, points=np.zeros_like(self.points))

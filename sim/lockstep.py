@@ -84,17 +84,20 @@ class SimulatedSender:
         self._plan = None
         self._pending.clear()
 
+    def _next_times(self) -> tuple[float, float]:
+        """(the next takeover, the next target from the current plan), inf for none."""
+        takeover = self._pending[0][0] if self._pending else math.inf
+        return takeover, self._next_s if self._plan is not None else math.inf
+
     def next_due_s(self) -> float:
         """When the next target or takeover is due (inf when none is)."""
-        takeover = self._pending[0][0] if self._pending else math.inf
-        return min(takeover, self._next_s if self._plan is not None else math.inf)
+        return min(self._next_times())
 
     def due(self, now_s: float) -> list[SimTarget]:
         """The targets whose time has come by now_s, oldest first."""
         out: list[SimTarget] = []
         while True:
-            takeover = self._pending[0][0] if self._pending else math.inf
-            target = self._next_s if self._plan is not None else math.inf
+            takeover, target = self._next_times()
             if min(takeover, target) > now_s + EPS_S:
                 return out
             if takeover <= target + EPS_S:  # a newer plan's first target, now

@@ -186,7 +186,8 @@ def main() -> None:
     stop(router)
     bus.shutdown()
     runtime_stats = json.loads(stats.read_text()) if stats.is_file() else {}
-    matched, validated = [], [validate(msg, road, t0_ns) for msg in sdk_msgs]
+    checks, vehicle = validator()
+    matched, validated = [], [validate(msg, road, t0_ns, checks, vehicle) for msg in sdk_msgs]
     for msg in sdk_msgs:
         ns = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
         pts = can_plans.get((ns // 1000) & 0xFFFFFFFF)
@@ -241,15 +242,24 @@ def main() -> None:
     (out_dir / "autoware.json").write_text(json.dumps(result))
 
 
-def validate(msg, road: W.Road, t0_ns: int) -> dict:
-    """One received Trajectory as Autoware's planning validator sees it: in the ego frame of its stamp,
-    against the ego's odometry (speed, yaw rate) and the objects published at that stamp (the
-    collision check on, over nuPlan's 3 s)."""
+def validator():
+    """The validator's limits, the collision check on over nuPlan's 3 s, and the ego's bicycle and box."""
     import msgspec
 
     from tiwm.io.bundle.spec import EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M
     from tiwm.safety.limits import load_limits
-    from tiwm.safety.plan_check import EgoMotion, Obstacle, PlanPose, Vehicle, check_plan
+    from tiwm.safety.plan_check import Vehicle
+
+    limits = load_limits()
+    steer = limits.steering
+    vehicle = Vehicle(steer.wheelbase_m, steer.angle_max_rad, EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M)
+    return msgspec.structs.replace(limits.plan_check, collision_horizon_s=3.0), vehicle
+
+
+def validate(msg, road: W.Road, t0_ns: int, checks, vehicle) -> dict:
+    """One received Trajectory as Autoware's planning validator sees it: in the ego frame of its stamp,
+    against the ego's odometry (speed, yaw rate) and the objects published at that stamp."""
+    from tiwm.safety.plan_check import EgoMotion, Obstacle, PlanPose, check_plan
 
     ns = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
     t = (ns - t0_ns) / 1e9
@@ -259,10 +269,6 @@ def validate(msg, road: W.Road, t0_ns: int) -> dict:
     ego_frame = np.stack([c * world[:, 0] + s * world[:, 1], -s * world[:, 0] + c * world[:, 1]], axis=1)
     ft = msg.points[0].time_from_start
     dt = ft.sec + ft.nanosec / 1e9
-    limits = load_limits()
-    checks = msgspec.structs.replace(limits.plan_check, collision_horizon_s=3.0)
-    steer = limits.steering
-    vehicle = Vehicle(steer.wheelbase_m, steer.angle_max_rad, EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M)
     obstacles = []
     for o in W.objects_fields(ns, t, road)["objects"]:
         k = o.kinematics
