@@ -3,17 +3,22 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
 
 from tiwm.engine import Engine, EngineConfig, EngineError, candidates, fastest, timed_session
-from tiwm.io.bundle.manifest import GRAPHS, Bundle, BundleError
+from tiwm.io.bundle.manifest import GRAPHS, Bundle, BundleError, load_bundle
 from tiwm.io.bundle.spec import MAP_LAYERS, Spec
 
 SUPPORTED_SOURCES = {"ego", "agents", "map", "route"}
 SUPPORTED_ORIENTATION = "nuplan-heading-up"
+PROBE_TIMEOUT_S = 300  # building both engines' sessions cold, then timing them
 
 
 def check_servable(spec: Spec) -> None:
@@ -47,22 +52,33 @@ def _expect_shape(
 class Model:
     """encode(bev [C, H, W]) -> tokens [N, D]; plan(tokens [F, N, D]) -> trajectory [P, 2], on `engine`."""
 
-    def __init__(self, bundle: Bundle, config: EngineConfig = EngineConfig()):
+    def __init__(self, bundle: Bundle, config: EngineConfig = EngineConfig(), measure_apart: bool = True):
         self.bundle, self.spec = bundle, bundle.spec
         check_servable(self.spec)
         s = self.spec
         self._enc_in = np.zeros((1, *s.raster_shape), np.float32)  # reused: no allocation per tick
         self._plan_in = np.zeros((1, s.history.frames, s.tokens.count, s.tokens.dim), np.float32)
         # an EngineError says why the engine asked for cannot run; auto may measure more than one
-        built: dict[str, tuple] = {}
+        engines = candidates(config)
+        apart, why = _fastest_apart(bundle, engines) if measure_apart and len(engines) > 1 else (None, None)
+        if apart is not None:  # the winner's sessions only
+            self.engine, self.engine_ticks_ms = apart
+            built = {self.engine.name: tuple(zip(*(self._session(r, self.engine) for r in ("encoder", "planner"))))}
+            self._check_shapes(*built[self.engine.name][0])
+        else:
+            built = {}
 
-        def tick_on(engine: Engine):
-            built[engine.name] = tuple(zip(*(self._session(role, engine) for role in ("encoder", "planner"))))
-            enc, plan = built[engine.name][0]
-            self._check_shapes(enc, plan)
-            return lambda: (enc.run(None, {"bev": self._enc_in}), plan.run(None, {"tokens": self._plan_in}))
+            def tick_on(engine: Engine):
+                built[engine.name] = tuple(zip(*(self._session(role, engine) for role in ("encoder", "planner"))))
+                enc, plan = built[engine.name][0]
+                self._check_shapes(enc, plan)
+                return lambda: (enc.run(None, {"bev": self._enc_in}), plan.run(None, {"tokens": self._plan_in}))
 
-        self.engine, self.engine_ticks_ms = fastest(candidates(config), tick_on)
+            self.engine, self.engine_ticks_ms = fastest(engines, tick_on)
+            if why:
+                self.engine = dataclasses.replace(
+                    self.engine, reason=f"{self.engine.reason}; measured in process: {why}"
+                )
         chosen = built.pop(self.engine.name)
         built.clear()  # the slower engine's sessions go now
         self.sessions = dict(zip(("encoder", "planner"), chosen[0]))
@@ -160,3 +176,39 @@ class Model:
             self.plan(zeros_tok)
             times.append((time.perf_counter() - t0) * 1e3)
         return times
+
+
+def _fastest_apart(bundle: Bundle, engines: list[Engine]) -> tuple[tuple[Engine, dict[str, float]] | None, str | None]:
+    """`fastest` among auto's candidates, measured in a child process: (the engine and every p50, None)
+    or (None, why not). Once both engines have run in one process, it keeps about 55 MB more than the
+    winner alone, after the loser's sessions are freed and the heap trimmed: their libraries' state
+    stays (docs/benchmark.md)."""
+    config = engines[0].config
+    request = {**dataclasses.asdict(config), "bundle": str(bundle.root)}
+    request["cache_dir"] = str(config.cache_dir) if config.cache_dir else None
+    code = "from tiwm.runtime.model import probe_main; probe_main()"
+    try:
+        done = subprocess.run(
+            [sys.executable, "-c", code, json.dumps(request)], capture_output=True, text=True, timeout=PROBE_TIMEOUT_S
+        )
+        if done.returncode != 0:
+            return (
+                None,
+                f"the probe process exited {done.returncode}: {(done.stderr.strip().splitlines() or [''])[-1][:200]}",
+            )
+        answer = json.loads(done.stdout.strip().splitlines()[-1])
+    except (subprocess.TimeoutExpired, OSError, ValueError, IndexError) as exc:
+        return None, f"the probe process failed: {type(exc).__name__}: {str(exc)[:200]}"
+    best = next(e for e in engines if e.name == answer["name"])
+    return (dataclasses.replace(best, reason=answer["reason"]), answer["ticks_ms"]), None
+
+
+def probe_main() -> None:
+    """The child of `_fastest_apart`: one JSON line with the fastest engine, its reason and every p50."""
+    request = json.loads(sys.argv[1])
+    bundle = load_bundle(request.pop("bundle"), verify=False)  # the parent has verified it
+    cache_dir = request.pop("cache_dir")
+    model = Model(
+        bundle, EngineConfig(**request, cache_dir=Path(cache_dir) if cache_dir else None), measure_apart=False
+    )
+    print(json.dumps({"name": model.engine.name, "reason": model.engine.reason, "ticks_ms": model.engine_ticks_ms}))

@@ -130,6 +130,31 @@ def test_auto_measures_its_candidates_and_keeps_the_fastest():
     assert auto == (["openvino"] if HAVE_OPENVINO else ["cpu"] + (["openvino-native"] if HAVE_NATIVE else []))
 
 
+@needs_native
+@pytest.mark.skipif(HAVE_OPENVINO, reason="auto takes the OpenVINO EP alone where it offers a device")
+def test_auto_measures_its_candidates_in_a_child_and_builds_only_the_winner(int8_bundle, tmp_path, monkeypatch):
+    """Both engines in one process keep about 55 MB more than the winner alone (docs/benchmark.md)."""
+    import tiwm.runtime.model as model
+
+    b = load_bundle(int8_bundle[0])
+    config = engines.EngineConfig(cache_dir=tmp_path)
+
+    def in_process(*_):
+        raise AssertionError("auto measured its candidates in the runtime's own process")
+
+    monkeypatch.setattr(model, "fastest", in_process)
+    apart = model.Model(b, config)
+    assert set(apart.engine_ticks_ms) == {"cpu", "openvino-native"} and apart.engine.reason.startswith(
+        "auto, the fastest"
+    )
+    assert set(apart.sessions) == {"encoder", "planner"} and apart.engine.name in apart.engine_ticks_ms
+    monkeypatch.undo()
+    monkeypatch.setattr(sys, "executable", str(tmp_path / "no-python"))  # the child cannot start
+    here = model.Model(b, config)
+    assert set(here.engine_ticks_ms) == {"cpu", "openvino-native"}
+    assert "measured in process: the probe process failed: FileNotFoundError" in here.engine.reason
+
+
 def test_every_engine_has_a_value_on_can():
     from tiwm.io.plan import EngineKind
 
