@@ -25,9 +25,8 @@ import numpy as np
 from tiwm.safety.limits import load_limits
 from tiwm.world.synthetic import FUTURE_DT, FUTURE_POINTS, SIM_DT, SIM_HZ, STOP_DWELL_S, Simulator, WorldMap
 
-SEEDS_FROM = (
-    6_000_000  # disjoint from training (0..), validation (1e6), evaluation (2e6), int8 (3e6, 4e6), stop lines (5e6)
-)
+# apart from training (0.., stop lines 5e6.., recovery 8e6..), validation (1e6), evaluation (2e6), int8 (3e6, 4e6)
+SEEDS_FROM = 6_000_000
 DURATION_S = 20.0
 LEAD_IN_S = 3.0  # the runtime's 1.5 s history, its first plan and the map fetch, with margin
 WARMUP_S = 5.0  # as tiwm.world.synthetic.generate

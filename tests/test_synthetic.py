@@ -159,3 +159,59 @@ def test_drivers_slow_for_curves_within_the_steering_and_the_ego_keeps_the_limit
     assert worst_lateral <= 1.05 * LAT_ACCEL
     assert worst_rate <= 0.6
     assert worst_over <= 0.05
+
+
+def test_a_pushed_ego_drifts_off_its_lane_and_each_drift_frame_is_labelled_with_the_return():
+    """Recovery data (world.recovery): the push is a smooth lateral drift the raster sees, and a frame
+    inside it is labelled with the driver's return to the lane centre, not with the drift."""
+    from tiwm.world.recovery import Recovery
+    from tiwm.world.synthetic import EGO_REAR_AXLE_TO_CENTER_M as C
+
+    push = Recovery(lateral_m=1.0, heading_rad=0.05, speed_mps=0.0, start_s=0.0, drift_m=20.0, return_m=20.0)
+    plain_map, plain = generate(seed=11, count=14, rate_hz=2, recovery=False)
+    pushed_map, pushed = generate(seed=11, count=14, rate_hz=2, recovery=push)
+    assert encode(plain_map.to_message()) == encode(pushed_map.to_message())  # the same world, only the ego moved
+    assert encode(plain[0].scene) == encode(pushed[0].scene)  # pushed just after the first frame
+
+    sim = Simulator(seed=11)
+    for _ in range(100):
+        sim.step()
+    sim.displace(push)
+    path, lateral, heading_error = sim.ego.path, [], []
+    while sim.drift_s() < push.drift_m + push.return_m + 1.0 and sim.t < 60.0:
+        cx, cy, yaw = sim.pose_of(sim.ego)
+        lateral.append(path.project(cx, cy, sim.ego.s)[1])
+        heading_error.append(yaw - path.at(sim.ego.s)[2])
+        sim.step()
+    # out to the push on one side (its heading error there carries it a little further), then back
+    assert 1.0 <= max(lateral) < 1.25 and min(lateral) > -0.05
+    assert abs(lateral[-1]) < 0.01 and max(np.abs(heading_error)) < 0.15
+    assert np.abs(np.diff(lateral)).max() < 0.06  # a drift, not a jump (20 Hz)
+
+    s_start = path.project(*_centre(plain[0].scene.ego))[0]
+    labels_checked = 0
+    for sample in pushed:
+        ego = sample.scene.ego
+        s_now, offset_now = path.project(ego.x, ego.y)  # the rear axle's, as the future's points are
+        if not (
+            0.0 < path.project(*_centre(ego))[0] - s_start < push.drift_m and offset_now > 0.2 and sample.future_valid
+        ):
+            continue  # only frames inside the drift get the return as their label
+        c, s = math.cos(ego.yaw), math.sin(ego.yaw)
+        world = [(ego.x + c * x - s * y, ego.y + s * x + c * y) for x, y in sample.future]
+        offsets = [path.project(float(x), float(y), s_now)[1] for x, y in world]
+        assert offsets[0] == pytest.approx(offset_now, abs=0.15)  # from here
+        travelled = path.project(*world[-1], s_now)[0] - s_now
+        assert abs(offsets[-1]) < 0.1 if travelled > push.return_m + 1.0 else offsets[-1] < max(offsets) - 0.05
+        assert max(offsets) < max(lateral)  # it turns back before the drift would have
+        arcs = [path.project(float(x), float(y), s_now)[0] + C for x, y in world]  # each point's box centre
+        drift = [push.state(a - s_start)[0] - C * push.state(a - s_start)[1] for a in arcs]  # the drift's rear axle
+        assert min(np.subtract(offsets, drift)) < -0.05
+        labels_checked += 1
+    assert labels_checked >= 2
+
+
+def _centre(ego) -> tuple[float, float]:
+    from tiwm.world.synthetic import EGO_REAR_AXLE_TO_CENTER_M as C
+
+    return ego.x + C * math.cos(ego.yaw), ego.y + C * math.sin(ego.yaw)

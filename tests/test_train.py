@@ -71,6 +71,53 @@ def test_stop_line_sequences_join_the_training_data(tmp_path):
     ]
 
 
+def test_a_campaign_stretch_is_published_in_fp16_and_the_next_goes_on_from_it(tmp_path):
+    """scripts/train-demo-v4: a stretch on the recovery scenes, published into the repository, and the
+    next one on another machine (a fresh run directory) going on from the published checkpoint."""
+    cache, campaign = tmp_path / "cache", tmp_path / "campaign"
+    first = _train(tmp_path / "a", cache, "--steps", "2", "--threads", "1", "--recovery-scenes", "1")
+    assert first.returncode == 0, first.stderr[-2000:]
+    assert "recovery-tiwm-8000000-1x16.npz" in {p.name for p in cache.iterdir()}
+    cmd = [sys.executable, "-m", "tiwm.train.campaign", "publish", "--run", str(tmp_path / "a"), "--to", str(campaign)]
+    assert subprocess.run(cmd, capture_output=True, timeout=120).returncode == 0
+    published = torch.load(campaign / "checkpoint.pt", weights_only=True)
+    assert {v.dtype for v in published["state_dict"].values() if v.is_floating_point()} == {torch.float16}
+    assert "optimizer" not in published["meta"] and published["meta"]["step"] == 2
+    assert "8000000..8000000 with the ego pushed off its lane centre" in published["meta"]["training"]["data"]
+
+    again = _train(
+        tmp_path / "b",
+        cache,
+        "--steps",
+        "2",
+        "--threads",
+        "1",
+        "--resume",
+        "--resume-from",
+        str(campaign / "checkpoint.pt"),
+    )
+    assert again.returncode == 0, again.stderr[-2000:]
+    kept = torch.load(tmp_path / "b" / "last.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(kept[k], v.float()) for k, v in published["state_dict"].items() if v.is_floating_point())
+    on = _train(
+        tmp_path / "b",
+        cache,
+        "--steps",
+        "4",
+        "--threads",
+        "1",
+        "--resume",
+        "--resume-from",
+        str(campaign / "checkpoint.pt"),
+    )
+    assert on.returncode == 0, on.stderr[-2000:]
+    assert [h["step"] for h in json.loads((tmp_path / "b" / "train_log.json").read_text())["history"]] == [2, 4]
+    assert subprocess.run([*cmd[:5], str(tmp_path / "b"), *cmd[6:]], capture_output=True, timeout=120).returncode == 0
+    curve = json.loads((campaign / "curve.json").read_text())
+    assert [(s["steps_from"], s["step"]) for s in curve["stretches"]] == [(0, 2), (2, 4)]
+    assert [h["step"] for h in curve["history"]] == [2, 4] and curve["stretches"][0]["machine"]
+
+
 def test_eval_and_viz(tmp_path, int8_bundle):
     bundle, _ = int8_bundle
     out = tmp_path / "eval.json"

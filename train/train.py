@@ -30,6 +30,7 @@ TRAIN_SEEDS_FROM = 0  # scene seeds [0, N) train; validation and evaluation use 
 VAL_SEEDS_FROM = 1_000_000  # tiwm-eval uses 2_000_000.. (export/evaluate.py)
 STOP_LINE_SEEDS_FROM = 5_000_000  # --stop-line-scenes (int8 calibration uses 3e6.. and 4e6..)
 STOP_LINE_START_M = (15.0, 45.0)  # ego spawn distance before its stop line, 5 s before frame 0
+RECOVERY_SEEDS_FROM = 8_000_000  # --recovery-scenes (the closed loop holds out 6e6..): pushed off the lane
 SEQ_LEN = 16  # frames at the history stride per sequence (8 s at 2 Hz) -> 13 windows
 RASTER_CHUNK = 32  # sequences rasterized in float32 at a time (22 MB each) before they become uint8
 
@@ -183,6 +184,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         help="extra training sequences whose ego starts near its stop line (stop, wait, pull away)",
     )
+    p.add_argument(
+        "--recovery-scenes",
+        type=int,
+        default=0,
+        help="extra training sequences whose ego is pushed off its lane centre and in speed, each frame of the "
+        "drift labelled with its driver's return (world.recovery)",
+    )
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--batch", type=int, default=2, help="sequences per step (each gives 13 windows)")
     p.add_argument("--lr", type=float, default=5e-4)
@@ -194,10 +202,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-every", type=int, default=250)
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--init", type=Path, help="start from a checkpoint's weights")
+    p.add_argument(
+        "--resume-from",
+        type=Path,
+        help="without OUT/last.pt, go on from this checkpoint's weights, step and curve (a campaign's committed "
+        "fp16 checkpoint: train.campaign), with fresh optimizer moments ramped in over --warmup",
+    )
     p.add_argument("--cache", type=Path, default=Path("build/cache"), help="rasterized dataset cache")
     p.add_argument("--ddp", type=int, default=1, help="data-parallel processes (torch.distributed, gloo/nccl)")
     p.add_argument("--threads", type=int, default=0, help="torch threads per process (0: cores / processes)")
     p.add_argument("--max-minutes", type=float, help="stop (and checkpoint) after this wall time")
+    p.add_argument(
+        "--checkpoint-minutes", type=float, default=10.0, help="also save OUT/last.pt this often (wall time)"
+    )
     p.add_argument(
         "--no-speedups", action="store_true", help="the step as before the measured speed-ups (NCHW, unfused AdamW)"
     )
@@ -254,23 +271,29 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
         init_model, init_meta = load_checkpoint(args.init, spec)
         model.load_state_dict(init_model.state_dict())
         args.init_training = training_record(init_meta)  # the manifest keeps the whole recipe
+    fresh_moments_at = 0  # the step the optimizer's moments started from nothing
     if args.resume and last.is_file():
         state = torch.load(last, map_location="cpu", weights_only=True)
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state["state_dict"].items()})
         opt.load_state_dict(state["meta"]["optimizer"])
         step, history = int(state["meta"]["step"]), list(state["meta"]["history"])
+    elif args.resume_from:
+        went_on, meta = load_checkpoint(args.resume_from, spec)
+        model.load_state_dict(went_on.state_dict())
+        step, history = int(meta.get("step", 0)), list(meta.get("history", []))
+        args.init_training = (meta.get("training") or {}).get("init")
+        fresh_moments_at = step
     net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
     seeds = list(range(TRAIN_SEEDS_FROM, TRAIN_SEEDS_FROM + args.train_scenes))
     data = load_or_make(spec, seeds, SEQ_LEN, args.cache, "train")
-    if args.stop_line_scenes:
-        extra = load_or_make(
-            spec,
-            list(range(STOP_LINE_SEEDS_FROM, STOP_LINE_SEEDS_FROM + args.stop_line_scenes)),
-            SEQ_LEN,
-            args.cache,
-            "stopline",
-            ego_before_stop_m=STOP_LINE_START_M,
-        )
+    extras: list[tuple[int, int, str, dict]] = [
+        (args.stop_line_scenes, STOP_LINE_SEEDS_FROM, "stopline", {"ego_before_stop_m": STOP_LINE_START_M}),
+        (args.recovery_scenes, RECOVERY_SEEDS_FROM, "recovery", {"recovery": True}),
+    ]
+    for count, first, desc, world_args in extras:
+        if not count:
+            continue
+        extra = load_or_make(spec, list(range(first, first + count)), SEQ_LEN, args.cache, desc, **world_args)
         data = RasterSequences(
             np.concatenate([data.frames, extra.frames]),
             np.concatenate([data.futures, extra.futures]),
@@ -286,10 +309,10 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
 
     def sched(s: int) -> float:
         # A warm start re-enters with fresh AdamW moments: ramp up before the cosine decay.
-        warm = min(1.0, (s + 1) / args.warmup) if args.warmup else 1.0
+        warm = min(1.0, (s - fresh_moments_at + 1) / args.warmup) if args.warmup else 1.0
         return warm * 0.5 * (1 + math.cos(math.pi * min(s, args.steps) / args.steps))
 
-    started = time.monotonic()
+    started = saved = time.monotonic()
     t0 = started - 60 * (history[-1]["minutes"] if history else 0.0)  # minutes add up across resumes
     val_ade = float("nan")
     bar = Progress(total=args.steps, initial=step, desc="tiwm-train", enabled=rank == 0)
@@ -306,6 +329,10 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
                 {"step": step, "loss": loss.item(), "val_ade_m": val_ade, "minutes": (time.monotonic() - t0) / 60}
             )
             _save(last, model, opt, step, history, args, autocast)
+            saved = time.monotonic()
+        elif rank == 0 and (time.monotonic() - saved) / 60 >= args.checkpoint_minutes:
+            _save(last, model, opt, step, history, args, autocast)  # a stretch cut short loses at most this much
+            saved = time.monotonic()
         bar.set_postfix(loss=f"{loss.item():.3f}", val_ade=f"{val_ade:.2f}")
         bar.update(1)
         if args.max_minutes and (time.monotonic() - started) / 60 >= args.max_minutes:
@@ -334,6 +361,11 @@ def _data_description(args) -> str:
         text += (
             f"; and seeds {STOP_LINE_SEEDS_FROM}..{STOP_LINE_SEEDS_FROM + args.stop_line_scenes - 1} "
             f"with the ego spawned {lo:g}..{hi:g} m before its stop line"
+        )
+    if args.recovery_scenes:
+        text += (
+            f"; and seeds {RECOVERY_SEEDS_FROM}..{RECOVERY_SEEDS_FROM + args.recovery_scenes - 1} with the ego pushed "
+            "off its lane centre and in speed, labelled with its driver's return"
         )
     return text
 

@@ -38,6 +38,7 @@ from tiwm.io.scene.schema import (
     Scene,
     points_to_bytes,
 )
+from tiwm.world.recovery import Recovery
 
 SIM_HZ = 20
 SIM_DT = 1.0 / SIM_HZ
@@ -412,6 +413,8 @@ class Simulator:
             EGO_WIDTH_M,
         )
         self.external_ego: tuple[float, float, float] | None = None  # closed loop: the ego's pose comes from outside
+        self.recovery: Recovery | None = None  # training: the ego pushed off its lane centre (displace)
+        self._drift_from_s = 0.0  # the ego's arc length where the push began
         self.vehicles.append(self.ego)
         for _ in range(vehicles):
             self._spawn_vehicle(initial=True)
@@ -549,6 +552,7 @@ class Simulator:
             self.ego.path = self.map.paths[int(self.rng.integers(len(self.map.paths)))]
             self.ego.s, self.ego.state = 0.0, "approach"
             self.ego_epoch += 1
+            self.recovery = None
         self.t += SIM_DT
 
     # --- closed loop --------------------------------------------------------------------------
@@ -570,18 +574,29 @@ class Simulator:
         if ego.state == "cross" and ego.s > ego.path.box_s[1] + ego.length:
             ego.state = "free"
 
+    def displace(self, recovery: Recovery) -> None:
+        """Push the ego off its lane centre from here on (world.recovery): its offset follows the
+        arc length it travels, and its speed changes by the push's at once."""
+        self.recovery, self._drift_from_s = recovery, self.ego.s
+        self.ego.v = max(0.0, self.ego.v + recovery.speed_mps)
+
+    def drift_s(self) -> float:
+        """The arc length the ego has travelled since its push began (0 where it was not pushed)."""
+        return self.ego.s - self._drift_from_s if self.recovery is not None else 0.0
+
     def pose_of(self, veh: _Vehicle) -> tuple[float, float, float]:
         """A vehicle's box centre and heading."""
         if veh is self.ego and self.external_ego is not None:
             return self.external_ego
+        if veh is self.ego and self.recovery is not None:
+            offset, slope, _ = self.recovery.state(self.drift_s())
+            return offset_pose(veh.path, veh.s, offset, slope)
         return veh.path.at(veh.s)
 
     # --- observation ------------------------------------------------------------------------
     def ego_pose(self) -> tuple[float, float, float]:
         """The ego's rear axle and heading: the pose a scene carries."""
-        cx, cy, yaw = self.pose_of(self.ego)
-        c = EGO_REAR_AXLE_TO_CENTER_M
-        return cx - c * math.cos(yaw), cy - c * math.sin(yaw), yaw
+        return rear_axle(self.pose_of(self.ego))
 
     def observe(self, seq: int, vehicle_id: str) -> Scene:
         ex, ey, eyaw = self.ego_pose()
@@ -639,6 +654,18 @@ class Simulator:
         return agents
 
 
+def offset_pose(path: LanePath, s: float, offset: float, slope: float) -> tuple[float, float, float]:
+    """The box centre `offset` left of the path at arc length s, heading along the offset's slope."""
+    x, y, heading = path.at(s)
+    return x - offset * math.sin(heading), y + offset * math.cos(heading), heading + math.atan(slope)
+
+
+def rear_axle(centre: tuple[float, float, float]) -> tuple[float, float, float]:
+    cx, cy, yaw = centre
+    c = EGO_REAR_AXLE_TO_CENTER_M
+    return cx - c * math.cos(yaw), cy - c * math.sin(yaw), yaw
+
+
 def world_to_ego(points: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:
     x, y, yaw = pose
     c, s = math.cos(yaw), math.sin(yaw)
@@ -663,29 +690,52 @@ def generate(
     map_polygons: int = 300,
     warmup_s: float = 5.0,
     ego_before_stop_m: tuple[float, float] | None = None,
+    recovery: Recovery | bool = False,
 ) -> tuple[WorldMap, list[SceneSample]]:
-    """A scene sequence at `rate_hz` with the ego's ground-truth futures."""
+    """A scene sequence at `rate_hz` with the ego's ground-truth futures. `recovery` (True: drawn from
+    the seed) pushes the ego off its lane centre; a frame inside the drift gets the driver's return
+    from there as its future."""
     stride = _stride(rate_hz)
     sim = Simulator(seed, vehicles, pedestrians, map_polygons, ego_before_stop_m)
-    for _ in range(int(warmup_s * SIM_HZ)):
+    push = Recovery.draw(seed) if recovery is True else recovery or None
+    warm = int(warmup_s * SIM_HZ)
+    push_step = int(round((warmup_s + push.start_s) * SIM_HZ)) if push else None
+
+    def advance(step: int) -> None:
+        if push is not None and step == push_step:
+            sim.displace(push)
         sim.step()
+
+    for k in range(warm):
+        advance(k)
     future_stride = int(round(FUTURE_DT * SIM_HZ))
     total = (count - 1) * stride + FUTURE_POINTS * future_stride + 1
-    poses, epochs, scenes = [], [], {}
+    poses, epochs, scenes, arc, paths = [], [], {}, [], []
     for k in range(total):
         if k % stride == 0 and k // stride < count:
-            scenes[k] = (sim.observe(seq=k // stride, vehicle_id=vehicle_id), sim.t)
+            scenes[k] = (sim.observe(seq=k // stride, vehicle_id=vehicle_id), sim.t, sim.drift_s())
         poses.append(sim.ego_pose())
         epochs.append(sim.ego_epoch)
-        sim.step()
+        arc.append(sim.ego.s)
+        paths.append(sim.ego.path)
+        advance(warm + k)
     poses_xy = np.array([p[:2] for p in poses])
     samples = []
-    for k, (scene, t) in scenes.items():
+    for k, (scene, t, drift) in scenes.items():
         end = k + future_stride * FUTURE_POINTS
-        fut = poses_xy[k + future_stride : end + 1 : future_stride]
+        steps = slice(k + future_stride, end + 1, future_stride)
         valid = epochs[end] == epochs[k]  # the ego was not respawned within the 8 s future
+        fut = poses_xy[steps]
+        if push is not None and valid and push.drifting(drift):
+            fut = _returning(paths[k], push, drift, np.array(arc[steps]) - arc[k], arc[steps])
         samples.append(SceneSample(scene, world_to_ego(fut, poses[k]).astype(np.float32), t, valid))
     return sim.map, samples
+
+
+def _returning(path: LanePath, push: Recovery, drift: float, ahead: np.ndarray, arc) -> np.ndarray:
+    """The ego's rear axle along its future arc lengths, had its driver started back from `drift`."""
+    offsets, slopes = push.return_from(drift, ahead)
+    return np.array([rear_axle(offset_pose(path, s, d, m))[:2] for s, d, m in zip(arc, offsets, slopes)])
 
 
 def iter_scenes(
