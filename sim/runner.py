@@ -193,7 +193,7 @@ def plan_scenarios(args, logs: Path | None = None, map_fn: Callable = map) -> li
             for fd in sets:
                 out += [replace(s, planner=planner, reactive=reactive, fd=fd) for s in base]
     if args.sweep:
-        sweep_base = base[: args.sweep]
+        sweep_base = base[:: max(1, len(base) // args.sweep)][: args.sweep]  # as many stop starts as approaches
         for planner in ("runtime", "expert"):
             for latency in SWEEP_LATENCIES_S:
                 out += [replace(s, planner=planner, extra_latency_s=latency) for s in sweep_base]
@@ -225,7 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=0,
         metavar="N",
-        help="the runtime and the expert at +50/+100/+200 ms and with a slow actuator, on the first N",
+        help="the runtime and the expert at +50/+100/+200 ms and with a slow actuator, on N scenarios spread evenly",
     )
     p.add_argument(
         "--clock",

@@ -534,3 +534,29 @@ def test_tiwm_sim_scores_the_runtime_and_the_expert_and_the_vehicle_stops_when_t
     assert len(list((out / "logs").glob("*.pickle"))) >= 3
     refused = tiwm_sim("--planners", "runtime", "--resume", "--runtime-arg=--budget-ms=50")
     assert refused.returncode == 2 and "cannot resume" in refused.stderr
+
+
+def test_the_sweep_spreads_over_stop_starts_and_approaches_alike():
+    """held_out puts its stop starts first; a sweep over the first N would see only those."""
+    import argparse
+
+    from tiwm.sim.runner import SWEEP_LATENCIES_S, plan_scenarios
+    from tiwm.sim.scenario import SEEDS_FROM
+
+    args = argparse.Namespace(
+        scenarios=8,
+        seeds_from=SEEDS_FROM,
+        duration=20.0,
+        modes=["NR"],
+        planners=["runtime"],
+        fd="classic",
+        sweep=4,
+        faults=0,
+    )
+    every_log_valid = lambda fn, scenarios: [True for _ in scenarios]  # noqa: E731  # no world is simulated
+    planned = plan_scenarios(args, map_fn=every_log_valid)
+    for planner in ("runtime", "expert"):
+        for latency in SWEEP_LATENCIES_S:
+            swept = [s for s in planned if s.planner == planner and s.extra_latency_s == latency]
+            assert [s.start for s in swept] == ["stop", "stop", "approach", "approach"]
+        assert len([s for s in planned if s.planner == planner and s.slow_actuator]) == 4
