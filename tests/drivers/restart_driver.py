@@ -81,9 +81,9 @@ def main() -> None:
     while time.monotonic() < restarted + 10 and not any(t > restarted and k == "plan" for t, k, _ in events):
         time.sleep(0.05)
     time.sleep(1.0)
+    final = [v for t, k, v in events if k == "state"][-1:]  # while the stream still plays: it goes STALE after
     pub.send_signal(signal.SIGTERM)
     pub.wait(timeout=20)
-    final = [v for t, k, v in events if k == "state"][-1:]
     rc, rt_out, rt_err = stop(runtime, 30)
     done.set()
     stop(router)
