@@ -96,7 +96,8 @@ def test_view_serves_raster_scene_plan_and_control_to_a_foxglove_client(fp32_bun
         )
         runtime = spawn("tiwm-runtime", "--zenoh", ep, "--model", str(fp32_bundle))
         procs.append(runtime)
-        scenes = spawn("tiwm-scenes", "--zenoh", ep, "--rate", "10", "--count", "60", "--quiet")
+        # 20 s of scenes: under auto the runtime times its engines in a child process before it plans
+        scenes = spawn("tiwm-scenes", "--zenoh", ep, "--rate", "10", "--count", "200", "--quiet")
         procs.append(scenes)
         topics = {
             "/view/raster",
