@@ -77,10 +77,10 @@ def zenoh_session(ep: str, mode: str = "client"):
     return open_session(make_config([ep], mode))
 
 
-def spawn_router(ep: str) -> subprocess.Popen:
+def spawn_router(ep: str, timeout: float = 20.0) -> subprocess.Popen:
     """tiwm-router on `ep`, returned once it accepts connections."""
     proc = spawn("tiwm-router", "--listen", ep)
-    if not wait_for(lambda: listening(ep) or proc.poll() is not None, 20):
+    if not wait_for(lambda: listening(ep) or proc.poll() is not None, timeout):
         raise RuntimeError("tiwm-router did not start listening")
     if proc.poll() is not None:
         raise RuntimeError(f"tiwm-router exited: {proc.communicate()[1]}")

@@ -21,6 +21,7 @@ EP = "tcp/127.0.0.1:7447"
 SCENES = 12  # 2 Hz: four to fill the history, then a plan from each
 SLOW = "0.2"  # replay speed: a scene every 2.5 s; an emulated tick takes seconds, the queue holds the rest
 DRAIN_S = 30.0  # after the stream: the queued scenes' ticks, so that SIGINT finds the loop idle
+ROUTER_START_S = 300.0  # an emulated CPU under a loaded host takes minutes to import zenoh
 
 
 def sh(cmd: str) -> None:
@@ -41,7 +42,7 @@ def make_recording(path: Path) -> None:
 
 def run(bundle: str, out: Path, fd: bool) -> dict:
     name = "fd" if fd else "classic"
-    router = spawn_router(EP)
+    router = spawn_router(EP, ROUTER_START_S)
     capture = open(out / f"{name}.candump", "w")
     dump = subprocess.Popen(["candump", "-L", "vcan0"], stdout=capture)
     mon_log = open(out / f"{name}.canmon.jsonl", "w")
