@@ -124,6 +124,14 @@ def build_parser() -> argparse.ArgumentParser:
         "validity; stop withholds both; stop_plan serves a standstill (docs/safety.md)",
     )
     p.add_argument(
+        "--velocity-smoother",
+        choices=("on", "off"),
+        default="on",
+        help="on (default): the model's path is re-timed from the ego's measured speed within the vehicle "
+        "limits' [smoother], as Autoware's velocity smoother starts from it; off: the model's own timing, "
+        "which the plan check's velocity deviation judges (docs/safety.md)",
+    )
+    p.add_argument(
         "--max-plan-age-ms",
         type=_number(float, 0.0),
         default=1000.0,
@@ -335,6 +343,7 @@ def _open(args, log, parts: Parts) -> Runtime:
         max_scene_age_s=max_age,
         lockstep=args.lockstep,
         invalid_policy=args.invalid_plan,
+        velocity_smoother=args.velocity_smoother == "on",
     )
     supervisor = Supervisor()  # systemd's READY, watchdog and STOPPING where NOTIFY_SOCKET is set
     parts.runtime = Runtime(
@@ -356,7 +365,7 @@ def _open(args, log, parts: Parts) -> Runtime:
         f"{', signature valid' if args.trusted_key else ''}), "
         f"CAN {kw.get('interface', 'configured')} {'FD' if args.fd else 'classic'}, "
         f"budget {_budget_words(args.budget_ms)}, "
-        f"vehicle limits {limits.name!r} ({limits.short_hash})"
+        f"vehicle limits {limits.name!r} ({limits.short_hash}), velocity smoother {args.velocity_smoother}"
     )
     return parts.runtime
 

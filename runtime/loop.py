@@ -38,6 +38,7 @@ from .postprocess import InvalidPlan, filter_plan, forward
 from .records import PlanRecords
 from .ring import TokenRing
 from .seams import MapSource, Outputs, PlanModel, SceneSource, Sender
+from .smoother import retime
 from .state import SERVES_NO_PLAN, Event, next_state
 from .stream import NEW_TIMELINE, LiveStream
 
@@ -72,6 +73,7 @@ class RuntimeConfig:
     keep_records: int = 100_000
     limits: VehicleLimits = field(default_factory=load_limits)
     invalid_policy: str = DEFAULT_POLICY  # what each output does with an INVALID plan (tiwm.runtime.invalid)
+    velocity_smoother: bool = True  # re-time the model's path from the ego's measured speed (tiwm.runtime.smoother)
 
 
 @dataclass(frozen=True)
@@ -296,7 +298,11 @@ class Runtime:
         if planned is None:
             return
         points, replaced = planned
-        failed = self._check(scene, points, sw)
+        motion = self._motion(scene)
+        if motion is not None and self.cfg.velocity_smoother:  # the model's path from the ego's speed
+            points = retime(points, self.spec.trajectory.dt_s, motion.speed, self.cfg.limits)
+        sw.lap("post")
+        failed = self._check(scene, points, motion, sw)
         points, headings = forward(points)  # what goes out: forward only, after the check saw the model's own
         self._emit(scene, points, headings, replaced, failed, arrival_ns, seqs, sw)
 
@@ -395,24 +401,17 @@ class Runtime:
         except Exception as exc:  # ORT failure: count, fault, keep serving
             self._fault("inference_error", f"planner failed: {exc}")
             return None
-        sw.lap("post")
         return planned
 
     def _motion(self, scene: Scene) -> EgoMotion | None:
         """The ego's measured motion: the scene's twist (ROS 2 odometry), else its last two poses on
         this stream when they are at most MOTION_MAX_GAP_S apart; None when neither."""
-        h, ego, last = scene.header, scene.ego, self._last_ego
-        self._last_ego = (h.capture_time_ns, ego)
+        last, self._last_ego = self._last_ego, (scene.header.capture_time_ns, scene.ego)
         if scene.twist is not None:
             return EgoMotion(scene.twist.speed_mps, scene.twist.yaw_rate_rps)
-        if last is None or not 0 < h.capture_time_ns - last[0] <= MOTION_MAX_GAP_S * 1e9:
-            return None
-        dt = (h.capture_time_ns - last[0]) / 1e9
-        dx, dy = ego.x - last[1].x, ego.y - last[1].y
-        turned = (ego.yaw - last[1].yaw + math.pi) % (2 * math.pi) - math.pi
-        return EgoMotion((dx * math.cos(ego.yaw) + dy * math.sin(ego.yaw)) / dt, turned / dt)
+        return None if last is None else pose_motion(last, self._last_ego)
 
-    def _check(self, scene: Scene, points: np.ndarray, sw: Stopwatch) -> list:
+    def _check(self, scene: Scene, points: np.ndarray, motion: EgoMotion | None, sw: Stopwatch) -> list:
         """The plan's physics, and Autoware's validator checks against the ego's motion and the agents
         (a plan that fails is flagged INVALID, never OK; the INVALID policy says what each output does)."""
         h, c = scene.header, self.counters
@@ -431,7 +430,7 @@ class Runtime:
             pose,
             reference,
             self.vehicle,
-            self._motion(scene),
+            motion,
             obstacles,
         )
         for v in failed:
@@ -537,6 +536,15 @@ class Runtime:
         self._on(Event.STOPPED)
         self.publish_status()
         gc.enable()
+
+
+def pose_motion(last: tuple[int, Pose], now: tuple[int, Pose]) -> EgoMotion | None:
+    """The ego's motion from two (capture ns, pose) at most MOTION_MAX_GAP_S apart; None otherwise."""
+    if not 0 < now[0] - last[0] <= MOTION_MAX_GAP_S * 1e9:
+        return None
+    dt, (a, b) = (now[0] - last[0]) / 1e9, (last[1], now[1])
+    turned = (b.yaw - a.yaw + math.pi) % (2 * math.pi) - math.pi
+    return EgoMotion(((b.x - a.x) * math.cos(b.yaw) + (b.y - a.y) * math.sin(b.yaw)) / dt, turned / dt)
 
 
 def reconcile(counters: dict[str, int]) -> list[str]:

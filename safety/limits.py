@@ -84,6 +84,15 @@ class Actuator(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     delay_s: Annotated[float, msgspec.Meta(ge=0, le=2.0)]
 
 
+class Smoother(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The velocity smoother's limits (tiwm.runtime.smoother): how it takes the ego to the plan's speed."""
+
+    accel_mps2: Positive = 1.0
+    decel_mps2: Positive = 2.5
+    engage_mps: NonNegative = 0.25
+    replan_deviation_mps: NonNegative = 1.0  # the model's timing is kept while its start is this close
+
+
 class PlanCheck(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     window_s: Positive
     speed_max_mps: Positive
@@ -119,6 +128,7 @@ class VehicleLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     steering: Steering
     actuator: Actuator
     plan_check: PlanCheck
+    smoother: Smoother = Smoother()  # optional: version 2 files without it keep Autoware's defaults
 
     def curvature_max(self, speed: float) -> float:
         """|curvature| limit at `speed`: the steering lock, or the lateral acceleration v^2 k."""

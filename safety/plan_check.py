@@ -86,6 +86,12 @@ class PlanPose:
     yaw: float
 
 
+def start_speed(points: np.ndarray, dt: float, window_s: float) -> float:
+    """The plan's speed over its first window: the velocity deviation's (kinematics' first speed)."""
+    step = max(1, int(round(window_s / dt)))
+    return float(np.hypot(*points[step - 1])) / (step * dt) if len(points) >= step else 0.0
+
+
 def kinematics(points: np.ndarray, dt: float, window_s: float, min_speed: float = 0.0) -> dict[str, np.ndarray]:
     """Speed, longitudinal acceleration, jerk, lateral acceleration and heading jumps over windows
     of `window_s`. The plan starts at the ego (t = 0, the origin, heading 0); `points` [P, 2] are
@@ -316,8 +322,7 @@ def check_plan(
         d = deviation(pts, pose, previous[0], previous[1], dt, limits.deviation_horizon_s)
         if d > limits.deviation_max_m:
             out.append(Violation("deviation", d, limits.deviation_max_m))
-    start_speed = float(k["speed"][0]) if len(k["speed"]) else 0.0
-    out += validator_checks(pts, dt, limits, vehicle, motion, start_speed)
+    out += validator_checks(pts, dt, limits, vehicle, motion, start_speed(pts, dt, limits.window_s))
     if pose is not None and obstacles and vehicle is not None and limits.collision_horizon_s > 0:
         hit_s = collision(pts, dt, pose, obstacles, vehicle, limits.collision_margin_m, limits.collision_horizon_s)
         if math.isfinite(hit_s):

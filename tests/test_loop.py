@@ -96,7 +96,7 @@ class FakeMaps:
         return self.map if key == (self.map.map_id, self.map.map_version) else None
 
 
-def _rig(trajectory: np.ndarray):
+def _rig(trajectory: np.ndarray, **config):
     # an empty town: the fake model's plan runs straight whatever the road, and would meet its agents
     world, gen = iter_scenes(seed=2, rate_hz=10, vehicles=0, pedestrians=0, base_time_ns=time.time_ns())
     scenes, sender, publish, heartbeat = FakeScenes(), FakeSender(), FakePublish(), Heartbeat()
@@ -104,7 +104,7 @@ def _rig(trajectory: np.ndarray):
         FakeModel(trajectory),
         sender,
         Protocol(False),
-        RuntimeConfig(vehicle="ego", budget_ms=1e6, freeze_gc=False),  # lateness has tests of its own
+        RuntimeConfig(vehicle="ego", budget_ms=1e6, freeze_gc=False, **config),  # lateness has tests of its own
         scenes=scenes,
         publish=publish,
         maps=FakeMaps(world),
@@ -144,7 +144,8 @@ def test_warms_up_then_plans_every_scene_once():
 
 
 def test_a_plan_that_fails_the_plan_check_goes_out_flagged_invalid():
-    rt, sender, publish, _, feed = _rig(_straight(60.0))  # 60 m/s, 480 m in 8 s: beyond the plan check's 45, 300
+    # 60 m/s, 480 m in 8 s: beyond the plan check's 45, 300; the model's own timing (no smoother)
+    rt, sender, publish, _, feed = _rig(_straight(60.0), velocity_smoother=False)
     feed(20)
     assert [p.status for p, _ in sender.plans] == [Status.INVALID] * 5 and rt.counters.invalid == 5
     # and the validator's: 6 m between points, and from the second plan on (the ego's speed from its
@@ -153,6 +154,21 @@ def test_a_plan_that_fails_the_plan_check_goes_out_flagged_invalid():
     assert rt.counters.plan_check == want and rt.state == State.DEGRADED
     assert publish.plans[0].failed_checks == ["range 480 > 300", "speed 60 > 45", "interval 6 > 5"]
     assert publish.plans[1].failed_checks[3:] == ["velocity_deviation 54.3 > 3", "longitudinal_deviation 5.43 > 1"]
+
+
+def test_the_velocity_smoother_starts_each_plan_at_the_egos_speed():
+    """The same 60 m/s model, smoothed (the default): from the second plan on, the ego's speed from its
+    last two poses starts each plan, which then accelerates at [smoother]'s limit along the model's path.
+    The first plan has no measured speed yet: the model's own timing, flagged INVALID."""
+    rt, sender, publish, _, feed = _rig(_straight(60.0))
+    feed(20)
+    assert [p.status for p, _ in sender.plans] == [Status.INVALID] + [Status.OK] * 4
+    assert rt.counters.plan_check == {"range": 1, "speed": 1, "interval": 1}
+    accel = load_limits().smoother.accel_mps2
+    for plan, _ in sender.plans[1:]:
+        pts = np.asarray(plan.points, np.float64)
+        step = np.linalg.norm(np.diff(np.vstack([[0.0, 0.0], pts]), axis=0), axis=1) / 0.1
+        assert 5.0 < step[0] < 12.0 and np.diff(step).max() <= accel * 0.1 + 0.02  # the world's ego speed, then 1 m/s^2
 
 
 def test_a_nan_plan_is_a_fault_and_withdraws_the_control_target():

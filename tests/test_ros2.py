@@ -230,13 +230,15 @@ def test_an_rmw_zenoh_peer_drives_the_runtime_and_gets_a_trajectory_matching_the
 
 @pytest.mark.system
 @pytest.mark.parametrize("speed", [0.0, 5.0])
-def test_a_plan_that_ignores_the_egos_speed_never_reaches_autoware(fp32_bundle, tmp_path, speed):
-    """The ego standing, or at 5 m/s, on the curve. Every Trajectory Autoware receives passes every
-    validator check and starts at the ego's speed; a plan that does not start there is withheld, and
-    the velocity deviation check is what withheld it. (The demo model v3 plans about 8.4 m/s whatever
-    the ego's speed, so here it gets none through: the demo model v4's issue.)"""
+def test_the_ego_standing_or_at_speed_gets_plans_that_start_at_its_speed(fp32_bundle, tmp_path, speed):
+    """The ego standing, or at 5 m/s, on the curve. The demo model plans about 8.4 m/s whatever the
+    ego's speed; the velocity smoother (on by default) drives its path from the odometry's speed, so
+    every plan reaches Autoware, passes every validator check and starts at the ego's speed (a standing
+    ego: the engage speed plus one step of [smoother]'s acceleration). Without the smoother the velocity
+    deviation withholds them all (test_loop, test_safety)."""
     pytest.importorskip("zenoh_ros2_sdk")
     from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
+    from tiwm.safety.limits import load_limits
 
     why = namespace_unavailable()
     if why:
@@ -247,10 +249,11 @@ def test_a_plan_that_ignores_the_egos_speed_never_reaches_autoware(fp32_bundle, 
     r = json.loads((tmp_path / "autoware.json").read_text())
     c, fired = r["runtime"]["counters"], r["runtime"]["plan_check"]
     assert r["runtime"]["rc"] == 0 and c["planned"] >= 40
+    assert c["plans_invalid"] == 0 and fired == {} and r["sdk_trajectories"] >= c["planned"]
     assert [v["failed"] for v in r["validated"]] == [[] for _ in r["validated"]]
-    assert all(abs(v["first_speed_mps"] - speed) <= 3.0 for v in r["validated"])
-    assert r["sdk_trajectories"] >= c["planned"] - c["plans_invalid"]  # every valid plan (last_valid may repeat one)
-    assert fired.get("velocity_deviation", 0) == c["plans_invalid"]  # each withheld plan: its start speed
+    sm = load_limits().smoother
+    start = max(speed, sm.engage_mps) + sm.accel_mps2 * 0.1  # the first point's speed, one step on
+    assert all(abs(v["first_speed_mps"] - start) <= 0.1 for v in r["validated"])
 
 
 @pytest.mark.system
@@ -287,5 +290,5 @@ def test_a_ros2_mcap_bag_of_autoware_messages_replays_into_the_runtime(fp32_bund
     r = json.loads((tmp_path / "autoware.json").read_text())
     assert r["bag"]["messages"] >= 150 and {t for t in r["bag"]["topics"]} >= {T.ODOMETRY, T.PREDICTED_OBJECTS, T.ROUTE}
     c = r["runtime"]["counters"]
-    assert r["runtime"]["rc"] == 0 and c["ros2_scenes"] >= 60 and c["planned"] >= 40
+    assert r["runtime"]["rc"] == 0 and c["ros2_scenes"] >= 60 and c["planned"] >= 40, (r["runtime"], r["bag"])
     assert len(r["matched"]) >= 40 and max(m["max_error_m"] for m in r["matched"]) <= 0.011

@@ -16,8 +16,11 @@ from tiwm.io.can.protocol import Protocol
 from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
 from tiwm.io.scene.raster import Rasterizer
 from tiwm.io.scene.schema import decode_scene
-from tiwm.runtime.postprocess import postprocess
+from tiwm.runtime.loop import pose_motion
+from tiwm.runtime.postprocess import filter_plan, forward
+from tiwm.runtime.smoother import retime
 from tiwm.runtime.stream import CONFIRM_SCENES
+from tiwm.safety.limits import load_limits
 from tiwm.world.synthetic import iter_scenes
 
 pytestmark = pytest.mark.system  # real processes, sessions and buses
@@ -44,7 +47,7 @@ def e2e(fp32_bundle, tmp_path_factory):
     return data
 
 
-def _offline_plans(bundle_dir, scenes, seed):
+def _offline_plans(bundle_dir, scenes, seed, first):
     """The same plans computed here: rasterize, encode each frame, plan over the strided history."""
     bundle = load_bundle(bundle_dir)
     enc = ort.InferenceSession(str(bundle.path("encoder")), providers=["CPUExecutionProvider"])
@@ -53,11 +56,16 @@ def _offline_plans(bundle_dir, scenes, seed):
     rz = Rasterizer(bundle.spec)
     rz.set_map(world.to_message())
     tokens = [enc.run(None, {"bev": rz.rasterize(s)[None]})[0][0] for s in scenes]
-    out = {}
+    out, limits = {}, load_limits()
     for k in range(15, len(scenes)):
         hist = np.stack([tokens[k - o] for o in HISTORY_OFFSETS])[None]
-        traj = plan.run(None, {"tokens": hist})[0][0]
-        out[scenes[k].header.seq] = Protocol().quantize(postprocess(traj)[0])
+        traj, _ = filter_plan(plan.run(None, {"tokens": hist})[0][0])
+        # from the stream's second plan on, the ego's speed from the last two poses starts the path (the smoother)
+        now, last = scenes[k], scenes[k - 1]
+        motion = pose_motion((last.header.capture_time_ns, last.ego), (now.header.capture_time_ns, now.ego))
+        if k > first and motion is not None:
+            traj = retime(traj, 0.1, motion.speed, limits)
+        out[now.header.seq] = Protocol().quantize(forward(traj)[0])
     return out
 
 
@@ -85,7 +93,7 @@ def test_plan_points_equal_offline_inference(e2e, fp32_bundle):
     i = 0
     for (count, seed), first, a, b in zip(STREAMS, FIRST_PLANNED, marks, marks[1:]):
         scenes = [decode_scene(bytes.fromhex(h)) for h in e2e["scenes"][a:b]]
-        offline = _offline_plans(fp32_bundle, scenes, seed)
+        offline = _offline_plans(fp32_bundle, scenes, seed, first)
         for _ in range(count - first):
             p = plans[i]
             i += 1

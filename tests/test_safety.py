@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 from tiwm.io.can.protocol import Protocol
 from tiwm.io.can.receiver import PlanReceiver
 from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
+from tiwm.runtime.smoother import retime
 from tiwm.safety.control import control_target
 from tiwm.safety.gate import CHECK_GAP_CYCLES, ControlChecker, ControlCommand, command_gate, violations
 from tiwm.safety.limits import LimitsError, load_limits
@@ -136,6 +137,43 @@ WITH_COLLISION = msgspec.structs.replace(LIMITS.plan_check, collision_horizon_s=
 
 def _checks(points, **kw) -> list[str]:
     return [x.check for x in check_plan(points, 0.1, WITH_COLLISION, vehicle=VEHICLE, **kw)]
+
+
+def _speeds(points: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(np.diff(np.vstack([[0.0, 0.0], points]), axis=0), axis=1) / 0.1
+
+
+def test_the_velocity_smoother_drives_the_models_path_from_the_egos_speed():
+    """As Autoware's velocity smoother: the model's path re-timed from the ego's measured speed within
+    [smoother]. The issue's 8.45 m/s plan from a standing ego and from 5 m/s then passes every check; at
+    the model's own speed it is the model's plan; a slower plan is met braking no harder than
+    [longitudinal] allows; a stop too short for the ego's speed stays one the check refuses (the ego
+    holds at the path's end); a plan that starts near the ego's speed, a standing plan's centimetres of
+    noise included, is the model's own."""
+    sm = LIMITS.smoother
+    cruise = _drive(np.full(80, 8.45))
+    for v in (0.0, 5.0):
+        assert _checks(cruise, motion=EgoMotion(v)) == ["velocity_deviation"]
+        out = retime(cruise, 0.1, v, LIMITS)
+        speed = _speeds(out)
+        assert abs(speed[0] - max(v, sm.engage_mps)) <= sm.accel_mps2 * 0.1 + 1e-9
+        assert -1e-9 <= np.diff(speed).min() and np.diff(speed).max() <= sm.accel_mps2 * 0.1 + 1e-9
+        assert np.allclose(out[:, 1], 0.0) and out[-1, 0] < cruise[-1, 0]  # the model's path, not past its end
+        assert _checks(out, motion=EgoMotion(v)) == []
+    assert np.allclose(retime(cruise, 0.1, 8.45, LIMITS), cruise, atol=1e-9)
+    faster = retime(cruise, 0.1, 12.0, LIMITS)  # covers the path sooner: it goes on straight at the last speed
+    braking = -np.diff(_speeds(faster)) / 0.1
+    assert braking.max() <= LIMITS.longitudinal.at(8.45)[1] + 1e-6 and faster[-1, 0] > cruise[-1, 0]
+    assert np.allclose(_speeds(faster)[-20:], 8.45)
+    stop = _drive(np.concatenate([np.linspace(7.8, 0.0, 40), np.zeros(40)]))  # 2 m/s^2 to a stop at 16 m
+    slowed = retime(stop, 0.1, 6.0, LIMITS)
+    assert np.allclose(slowed[-1], stop[-1]) and _checks(slowed, motion=EgoMotion(6.0)) == []
+    too_short = retime(stop, 0.1, 14.0, LIMITS)  # 24 m to stop at 4.1 m/s^2: the ego holds at 16 m
+    assert np.allclose(too_short[-1], stop[-1]) and "decel" in _checks(too_short, motion=EgoMotion(14.0))
+    rng = np.random.default_rng(0)
+    jitter = rng.normal(0.0, 0.01, (80, 2))  # a standing plan: 1 cm of noise, about 0.14 m/s per step
+    assert retime(jitter, 0.1, 0.0, LIMITS) is jitter  # within replan_deviation_mps: the model's own
+    assert retime(cruise, 0.1, 8.45 - 0.9 * sm.replan_deviation_mps, LIMITS) is cruise
 
 
 def test_autoware_validator_checks_find_what_a_controller_cannot_follow():

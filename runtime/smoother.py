@@ -1,0 +1,71 @@
+"""The velocity smoother: the model's path, driven from the ego's measured speed.
+
+The model sees rasters only, with no ego status (the paper's design), so its plan starts at the speed
+it believes in: the demo model v3 plans about 8.4 m/s whatever the ego does. Autoware's planning
+pipeline has the same gap between a planner and a controller, and closes it the same way: where the
+plan's speed is off the ego's, its velocity smoother takes the ego's current speed as the profile's
+initial state (an engage speed from standstill) and re-times the path within acceleration limits.
+Here the limits are the vehicle limits' [smoother], with no harder braking than [longitudinal]
+allows. The path's geometry stays the model's, and so does its speed wherever the limits let the ego
+reach it. A plan the ego cannot follow (a stop shorter than the braking allows) stays one: its
+points hold at the path's end and the plan check judges the stop. A plan that still moves at its end
+goes on straight at its last speed, for an ego that covers its path sooner than the model did."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from tiwm.safety.limits import VehicleLimits
+from tiwm.safety.plan_check import start_speed
+
+
+def profile(steps: np.ndarray, wanted: np.ndarray, speed: float, limits: VehicleLimits) -> np.ndarray:
+    """The speed at each vertex of a path of `steps` (metres): `wanted` there where the limits allow,
+    starting at the ego's `speed`, or at the engage speed where a standing ego's plan moves off."""
+    sm = limits.smoother
+    want = list(map(float, wanted))
+    for i in range(len(steps) - 1, -1, -1):  # backward: every slowdown the plan asks for is reachable
+        want[i] = min(want[i], math.sqrt(want[i + 1] ** 2 + 2.0 * sm.decel_mps2 * steps[i]))
+    v = [sm.engage_mps if speed < sm.engage_mps <= want[0] else speed]
+    for i, ds in enumerate(steps.tolist()):  # forward: from the ego's speed, within the limits
+        reach = v[-1] ** 2 + 2.0 * sm.accel_mps2 * ds
+        # a harder stop than planned stops is the model's to ask, up to what the automation may command
+        floor = max(v[-1] ** 2 - 2.0 * limits.longitudinal.at(v[-1])[1] * ds, 0.0)
+        v.append(min(max(want[i + 1], math.sqrt(floor)), math.sqrt(reach)))
+    return np.array(v)
+
+
+def retime(points: np.ndarray, dt: float, speed: float, limits: VehicleLimits) -> np.ndarray:
+    """The plan's points (ego frame, one every `dt` from `dt` on) re-timed along the same path from the
+    ego's speed: where the ego is at each of those times under the smoothed profile. A plan that starts
+    within `replan_deviation_mps` of the ego's speed is the model's own (near standstill, its
+    centimetres of noise are no speed to drive at)."""
+    speed = max(speed, 0.0)
+    if abs(start_speed(points, dt, limits.plan_check.window_s) - speed) <= limits.smoother.replan_deviation_mps:
+        return points
+    path = np.vstack([[0.0, 0.0], np.asarray(points, np.float64)])
+    steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    wanted = np.concatenate([steps[:1], steps]) / dt  # the model's own speed at each vertex
+    if steps[-1] > 0:  # the straight tail at the last speed: as long as the whole horizon at it
+        tail = path[-1] + (path[-1] - path[-2]) * len(points)
+        path, steps, wanted = (
+            np.vstack([path, tail]),
+            np.append(steps, steps[-1] * len(points)),
+            np.append(wanted, wanted[-1]),
+        )
+    v = profile(steps, wanted, speed, limits)
+    moving = v[:-1] + v[1:]
+    seconds = np.divide(2.0 * steps, moving, out=np.full_like(steps, np.inf), where=moving > 1e-9)
+    seconds[steps == 0.0] = 0.0
+    arrive = np.concatenate([[0.0], np.cumsum(seconds)])  # the time at each vertex
+    t = np.arange(1, len(points) + 1) * dt
+    seg = np.clip(np.searchsorted(arrive, t, side="right") - 1, 0, len(steps) - 1)
+    tau = np.minimum(t - arrive[seg], np.where(np.isfinite(seconds[seg]), seconds[seg], 0.0))
+    accel = np.divide(v[seg + 1] ** 2 - v[seg] ** 2, 2.0 * steps[seg], out=np.zeros_like(tau), where=steps[seg] > 0)
+    along = np.minimum(v[seg] * tau + 0.5 * accel * tau**2, steps[seg])
+    share = np.divide(along, steps[seg], out=np.zeros_like(along), where=steps[seg] > 0)
+    out = path[seg] + (path[seg + 1] - path[seg]) * share[:, None]
+    out[t >= arrive[-1]] = path[-1]  # beyond the path's end the ego holds there
+    return out.astype(points.dtype, copy=False)
