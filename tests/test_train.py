@@ -240,3 +240,66 @@ def test_the_step_speedups_change_how_fast_not_what():
         nchw = windows_forward(model, batches[0][0], 4)
         nhwc = windows_forward(model.to(memory_format=torch.channels_last), batches[0][0], 4)
     assert torch.allclose(nchw, nhwc, atol=1e-4)
+
+
+def _visited_run(run, seed: int, drift_m_per_s: float = 0.5, slow: float = 0.8):
+    """A closed-loop run as tiwm-sim keeps it, of a policy that drifts left of the expert's log from the
+    take-over on (up to 1 m) at a fraction of its speed: result.json's scenario and history.npz's rows."""
+    import numpy as np
+
+    from tiwm.sim.scenario import ExpertLog, Scenario
+
+    sc = Scenario(seed, start="approach", duration_s=6.0)
+    log = ExpertLog.record(sc).ego[: sc.steps]
+    t = np.arange(sc.steps) / 20.0
+    left = np.clip((t - sc.lead_in_s) * drift_m_per_s, 0.0, 1.0)
+    rows = np.zeros((sc.steps, 10))
+    rows[:, 0], rows[:, 3] = t, log[:, 2]
+    rows[:, 1] = log[:, 0] - left * np.sin(log[:, 2])
+    rows[:, 2] = log[:, 1] + left * np.cos(log[:, 2])
+    rows[:, 4] = np.where(t >= sc.lead_in_s, slow, 1.0) * log[:, 3]
+    run.mkdir(parents=True)
+    (run / "result.json").write_text(json.dumps({"scenario": sc.to_dict()}))
+    np.savez(run / "history.npz", rows=rows)
+    return sc, rows
+
+
+def test_visited_states_are_labelled_by_the_rule_driver_from_where_the_policy_left_the_ego(tmp_path):
+    """DAgger's data: each frame drawn with the ego where the policy had it, labelled with the rule
+    driver's 8 s from that pose and speed (not the log's future from the log's pose), which steers back
+    to the lane centre; runs on seeds other sets use are refused."""
+    import numpy as np
+
+    from tiwm.io.bundle.spec import preset
+    from tiwm.train.visited import VISITED_SEEDS_FROM, VisitedError, runs_in, visited_sequences
+    from tiwm.world.synthetic import EGO_REAR_AXLE_TO_CENTER_M as C
+
+    sc, rows = _visited_run(tmp_path / "out" / "run", VISITED_SEEDS_FROM + 2)  # 33 m short of its stop line
+    seqs = visited_sequences(preset("tiwm"), runs_in(tmp_path / "out"), 8)
+    assert seqs.frames.shape[:2] == (1, 8) and seqs.frames.dtype == np.uint8 and seqs.seeds == [sc.seed]
+    assert seqs.valid.all()
+    path = sc.world().ego.path  # the ego's route
+    for j in range(4, 8):  # the frames after the take-over: the ego left of the log, slower
+        step = sc.engage_step + (j - 3) * 10
+        x, y, yaw, v = rows[step, 1:5]
+        assert np.allclose(seqs.poses[0, j, 1:], (x, y, yaw))
+        fut = seqs.futures[0, j]
+        assert np.hypot(*fut[0]) < v * 0.1 + 0.2  # it starts where the ego is ...
+        assert abs(np.hypot(*fut[4]) / 0.5 - v) < 1.0  # ... at its speed
+        c, s = np.cos(yaw), np.sin(yaw)
+        wx, wy = x + c * fut[:, 0] - s * fut[:, 1], y + s * fut[:, 0] + c * fut[:, 1]
+        end = path.at(path.project(wx[-1], wy[-1])[0])[2]  # back in lane: its heading is the lane's
+        centres = [(x + C * c, y + C * s), (wx[-1] + C * np.cos(end), wy[-1] + C * np.sin(end))]  # box centres
+        off = [abs(path.project(px, py)[1]) for px, py in centres]
+        assert off[0] > 0.2 and off[1] < 0.1  # and goes back to the lane centre
+    res = _train(
+        tmp_path / "t", tmp_path / "cache", "--steps", "1", "--threads", "1", "--visited", str(tmp_path / "out")
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    data = torch.load(tmp_path / "t" / "last.pt", weights_only=True)["meta"]["training"]["data"]
+    assert f"the states the runtime visited in the closed-loop runs of {tmp_path / 'out'}" in data
+    _visited_run(tmp_path / "held" / "run", 6_000_001)
+    with pytest.raises(VisitedError, match="not a visited-states seed"):
+        visited_sequences(preset("tiwm"), runs_in(tmp_path / "held"), 8)
+    with pytest.raises(VisitedError, match="no closed-loop runs"):
+        runs_in(tmp_path / "nothing")

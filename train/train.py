@@ -191,6 +191,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="extra training sequences whose ego is pushed off its lane centre and in speed, each frame of the "
         "drift labelled with its driver's return (world.recovery)",
     )
+    p.add_argument(
+        "--visited",
+        type=Path,
+        action="append",
+        default=[],
+        help="a tiwm-sim --out of the runtime's non-reactive runs on seeds from 9,000,000: the states it "
+        "visited, each labelled with the world's rule driver from there (DAgger; train.visited); repeatable",
+    )
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--batch", type=int, default=2, help="sequences per step (each gives 13 windows)")
     p.add_argument("--lr", type=float, default=5e-4)
@@ -301,6 +309,18 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
             data.seeds + extra.seeds,
         )
         del extra
+    for out in args.visited:
+        from .visited import runs_in, visited_sequences
+
+        runs = runs_in(out)
+        with Progress(total=len(runs), desc=f"labelling the states visited in {out}") as bar:
+            extra = visited_sequences(spec, runs, SEQ_LEN, progress=bar.update)
+        data = RasterSequences(
+            np.concatenate([data.frames, extra.frames]),
+            np.concatenate([data.futures, extra.futures]),
+            np.concatenate([data.valid, extra.valid]),
+            data.seeds + extra.seeds,
+        )
     val = load_or_make(spec, list(range(VAL_SEEDS_FROM, VAL_SEEDS_FROM + args.val_scenes)), SEQ_LEN, args.cache, "val")
     f = spec.history.frames
     shard = np.arange(rank, len(data.frames), world)
@@ -367,6 +387,8 @@ def _data_description(args) -> str:
             f"; and seeds {RECOVERY_SEEDS_FROM}..{RECOVERY_SEEDS_FROM + args.recovery_scenes - 1} with the ego pushed "
             "off its lane centre and in speed, labelled with its driver's return"
         )
+    for out in args.visited:
+        text += f"; and the states the runtime visited in the closed-loop runs of {out}, labelled by the rule driver"
     return text
 
 

@@ -580,6 +580,25 @@ class Simulator:
         self.recovery, self._drift_from_s = recovery, self.ego.s
         self.ego.v = max(0.0, self.ego.v + recovery.speed_mps)
 
+    def take_over(self, x: float, y: float, yaw: float, speed: float, return_m: float) -> None:
+        """Hand the ego back to its rule driver at a state another driver left it in (its rear axle's
+        pose and speed): along its route from the projection there, at that speed, its stop line still
+        ahead of it if its front is; and steered back to the lane centre over `return_m` from the
+        offset and heading error it has there (world.recovery's return). Labels the states a policy
+        visits (DAgger)."""
+        ego, c = self.ego, EGO_REAR_AXLE_TO_CENTER_M
+        cx, cy = x + c * math.cos(yaw), y + c * math.sin(yaw)
+        ego.s, offset = ego.path.project(cx, cy, ego.s)
+        ego.v, self.external_ego = max(0.0, speed), None
+        front_to_line = ego.path.stop_s - (ego.s + ego.length / 2)
+        if ego.state == "wait" and front_to_line > 1.5 or ego.state in ("cross", "free") and front_to_line > 0.5:
+            ego.state = "approach"  # short of where it stops: it drives up to its line and stops there
+        elif ego.state in ("approach", "wait") and front_to_line < -0.5:
+            ego.state = "cross"  # past its line: it goes on
+        error = (yaw - ego.path.at(ego.s)[2] + math.pi) % (2 * math.pi) - math.pi
+        self.recovery = Recovery(offset, error, 0.0, 0.0, 1e-3, return_m)  # a 1 mm push, already past its peak
+        self._drift_from_s = ego.s - 2e-3
+
     def drift_s(self) -> float:
         """The arc length the ego has travelled since its push began (0 where it was not pushed)."""
         return self.ego.s - self._drift_from_s if self.recovery is not None else 0.0
