@@ -289,6 +289,7 @@ class Runtime:
         scene = self._admit(payload, arrival_ns / 1e9, arrival_wall_ns, source)
         if scene is None or not self._time(scene.header):
             return
+        motion = self._motion(scene)  # every scene's pose counts, so the first plan has the ego's speed too
         sw.lap("decode")
         found = self._encode(scene, sw)
         if found is None:
@@ -298,7 +299,6 @@ class Runtime:
         if planned is None:
             return
         points, replaced = planned
-        motion = self._motion(scene)
         if motion is not None and self.cfg.velocity_smoother:  # the model's path from the ego's speed
             points = retime(points, self.spec.trajectory.dt_s, motion.speed, self.cfg.limits)
         sw.lap("post")

@@ -148,24 +148,23 @@ def test_a_plan_that_fails_the_plan_check_goes_out_flagged_invalid():
     rt, sender, publish, _, feed = _rig(_straight(60.0), velocity_smoother=False)
     feed(20)
     assert [p.status for p, _ in sender.plans] == [Status.INVALID] * 5 and rt.counters.invalid == 5
-    # and the validator's: 6 m between points, and from the second plan on (the ego's speed from its
-    # last two poses) a start 54 m/s faster than the ego, 5.4 m ahead of where its speed takes it
-    want = {"range": 5, "speed": 5, "interval": 5, "velocity_deviation": 4, "longitudinal_deviation": 4}
+    # and the validator's: 6 m between points, and (the ego's speed from its last two poses, the first
+    # plan's included) a start 54 m/s faster than the ego, 5.4 m ahead of where its speed takes it
+    want = {"range": 5, "speed": 5, "interval": 5, "velocity_deviation": 5, "longitudinal_deviation": 5}
     assert rt.counters.plan_check == want and rt.state == State.DEGRADED
-    assert publish.plans[0].failed_checks == ["range 480 > 300", "speed 60 > 45", "interval 6 > 5"]
+    assert publish.plans[0].failed_checks[:3] == ["range 480 > 300", "speed 60 > 45", "interval 6 > 5"]
     assert publish.plans[1].failed_checks[3:] == ["velocity_deviation 54.3 > 3", "longitudinal_deviation 5.43 > 1"]
 
 
 def test_the_velocity_smoother_starts_each_plan_at_the_egos_speed():
-    """The same 60 m/s model, smoothed (the default): from the second plan on, the ego's speed from its
-    last two poses starts each plan, which then accelerates at [smoother]'s limit along the model's path.
-    The first plan has no measured speed yet: the model's own timing, flagged INVALID."""
+    """The same 60 m/s model, smoothed (the default): the ego's speed from its last two poses (the
+    warm-up's scenes count, so the first plan has it too) starts each plan, which then accelerates at
+    [smoother]'s limit along the model's path."""
     rt, sender, publish, _, feed = _rig(_straight(60.0))
     feed(20)
-    assert [p.status for p, _ in sender.plans] == [Status.INVALID] + [Status.OK] * 4
-    assert rt.counters.plan_check == {"range": 1, "speed": 1, "interval": 1}
+    assert [p.status for p, _ in sender.plans] == [Status.OK] * 5 and rt.counters.plan_check == {}
     accel = load_limits().smoother.accel_mps2
-    for plan, _ in sender.plans[1:]:
+    for plan, _ in sender.plans:
         pts = np.asarray(plan.points, np.float64)
         step = np.linalg.norm(np.diff(np.vstack([[0.0, 0.0], pts]), axis=0), axis=1) / 0.1
         assert 5.0 < step[0] < 12.0 and np.diff(step).max() <= accel * 0.1 + 0.02  # the world's ego speed, then 1 m/s^2

@@ -47,7 +47,7 @@ def e2e(fp32_bundle, tmp_path_factory):
     return data
 
 
-def _offline_plans(bundle_dir, scenes, seed, first):
+def _offline_plans(bundle_dir, scenes, seed):
     """The same plans computed here: rasterize, encode each frame, plan over the strided history."""
     bundle = load_bundle(bundle_dir)
     enc = ort.InferenceSession(str(bundle.path("encoder")), providers=["CPUExecutionProvider"])
@@ -60,10 +60,10 @@ def _offline_plans(bundle_dir, scenes, seed, first):
     for k in range(15, len(scenes)):
         hist = np.stack([tokens[k - o] for o in HISTORY_OFFSETS])[None]
         traj, _ = filter_plan(plan.run(None, {"tokens": hist})[0][0])
-        # from the stream's second plan on, the ego's speed from the last two poses starts the path (the smoother)
+        # the ego's speed from the last two poses starts the path where the plan is off it (the smoother)
         now, last = scenes[k], scenes[k - 1]
         motion = pose_motion((last.header.capture_time_ns, last.ego), (now.header.capture_time_ns, now.ego))
-        if k > first and motion is not None:
+        if motion is not None:
             traj = retime(traj, 0.1, motion.speed, limits)
         out[now.header.seq] = Protocol().quantize(forward(traj)[0])
     return out
@@ -93,7 +93,7 @@ def test_plan_points_equal_offline_inference(e2e, fp32_bundle):
     i = 0
     for (count, seed), first, a, b in zip(STREAMS, FIRST_PLANNED, marks, marks[1:]):
         scenes = [decode_scene(bytes.fromhex(h)) for h in e2e["scenes"][a:b]]
-        offline = _offline_plans(fp32_bundle, scenes, seed, first)
+        offline = _offline_plans(fp32_bundle, scenes, seed)
         for _ in range(count - first):
             p = plans[i]
             i += 1
