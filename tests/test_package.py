@@ -77,7 +77,7 @@ ARROWS = {
     "demo": {"errors", "io"},
     "calibration": {"errors", "io", "world"},
     "export": {"errors", "io", "engine", "world", "calibration"},
-    "train": {"errors", "io", "engine", "world", "safety", "export"},
+    "train": {"errors", "io", "engine", "world", "safety", "export", "sim"},  # sim: the visited states (DAgger)
     "bench": {"errors", "io", "world", "export", "calibration"},
 }
 
