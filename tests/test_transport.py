@@ -141,7 +141,7 @@ def test_cli_router_and_scenes_deliver_20_scenes_and_the_map():
             assert rc == 0 and "20 scenes published" in out, err
             sub.close()
     finally:
-        rc, _, err = stop(router)
+        rc, _, err = stop(router, 30)  # its links close on SIGTERM; under load that took over 10 s once in CI
         assert rc == 0, err
 
 
