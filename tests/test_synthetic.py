@@ -212,6 +212,6 @@ def test_a_pushed_ego_drifts_off_its_lane_and_each_drift_frame_is_labelled_with_
 
 
 def _centre(ego) -> tuple[float, float]:
-    from tiwm.world.synthetic import EGO_REAR_AXLE_TO_CENTER_M as C
+    from tiwm.world.synthetic import box_centre
 
-    return ego.x + C * math.cos(ego.yaw), ego.y + C * math.sin(ego.yaw)
+    return box_centre((ego.x, ego.y, ego.yaw))[:2]

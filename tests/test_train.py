@@ -272,7 +272,7 @@ def test_visited_states_are_labelled_by_the_rule_driver_from_where_the_policy_le
 
     from tiwm.io.bundle.spec import preset
     from tiwm.train.visited import VISITED_SEEDS_FROM, VisitedError, runs_in, visited_sequences
-    from tiwm.world.synthetic import EGO_REAR_AXLE_TO_CENTER_M as C
+    from tiwm.world.synthetic import box_centre
 
     sc, rows = _visited_run(tmp_path / "out" / "run", VISITED_SEEDS_FROM + 2)  # 33 m short of its stop line
     seqs = visited_sequences(preset("tiwm"), runs_in(tmp_path / "out"), 8)
@@ -289,8 +289,8 @@ def test_visited_states_are_labelled_by_the_rule_driver_from_where_the_policy_le
         c, s = np.cos(yaw), np.sin(yaw)
         wx, wy = x + c * fut[:, 0] - s * fut[:, 1], y + s * fut[:, 0] + c * fut[:, 1]
         end = path.at(path.project(wx[-1], wy[-1])[0])[2]  # back in lane: its heading is the lane's
-        centres = [(x + C * c, y + C * s), (wx[-1] + C * np.cos(end), wy[-1] + C * np.sin(end))]  # box centres
-        off = [abs(path.project(px, py)[1]) for px, py in centres]
+        centres = [box_centre((x, y, yaw)), box_centre((wx[-1], wy[-1], end))]
+        off = [abs(path.project(px, py)[1]) for px, py, _ in centres]
         assert off[0] > 0.2 and off[1] < 0.1  # and goes back to the lane centre
     res = _train(
         tmp_path / "t", tmp_path / "cache", "--steps", "1", "--threads", "1", "--visited", str(tmp_path / "out")

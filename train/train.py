@@ -301,26 +301,15 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
     for count, first, desc, world_args in extras:
         if not count:
             continue
-        extra = load_or_make(spec, list(range(first, first + count)), SEQ_LEN, args.cache, desc, **world_args)
-        data = RasterSequences(
-            np.concatenate([data.frames, extra.frames]),
-            np.concatenate([data.futures, extra.futures]),
-            np.concatenate([data.valid, extra.valid]),
-            data.seeds + extra.seeds,
+        data = _joined(
+            data, load_or_make(spec, list(range(first, first + count)), SEQ_LEN, args.cache, desc, **world_args)
         )
-        del extra
     for out in args.visited:
         from .visited import runs_in, visited_sequences
 
         runs = runs_in(out)
         with Progress(total=len(runs), desc=f"labelling the states visited in {out}") as bar:
-            extra = visited_sequences(spec, runs, SEQ_LEN, progress=bar.update)
-        data = RasterSequences(
-            np.concatenate([data.frames, extra.frames]),
-            np.concatenate([data.futures, extra.futures]),
-            np.concatenate([data.valid, extra.valid]),
-            data.seeds + extra.seeds,
-        )
+            data = _joined(data, visited_sequences(spec, runs, SEQ_LEN, progress=bar.update))
     val = load_or_make(spec, list(range(VAL_SEEDS_FROM, VAL_SEEDS_FROM + args.val_scenes)), SEQ_LEN, args.cache, "val")
     f = spec.history.frames
     shard = np.arange(rank, len(data.frames), world)
@@ -369,6 +358,16 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
     if world > 1:
         dist.destroy_process_group()
     return result
+
+
+def _joined(data: RasterSequences, extra: RasterSequences) -> RasterSequences:
+    """The training data with `extra`'s sequences after its own."""
+    return RasterSequences(
+        np.concatenate([data.frames, extra.frames]),
+        np.concatenate([data.futures, extra.futures]),
+        np.concatenate([data.valid, extra.valid]),
+        data.seeds + extra.seeds,
+    )
 
 
 def _data_description(args) -> str:

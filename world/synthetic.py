@@ -561,8 +561,7 @@ class Simulator:
         its box there, as a leader and at the all-way stop (waiting once stopped at its line, crossing
         once past it)."""
         ego = self.ego
-        c = EGO_REAR_AXLE_TO_CENTER_M
-        cx, cy = x + c * math.cos(yaw), y + c * math.sin(yaw)
+        cx, cy, _ = box_centre((x, y, yaw))
         ego.s, _ = ego.path.project(cx, cy, ego.s)
         ego.v = speed
         self.external_ego = (cx, cy, yaw)
@@ -586,8 +585,8 @@ class Simulator:
         ahead of it if its front is; and steered back to the lane centre over `return_m` from the
         offset and heading error it has there (world.recovery's return). Labels the states a policy
         visits (DAgger)."""
-        ego, c = self.ego, EGO_REAR_AXLE_TO_CENTER_M
-        cx, cy = x + c * math.cos(yaw), y + c * math.sin(yaw)
+        ego = self.ego
+        cx, cy, _ = box_centre((x, y, yaw))
         ego.s, offset = ego.path.project(cx, cy, ego.s)
         ego.v, self.external_ego = max(0.0, speed), None
         front_to_line = ego.path.stop_s - (ego.s + ego.length / 2)
@@ -683,6 +682,13 @@ def rear_axle(centre: tuple[float, float, float]) -> tuple[float, float, float]:
     cx, cy, yaw = centre
     c = EGO_REAR_AXLE_TO_CENTER_M
     return cx - c * math.cos(yaw), cy - c * math.sin(yaw), yaw
+
+
+def box_centre(rear: tuple[float, float, float]) -> tuple[float, float, float]:
+    """rear_axle's inverse: the box centre and heading of a rear axle's pose."""
+    x, y, yaw = rear
+    c = EGO_REAR_AXLE_TO_CENTER_M
+    return x + c * math.cos(yaw), y + c * math.sin(yaw), yaw
 
 
 def world_to_ego(points: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:
