@@ -17,7 +17,7 @@ pytest.importorskip("scipy")
 from tiwm.sim import metrics as M  # noqa: E402
 from tiwm.sim.geometry import MapGeometry  # noqa: E402
 from tiwm.sim.vehicle import Target, Vehicle, VehicleParams  # noqa: E402
-from tiwm.world.synthetic import SPEED_LIMIT_MPS, Simulator  # noqa: E402
+from tiwm.world.synthetic import SPEED_LIMIT_MPS, SPEED_LIMITS_MPS, Simulator  # noqa: E402
 
 
 # --- the vehicle model ----------------------------------------------------------------------------------
@@ -248,18 +248,42 @@ def test_speed_limit_compliance_integrates_the_overspeed(lane):
     assert score == pytest.approx(1.0 - 51 * 0.1 * 2.23 / (2.23 * 10.0), abs=1e-6)  # 0.49
 
 
-def test_speed_limits_differ_by_arm_and_bind_where_they_are_lower():
-    """Arms have their own legal limits, and the same speed complies on one and not on another."""
+def test_speed_limits_differ_by_arm_and_a_planner_at_v3s_speed_breaks_the_lowest():
+    """Arms have their own legal limits, down to 15 mph, so the speed a planner drives at can break
+    one arm's and keep another's: v3 cruises at about 8.4 m/s whatever the arm says."""
+    assert min(SPEED_LIMITS_MPS) < 8.4 < max(SPEED_LIMITS_MPS)
     world = Simulator(seed=3).map
-    world.speed_limits = (8.94, 13.41, 13.41, 13.41)
+    world.speed_limits = (min(SPEED_LIMITS_MPS), 13.41, 13.41, 13.41)
     geo = MapGeometry(world)
     scores = {}
     for arm in (0, 1):
         path = next(p for p in world.paths if p.lane_in[0] == arm and p.turn == "straight")
-        ego = _ego(path, 20.0, np.full(51, 11.18))  # 25 mph for 5 s, 57 m of the inbound lane
+        ego = _ego(path, 20.0, np.full(51, 8.4))  # 5 s, 42 m of the inbound lane
         scores[arm] = M.speed_limit_compliance(ego, M.driven_route(geo, ego))
     assert scores[1] == 1.0
-    assert scores[0] == 0.0  # 2.24 m/s over for the whole run: past nuPlan's 2.23 m/s allowance
+    assert scores[0] == pytest.approx(1.0 - (8.4 - 6.71) * 51 * 0.1 / (2.23 * 5.0), abs=1e-6)  # 0.23: 1.69 m/s over
+
+
+def test_the_worlds_draw_every_limit_and_the_expert_keeps_the_lowest():
+    """Each limit, 15 mph included, is drawn for some arm of the first worlds. On a 15 mph arm the
+    expert (lawful) holds the limit; on the same world's 30 mph arm it goes on to its 9-12 m/s."""
+    drawn = {limit for seed in range(12) for limit in Simulator(seed).map.speed_limits}
+    assert drawn == set(SPEED_LIMITS_MPS)
+    slowest, fastest = min(SPEED_LIMITS_MPS), max(SPEED_LIMITS_MPS)
+    seed = next(s for s in range(12) if {slowest, fastest} <= set(Simulator(s).map.speed_limits))
+    peaks = {}
+    for limit in (slowest, fastest):
+        sim = Simulator(seed)
+        arm = sim.map.speed_limits.index(limit)
+        sim.ego.path = next(p for p in sim.map.paths if p.lane_in == (arm, 0))
+        sim.ego.s, sim.ego.v = 10.0, 6.0  # 140 m before the stop line, no one ahead in the first worlds
+        speeds = []
+        for _ in range(200):  # 10 s at 20 Hz, 70 m or so: short of the stop line
+            sim.step()
+            speeds.append(sim.ego.v)
+        peaks[limit] = max(speeds)
+    assert slowest - 0.5 < peaks[slowest] <= slowest + 0.05
+    assert peaks[fastest] > slowest + 0.5
 
 
 def test_driving_backwards_against_the_lane(lane):

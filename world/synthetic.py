@@ -37,6 +37,7 @@ from tiwm.io.scene.schema import (
     Pose,
     Scene,
     points_to_bytes,
+    speeds_to_bytes,
 )
 from tiwm.world.recovery import Recovery
 
@@ -53,7 +54,7 @@ LAT_ACCEL = 2.0  # m/s^2: the lateral acceleration drivers take curves at, so a 
 LAT_JERK = 2.5  # m/s^3: and the lateral jerk they ease into them with (half ISO 11270's 5)
 CURVE_LOOKAHEAD_M = 60.0  # drivers brake for a cap this far ahead, to reach it as they get there
 STOP_DWELL_S = 1.0
-SPEED_LIMITS_MPS = (8.94, 11.18, 13.41)  # each arm's legal limit, one of 20, 25 and 30 mph
+SPEED_LIMITS_MPS = (6.71, 8.94, 11.18, 13.41)  # each arm's legal limit, one of 15, 20, 25 and 30 mph
 SPEED_LIMIT_MPS = max(SPEED_LIMITS_MPS)  # the town's highest
 ARM_CURVE_FROM_M, ARM_CURVE_RAMP_M = 25.0, 20.0  # arms run straight, then ease into their curve over 20 m
 RIGHT_TURN_RADIUS_M = 8.0  # the kerb-lane right turn's arc (of the box centre): 0.125 /m, half the lock's 0.25
@@ -551,6 +552,7 @@ class Simulator:
         if self.external_ego is None and self.ego.s >= self.ego.path.length - 1.0:  # the route ends: a new one
             self.ego.path = self.map.paths[int(self.rng.integers(len(self.map.paths)))]
             self.ego.s, self.ego.state = 0.0, "approach"
+            self.ego.v = min(self.ego.v, self.ego.path.legal_at(0.0))  # a lawful start on the new arm
             self.ego_epoch += 1
             self.recovery = None
         self.t += SIM_DT
@@ -629,7 +631,11 @@ class Simulator:
             map_version=1,
         )
         return Scene(
-            header=header, ego=Pose(ex, ey, eyaw), agents=self.agents(), route=points_to_bytes(path.points[near])
+            header=header,
+            ego=Pose(ex, ey, eyaw),
+            agents=self.agents(),
+            route=points_to_bytes(path.points[near]),
+            route_speed_limits=speeds_to_bytes(path.legal[near]),
         )
 
     def agents(self) -> list[Agent]:
