@@ -38,7 +38,7 @@ from .postprocess import InvalidPlan, filter_plan, forward
 from .records import PlanRecords
 from .ring import TokenRing
 from .seams import MapSource, Outputs, PlanModel, SceneSource, Sender
-from .smoother import retime
+from .smoother import SpeedCap, retime
 from .state import SERVES_NO_PLAN, Event, next_state
 from .stream import NEW_TIMELINE, LiveStream
 
@@ -300,7 +300,7 @@ class Runtime:
             return
         points, replaced = planned
         if motion is not None and self.cfg.velocity_smoother:  # the model's path from the ego's speed
-            points = retime(points, self.spec.trajectory.dt_s, motion.speed, self.cfg.limits)
+            points = retime(points, self.spec.trajectory.dt_s, motion.speed, self.cfg.limits, SpeedCap.of_scene(scene))
         sw.lap("post")
         failed = self._check(scene, points, motion, sw)
         points, headings = forward(points)  # what goes out: forward only, after the check saw the model's own

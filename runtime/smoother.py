@@ -9,16 +9,44 @@ Here the limits are the vehicle limits' [smoother], with no harder braking than 
 allows. The path's geometry stays the model's, and so does its speed wherever the limits let the ego
 reach it. A plan the ego cannot follow (a stop shorter than the braking allows) stays one: its
 points hold at the path's end and the plan check judges the stop. A plan that still moves at its end
-goes on straight at its last speed, for an ego that covers its path sooner than the model did."""
+goes on straight at its last speed, for an ego that covers its path sooner than the model did.
+
+Where the scene carries the legal limits along its route, the profile keeps to them as Autoware's
+smoother keeps to the lanelets' limits: the model never sees them. An ego above a lower limit slows
+to it at the smoother's deceleration."""
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
+from tiwm.io.scene.schema import Scene, points_from_bytes, speeds_from_bytes
 from tiwm.safety.limits import VehicleLimits
 from tiwm.safety.plan_check import start_speed
+
+
+class SpeedCap(NamedTuple):
+    """The legal limit ahead: limit[i] holds from `along[i]` metres along the route from the ego on."""
+
+    along: np.ndarray
+    limit: np.ndarray
+
+    @classmethod
+    def of_scene(cls, scene: Scene) -> SpeedCap | None:
+        """From a scene's route and its per-point limits, from the route point nearest the ego; None
+        where the scene carries no limits."""
+        if scene.route_speed_limits is None or not scene.route:
+            return None
+        route, limits = points_from_bytes(scene.route), speeds_from_bytes(scene.route_speed_limits)
+        near = int(np.argmin(np.hypot(route[:, 0] - scene.ego.x, route[:, 1] - scene.ego.y)))
+        ahead = route[near:].astype(np.float64)
+        along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ahead, axis=0), axis=1))])
+        return cls(along, limits[near:].astype(np.float64))
+
+    def at(self, along: np.ndarray) -> np.ndarray:
+        return self.limit[np.clip(np.searchsorted(self.along, along, side="right") - 1, 0, len(self.limit) - 1)]
 
 
 def profile(steps: np.ndarray, wanted: np.ndarray, speed: float, limits: VehicleLimits) -> np.ndarray:
@@ -37,17 +65,27 @@ def profile(steps: np.ndarray, wanted: np.ndarray, speed: float, limits: Vehicle
     return np.array(v)
 
 
-def retime(points: np.ndarray, dt: float, speed: float, limits: VehicleLimits) -> np.ndarray:
+def retime(
+    points: np.ndarray, dt: float, speed: float, limits: VehicleLimits, cap: SpeedCap | None = None
+) -> np.ndarray:
     """The plan's points (ego frame, one every `dt` from `dt` on) re-timed along the same path from the
     ego's speed: where the ego is at each of those times under the smoothed profile. A plan that starts
-    within `replan_deviation_mps` of the ego's speed is the model's own (near standstill, its
-    centimetres of noise are no speed to drive at)."""
+    within `replan_deviation_mps` of the ego's speed, and nowhere exceeds `cap`, is the model's own
+    (near standstill, its centimetres of noise are no speed to drive at)."""
     speed = max(speed, 0.0)
-    if abs(start_speed(points, dt, limits.plan_check.window_s) - speed) <= limits.smoother.replan_deviation_mps:
-        return points
     path = np.vstack([[0.0, 0.0], np.asarray(points, np.float64)])
     steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
     wanted = np.concatenate([steps[:1], steps]) / dt  # the model's own speed at each vertex
+    legal = None
+    if cap is not None:  # reached from the ego's speed at the smoother's deceleration, then held
+        along = np.concatenate([[0.0], np.cumsum(steps)])
+        legal = np.maximum(cap.at(along), np.sqrt(np.maximum(speed**2 - 2.0 * limits.smoother.decel_mps2 * along, 0.0)))
+    speeding = legal is not None and bool((wanted > legal).any())
+    deviation = abs(start_speed(points, dt, limits.plan_check.window_s) - speed)
+    if not speeding and deviation <= limits.smoother.replan_deviation_mps:
+        return points
+    if legal is not None:
+        wanted = np.minimum(wanted, legal)
     if steps[-1] > 0:  # the straight tail at the last speed: as long as the whole horizon at it
         tail = path[-1] + (path[-1] - path[-2]) * len(points)
         path, steps, wanted = (

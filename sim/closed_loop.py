@@ -39,7 +39,7 @@ import zenoh
 from tiwm.io.can.receiver import PlanReceiver
 from tiwm.io.host.netns import wait_listening
 from tiwm.io.recording import RecordingWriter
-from tiwm.io.scene.schema import SCHEMA_VERSION, Header, Pose, Scene, encode, points_to_bytes
+from tiwm.io.scene.schema import SCHEMA_VERSION, Header, Pose, Scene, encode, points_to_bytes, speeds_to_bytes
 from tiwm.io.zenoh.transport import BoundedSubscriber, Keys, MapServer, make_config, open_session
 from tiwm.world.synthetic import EGO_LENGTH_M, EGO_WIDTH_M, SIM_DT, SIM_HZ
 
@@ -129,7 +129,8 @@ class World:
         near = np.abs(self.path.s - self.ego_s) <= 120.0  # the route as tiwm-scenes gives it
         header = Header(SCHEMA_VERSION, VEHICLE, seq, capture_ns, self.log.world.map_id, 1)
         x, y, yaw = (float(v) for v in pose)
-        return Scene(header, Pose(x, y, yaw), agents, points_to_bytes(self.path.points[near]))
+        route, limits = points_to_bytes(self.path.points[near]), speeds_to_bytes(self.path.legal[near])
+        return Scene(header, Pose(x, y, yaw), agents, route, route_speed_limits=limits)
 
 
 class RuntimePlanner:

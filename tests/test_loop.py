@@ -13,7 +13,7 @@ import pytest
 from tiwm.io.bundle.spec import preset
 from tiwm.io.can.protocol import Heartbeat, Protocol
 from tiwm.io.plan import State, Status
-from tiwm.io.scene.schema import encode
+from tiwm.io.scene.schema import encode, points_from_bytes, speeds_to_bytes
 from tiwm.io.zenoh import messages as plan_msg
 from tiwm.runtime.loop import BUDGET_AROUND_TICK_MS, BUDGET_TICK_FACTOR, Runtime, RuntimeConfig, TickProbe, budget
 from tiwm.runtime.sender import SenderStats
@@ -168,6 +168,26 @@ def test_the_velocity_smoother_starts_each_plan_at_the_egos_speed():
         pts = np.asarray(plan.points, np.float64)
         step = np.linalg.norm(np.diff(np.vstack([[0.0, 0.0], pts]), axis=0), axis=1) / 0.1
         assert 5.0 < step[0] < 12.0 and np.diff(step).max() <= accel * 0.1 + 0.02  # the world's ego speed, then 1 m/s^2
+
+
+def test_the_routes_speed_limits_cap_every_plan_and_their_absence_leaves_the_models_speed():
+    """A 15 mph limit along the scene's route holds v3's 8.45 m/s plan to 6.71 m/s once reached (at
+    [smoother]'s deceleration from the ego's speed); scenes without limits keep the model's speed."""
+    top = {}
+    for limit in (6.71, None):
+        rt, sender, _, _, _ = _rig(_straight(8.45))
+        _, gen = iter_scenes(seed=2, rate_hz=10, vehicles=0, pedestrians=0, base_time_ns=time.time_ns())
+        for _ in range(20):
+            scene = next(gen)
+            n = len(points_from_bytes(scene.route))
+            scene.route_speed_limits = None if limit is None else speeds_to_bytes(np.full(n, limit))
+            rt.tick(encode(scene), time.monotonic_ns(), time.time_ns(), "A")
+        assert [p.status for p, _ in sender.plans] == [Status.OK] * 5
+        steps = [
+            np.linalg.norm(np.diff(np.asarray(p.points, np.float64), axis=0), axis=1) / 0.1 for p, _ in sender.plans
+        ]
+        top[limit] = max(float(step[40:].max()) for step in steps)  # the last 4 s: the limit long reached
+    assert top[6.71] <= 6.71 + 0.01 and top[None] > 8.4
 
 
 def test_a_nan_plan_is_a_fault_and_withdraws_the_control_target():

@@ -18,7 +18,7 @@ from tiwm.io.scene.raster import Rasterizer
 from tiwm.io.scene.schema import decode_scene
 from tiwm.runtime.loop import pose_motion
 from tiwm.runtime.postprocess import filter_plan, forward
-from tiwm.runtime.smoother import retime
+from tiwm.runtime.smoother import SpeedCap, retime
 from tiwm.runtime.stream import CONFIRM_SCENES
 from tiwm.safety.limits import load_limits
 from tiwm.world.synthetic import iter_scenes
@@ -64,7 +64,7 @@ def _offline_plans(bundle_dir, scenes, seed):
         now, last = scenes[k], scenes[k - 1]
         motion = pose_motion((last.header.capture_time_ns, last.ego), (now.header.capture_time_ns, now.ego))
         if motion is not None:
-            traj = retime(traj, 0.1, motion.speed, limits)
+            traj = retime(traj, 0.1, motion.speed, limits, SpeedCap.of_scene(now))
         out[now.header.seq] = Protocol().quantize(forward(traj)[0])
     return out
 

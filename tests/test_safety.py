@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from tiwm.io.can.protocol import Protocol
 from tiwm.io.can.receiver import PlanReceiver
 from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
-from tiwm.runtime.smoother import retime
+from tiwm.runtime.smoother import SpeedCap, retime
 from tiwm.safety.control import control_target
 from tiwm.safety.gate import CHECK_GAP_CYCLES, ControlChecker, ControlCommand, command_gate, violations
 from tiwm.safety.limits import LimitsError, load_limits
@@ -174,6 +174,26 @@ def test_the_velocity_smoother_drives_the_models_path_from_the_egos_speed():
     jitter = rng.normal(0.0, 0.01, (80, 2))  # a standing plan: 1 cm of noise, about 0.14 m/s per step
     assert retime(jitter, 0.1, 0.0, LIMITS) is jitter  # within replan_deviation_mps: the model's own
     assert retime(cruise, 0.1, 8.45 - 0.9 * sm.replan_deviation_mps, LIMITS) is cruise
+
+
+def test_the_velocity_smoother_keeps_the_plan_to_the_routes_speed_limits():
+    """The limits a scene carries along its route, which the model never sees: v3's 8.45 m/s plan
+    toward a 15 mph arm 20 m ahead slows to 6.71 m/s by then, no harder than [smoother] brakes, on the
+    model's path; an ego already above a lower limit slows to it likewise; a plan under every limit is
+    the model's own."""
+    sm = LIMITS.smoother
+    cruise = _drive(np.full(80, 8.45))
+    ahead = SpeedCap(np.array([0.0, 20.0]), np.array([13.41, 6.71]))
+    out = retime(cruise, 0.1, 8.45, LIMITS, ahead)
+    speed, along = _speeds(out), np.linalg.norm(out, axis=1)
+    assert speed[along > 20.0 + 8.45 * 0.1].max() <= 6.71 + 1e-6
+    assert speed[:5].min() >= 8.45 - sm.decel_mps2 * 0.5 - 1e-6  # no slowing long before it
+    assert (-np.diff(speed) / 0.1).max() <= sm.decel_mps2 + 1e-6
+    assert np.allclose(out[:, 1], 0.0) and _checks(out, motion=EgoMotion(8.45)) == []
+    inside = retime(cruise, 0.1, 8.45, LIMITS, SpeedCap(np.array([0.0]), np.array([6.71])))
+    speed = _speeds(inside)
+    assert (-np.diff(speed) / 0.1).max() <= sm.decel_mps2 + 1e-6 and np.allclose(speed[-30:], 6.71, atol=1e-6)
+    assert retime(cruise, 0.1, 8.45, LIMITS, SpeedCap(np.array([0.0]), np.array([8.94]))) is cruise
 
 
 def test_autoware_validator_checks_find_what_a_controller_cannot_follow():

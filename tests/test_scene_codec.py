@@ -24,6 +24,7 @@ from tiwm.io.scene.schema import (
     decode_scene,
     encode,
     points_to_bytes,
+    speeds_to_bytes,
 )
 
 finite = st.floats(-1e5, 1e5, allow_nan=False, allow_infinity=False, width=32)
@@ -156,6 +157,23 @@ def test_out_of_range():
     assert _reason(encode(s)).path == "$.header.vehicle_id"
     s = good_scene(route=b"\x00" * 7)
     assert _reason(encode(s)).path == "$.route"
+
+
+def test_route_speed_limits_one_per_route_point_each_a_speed():
+    """The optional legal limits along the route round-trip, and each malformed form is rejected with
+    its reason and the offending index."""
+    limits = speeds_to_bytes(np.array([6.71, 13.41]))
+    assert decode_scene(encode(good_scene(route_speed_limits=limits))).route_speed_limits == limits
+    cases = [
+        (speeds_to_bytes(np.array([6.71])), "count", "$.route_speed_limits"),
+        (limits[:6], "type", "$.route_speed_limits"),
+        (speeds_to_bytes(np.array([6.71, math.nan])), "nonfinite", "$.route_speed_limits[1]"),
+        (speeds_to_bytes(np.array([0.0, 6.71])), "range", "$.route_speed_limits[0]"),
+        (speeds_to_bytes(np.array([6.71, 101.0])), "range", "$.route_speed_limits[1]"),
+    ]
+    for data, reason, path in cases:
+        e = _reason(encode(good_scene(route_speed_limits=data)))
+        assert (e.reason, e.path) == (reason, path), data
 
 
 def test_oversize_and_too_many_agents():

@@ -85,6 +85,8 @@ class Scene(msgspec.Struct, forbid_unknown_fields=True, omit_defaults=True):
     agents: list[Agent]
     route: bytes  # little-endian float32 (x, y) pairs, world frame: the route/baseline polyline
     twist: Twist | None = None  # optional: the ego's measured motion, where the source has it (never rastered)
+    # optional: little-endian float32, m/s, one per route point: the legal limit from there on (never rastered)
+    route_speed_limits: bytes | None = None
 
 
 class MapFeature(msgspec.Struct, forbid_unknown_fields=True):
@@ -113,6 +115,14 @@ def points_to_bytes(points: np.ndarray) -> bytes:
 
 def points_from_bytes(data: bytes) -> np.ndarray:
     return np.frombuffer(data, dtype="<f4").reshape(-1, 2)
+
+
+def speeds_to_bytes(speeds: np.ndarray) -> bytes:
+    return np.ascontiguousarray(speeds, dtype="<f4").ravel().tobytes()
+
+
+def speeds_from_bytes(data: bytes) -> np.ndarray:
+    return np.frombuffer(data, dtype="<f4")
 
 
 def encode(msg: Scene | MapData) -> bytes:
@@ -169,6 +179,21 @@ def _check_points(data: bytes, max_points: int, min_points: int, path: str) -> n
     return pts
 
 
+def _check_speed_limits(data: bytes, route_points: int) -> None:
+    path = "$.route_speed_limits"
+    if len(data) % 4:
+        raise SceneError("type", f"{len(data)} bytes is not a whole number of float32 speeds", path)
+    if len(data) // 4 != route_points:
+        raise SceneError("count", f"{len(data) // 4} speed limits for {route_points} route points", path)
+    limits = speeds_from_bytes(data)
+    bad = np.flatnonzero(~np.isfinite(limits) | (limits <= 0.0) | (limits > MAX_SPEED_MPS))
+    if len(bad):
+        i = int(bad[0])
+        if not math.isfinite(limits[i]):
+            raise SceneError("nonfinite", "a speed limit is not finite", f"{path}[{i}]")
+        raise SceneError("range", f"{float(limits[i])} outside (0, {MAX_SPEED_MPS}]", f"{path}[{i}]")
+
+
 def _check_id(value: str, path: str) -> None:
     if not 0 < len(value) <= MAX_ID_LEN or not value.isprintable():
         raise SceneError("range", f"id must be 1..{MAX_ID_LEN} printable characters", path)
@@ -206,7 +231,9 @@ def validate_scene(scene: Scene) -> Scene:
         _finite_in(a.width, 0.05, MAX_WIDTH_M, f"{p}.width")
         _finite_in(a.vx, -MAX_SPEED_MPS, MAX_SPEED_MPS, f"{p}.vx")
         _finite_in(a.vy, -MAX_SPEED_MPS, MAX_SPEED_MPS, f"{p}.vy")
-    _check_points(scene.route, MAX_ROUTE_POINTS, 0, "$.route")
+    route = _check_points(scene.route, MAX_ROUTE_POINTS, 0, "$.route")
+    if scene.route_speed_limits is not None:
+        _check_speed_limits(scene.route_speed_limits, len(route))
     if scene.twist is not None:
         _finite_in(scene.twist.speed_mps, -MAX_SPEED_MPS, MAX_SPEED_MPS, "$.twist.speed_mps")
         _finite_in(scene.twist.yaw_rate_rps, -MAX_YAW_RATE_RPS, MAX_YAW_RATE_RPS, "$.twist.yaw_rate_rps")
