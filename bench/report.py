@@ -34,13 +34,26 @@ def markdown(r: dict) -> str:
             f"| {label} | {v.get('engine', '')} | {_f(v['p50'])} | {_f(v['p90'])} | {_f(v['p99'])} | "
             f"{_f(v['p99.9'])} | {_f(v['max'])} | {_f(v.get('speedup_vs_torch_full_p50'), 1)}x |"
         )
+    alone, pair = r.get("product_alone"), r.get("head_to_head")
+    if alone and alone.get("n"):
+        lines += [
+            "",
+            f"The product alone, back to back (the goals' tick): p50 {_f(alone['p50'])}, p99 {_f(alone['p99'])} ms. "
+            "Among the variants each runs with its weights pushed out of the caches by the others.",
+        ]
+    if pair:
+        lines.append(
+            "Head to head with bare OpenVINO, the two alone and interleaved: "
+            + ", ".join(f"{k} p50 {_f(v['p50'])} ms" for k, v in pair.items())
+            + "."
+        )
     cad = r.get("product_at_10hz")
     if cad and cad.get("n"):
         lines += [
             "",
             f"The product alone at the runtime's cadence (one tick every 100 ms, cores idle between): "
-            f"p50 {_f(cad['p50'])}, p99 {_f(cad['p99'])} ms, against {_f(r['variants'][r['product']]['p50'])} ms "
-            "back to back.",
+            f"p50 {_f(cad['p50'])}, p99 {_f(cad['p99'])} ms, against "
+            f"{_f((alone or r['variants'][r['product']])['p50'])} ms back to back.",
         ]
     e = r["efficiency"]
     lines += [

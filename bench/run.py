@@ -85,6 +85,7 @@ def _ring_tick(encode_fn, plan_fn, cache: list, bev: np.ndarray):
 
 PRODUCT = "openvino-int8-ring"  # what tiwm-runtime runs by default where the OpenVINO EP offers a device
 NATIVE_PRODUCT = "openvino-native-int8-ring"  # the product's own path through OpenVINO's runtime (tiwm.engine)
+BARE_INT8 = "bare-openvino-int8-ring"  # what a user could assemble from the same files
 
 
 def build_variants(fp32: Path, int8: Path | None, frames: np.ndarray, notes: dict) -> tuple[dict, dict]:
@@ -371,8 +372,15 @@ def run_suite(args) -> int:
         for v in result["variants"].values():
             v["speedup_vs_torch_full_p50"] = base / v["p50"] if base else None
         result["variant_samples_ms"] = {k: [round(x, 3) for x in v] for k, v in times.items()}
-        # the product alone at the runtime's own cadence, 10 Hz: the cost of idle cores between ticks
         product = variants[result["product"]]
+        # the goals' ticks, out of the crowd: among every variant, each runs after others that pushed
+        # its weights out of the caches. The product alone back to back is the compute path's tick;
+        # bare OpenVINO is met head to head, the two alone, interleaved
+        result["product_alone"] = _summary(interleaved({"product": product}, rounds)["product"])
+        if BARE_INT8 in variants:
+            pair = interleaved({result["product"]: product, BARE_INT8: variants[BARE_INT8]}, rounds)
+            result["head_to_head"] = {k: _summary(t) for k, t in pair.items()}
+        # the product alone at the runtime's own cadence, 10 Hz: the cost of idle cores between ticks
         result["product_at_10hz"] = _summary(cadenced(product, 0.1, 20 if quick else 150))
         macs = encoder_macs(args.fp32 / "encoder.onnx")
         roof = gemm_roofline(10 if quick else 40)
@@ -573,19 +581,20 @@ def goals(result: dict, main_run: dict) -> dict:
     product = result["variants"][result["product"]]
     stages = main_run["stages_ms"]
     in_loop = (stages["encode"].get("p50", 0) + stages["plan"].get("p50", 0)) if stages["encode"].get("n") else None
-    bare = [v["p50"] for k, v in result["variants"].items() if k.startswith("bare-openvino")]
+    alone = result.get("product_alone") or product
+    pair = result.get("head_to_head")
     values = {
         "compute_path_p50_ms": main_run.get("compute_path_ms", {}).get("p50"),
         "compute_path_p99_ms": main_run.get("compute_path_ms", {}).get("p99"),
         **{
-            f"compute_path_vs_tick_{q}": main_run["compute_path_ms"][q] / product[q]
-            if main_run.get("compute_path_ms", {}).get(q) and product.get(q)
+            f"compute_path_vs_tick_{q}": main_run["compute_path_ms"][q] / alone[q]
+            if main_run.get("compute_path_ms", {}).get(q) and alone.get(q)
             else None
             for q in ("p50", "p99")
         },
-        "tick_vs_bare_openvino_p50": product["p50"] / min(bare) if bare else None,
+        "tick_vs_bare_openvino_p50": pair[result["product"]]["p50"] / pair[BARE_INT8]["p50"] if pair else None,
         "speedup_vs_torch_full_p50": product.get("speedup_vs_torch_full_p50"),
-        "in_loop_inference_vs_alone_p50": in_loop / product["p50"] if in_loop else None,
+        "in_loop_inference_vs_alone_p50": in_loop / alone["p50"] if in_loop else None,
         "encoder_share_of_int8_matmul": result["efficiency"]["encoders"].get(result["product"], {}).get("efficiency"),
     }
     out = {}
@@ -602,7 +611,7 @@ def goals(result: dict, main_run: dict) -> dict:
     cadence = result["product_at_10hz"].get("p50")
     out["in_loop_inference_vs_alone_p50"].update(
         in_loop_p50_ms=in_loop,
-        alone_p50_ms=product["p50"],
+        alone_p50_ms=alone["p50"],
         alone_at_10hz_p50_ms=cadence,
         vs_alone_at_10hz=in_loop / cadence if in_loop and cadence else None,
     )

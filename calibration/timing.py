@@ -1,5 +1,6 @@
-"""Side-by-side timing: variants interleaved A B C A B C ... so that drift on a shared machine
-hits them all alike; a warm-up is discarded. Used by the int8 speed check and the benchmark."""
+"""Side-by-side timing: variants interleaved A B C, B C A, C A B ... so that drift on a shared machine
+hits them all alike, and each follows every other equally often (a variant's caches are colder after
+a bigger one); a warm-up is discarded. Used by the int8 speed check and the benchmark."""
 
 from __future__ import annotations
 
@@ -24,13 +25,15 @@ def pinned(cores: int):
 def interleaved(
     variants: dict[str, Callable[[], object]], reps: int, warmup: int = 3, progress=None
 ) -> dict[str, list[float]]:
-    """Milliseconds per call for each variant, measured in rounds that run every variant once."""
+    """Milliseconds per call for each variant, measured in rounds that run every variant once, each
+    round starting one variant later than the last."""
     for _ in range(warmup):
         for fn in variants.values():
             fn()
     times: dict[str, list[float]] = {k: [] for k in variants}
-    for _ in range(reps):
-        for name, fn in variants.items():
+    order = list(variants.items())
+    for r in range(reps):
+        for name, fn in order[r % len(order) :] + order[: r % len(order)]:
             t0 = time.perf_counter()
             fn()
             times[name].append((time.perf_counter() - t0) * 1e3)

@@ -108,6 +108,13 @@ def test_interleaved_reports_a_known_sleep_in_its_variant():
     assert max(times["noop"]) < min(times["sleep"])
 
 
+def test_interleaved_rounds_rotate_so_each_variant_follows_every_other():
+    calls: list[str] = []
+    interleaved({k: (lambda k=k: calls.append(k)) for k in "ABC"}, reps=6, warmup=0)
+    follows = {(a, b) for a, b in zip(calls, calls[1:])}
+    assert calls[:6] == list("ABCBCA") and follows >= {(a, b) for a in "ABC" for b in "ABC" if a != b}
+
+
 def test_runtime_stopwatch_puts_a_sleep_in_its_stage():
     sw = Stopwatch()
     sw.lap("decode")
