@@ -64,8 +64,9 @@ ROAD = Road()
 STRAIGHT = Road(curvature_per_m=0.0, heading_rad=0.0)  # along the map's x axis, for unit tests that read positions
 
 
-def write_map(path: Path, road: Road = ROAD) -> dict:
-    """The map as OSM (lanelet2's writer); the forward lanelet ids in route order."""
+def write_map(path: Path, road: Road = ROAD, speed_limits_kmh: tuple[float, ...] | None = None) -> dict:
+    """The map as OSM (lanelet2's writer); the forward lanelet ids in route order. `speed_limits_kmh`,
+    one per forward lanelet, become their `speed_limit` attributes (none without)."""
     from lanelet2.core import Lanelet, LaneletMap, LineString3d, Point3d, getId
     from lanelet2.io import Origin, write
     from lanelet2.projection import LocalCartesianProjector
@@ -79,12 +80,14 @@ def write_map(path: Path, road: Road = ROAD) -> dict:
         return ls
 
     east = []
-    for s0, s1 in SEGMENTS:
+    for i, (s0, s1) in enumerate(SEGMENTS):
         ss = np.linspace(s0, s1, 21)
         left = line([road.at(s) for s in ss], type="line_thin", subtype="dashed")
         right = line([road.at(s, -LANE_W) for s in ss], type="road_border")
         ll = Lanelet(getId(), left, right)
         ll.attributes["subtype"] = "road"
+        if speed_limits_kmh is not None:
+            ll.attributes["speed_limit"] = f"{speed_limits_kmh[i]:g}"
         m.add(ll)
         east.append(ll.id)
         back = Lanelet(getId(), line([road.at(s) for s in ss[::-1]]), line([road.at(s, LANE_W) for s in ss[::-1]]))

@@ -21,6 +21,7 @@ import autoware_world as W  # noqa: E402
 from tiwm.io.ros2 import autoware  # noqa: E402
 from tiwm.io.ros2 import rmw_zenoh as R  # noqa: E402
 from tiwm.io.ros2 import types as T  # noqa: E402
+from tiwm.io.scene.schema import decode_scene, encode, speeds_from_bytes  # noqa: E402
 
 HERE = Path(__file__).parent
 MSG_ROOT = Path(str(T.msg_root()))
@@ -166,12 +167,33 @@ def test_autoware_objects_odometry_and_route_become_a_scene(tmp_path):
     assert car.vx == pytest.approx(W.STRAIGHT.ego_speed_mps) and car.vy == pytest.approx(0.0, abs=1e-9)
     ped = agents[1]
     assert ped.yaw == pytest.approx(math.pi / 2)
-    line = m.route(_route(route))
+    line, limits = m.route(_route(route))
+    assert limits is None  # no lanelet has a speed_limit
     assert line[0, 0] == pytest.approx(-100.0) and line[-1, 0] == pytest.approx(200.0, abs=1e-3)
     assert np.allclose(line[:, 1], W.EGO_LANE) and np.allclose(np.diff(line[:, 0]), 1.0, atol=1e-3)
     with pytest.raises(T.Ros2Error) as e:
         m.route(_route([route[0], 999999]))
     assert e.value.reason == "route"
+
+
+def test_the_lanelets_speed_limits_become_the_routes_and_the_scenes(tmp_path):
+    """Autoware's lanelet `speed_limit` (km/h) along the route: each point carries the limit of the
+    lanelet it starts, the shared end points the next one's, and the scene sends them; a malformed
+    limit is the map's error, said."""
+    path = tmp_path / "map.osm"
+    route = W.write_map(path, W.STRAIGHT, speed_limits_kmh=(50, 30, 40))["route"]
+    m = autoware.Lanelet2Map.from_file(path, W.ORIGIN)
+    line, limits = m.route(_route(route))
+    x = line[:, 0]
+    assert np.allclose(limits[x < -0.5], 50 / 3.6) and np.allclose(limits[(x > -0.5) & (x < 99.5)], 30 / 3.6)
+    assert np.allclose(limits[x > 99.5], 40 / 3.6)
+    ego = autoware.Pose(float(x[10]), W.EGO_LANE, 0.0)
+    scene = decode_scene(encode(autoware.scene("ego", 0, 1, ego, [], m.route(_route(route)), m.map_id)))
+    assert np.allclose(speeds_from_bytes(scene.route_speed_limits), limits)
+    W.write_map(path, W.STRAIGHT, speed_limits_kmh=(50, -1, 40))
+    with pytest.raises(T.Ros2Error) as e:
+        autoware.Lanelet2Map.from_file(path, W.ORIGIN)
+    assert e.value.reason == "map" and "-1 km/h" in str(e.value)
 
 
 def test_a_plan_becomes_a_trajectory_in_the_map_frame():

@@ -9,7 +9,9 @@ Conventions (docs/ros2.md has the field-by-field table):
   diameter, a polygon's extent);
 - the map: lanelets are LANE polygons (left bound, then the right bound reversed), lanelets with a
   turn_direction and intersection_area polygons are INTERSECTION, crosswalk lanelets are CROSSWALK,
-  stop_line line strings are STOP_LINE; the route is the centreline of its preferred lanelets in order.
+  stop_line line strings are STOP_LINE; the route is the centreline of its preferred lanelets in order,
+  with their `speed_limit` (km/h, Autoware's lanelet attribute) as the route's limits where every one
+  of them has it.
 """
 
 from __future__ import annotations
@@ -18,10 +20,12 @@ import hashlib
 import math
 import tempfile
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from tiwm.io.scene.schema import (
+    MAX_SPEED_MPS,
     SCHEMA_VERSION,
     Agent,
     AgentType,
@@ -32,6 +36,7 @@ from tiwm.io.scene.schema import (
     Scene,
     Twist,
     points_to_bytes,
+    speeds_to_bytes,
 )
 
 from . import types as T
@@ -126,15 +131,24 @@ def scene(
     capture_ns: int,
     ego: Pose,
     objects: list[Agent],
-    route: np.ndarray,
+    route: Route,
     map_id: str,
     motion: tuple[float, float] | None = None,
 ) -> Scene:
     """The scene the runtime plans from; `motion` (odometry's speed and yaw rate) becomes its twist,
-    which the plan check compares the plan's start with (the raster never sees it)."""
+    which the plan check compares the plan's start with, and the route's limits cap the plan's speed
+    (the raster sees neither)."""
     header = Header(SCHEMA_VERSION, vehicle, seq, capture_ns, map_id, MAP_VERSION)
     twist = Twist(*motion) if motion is not None else None
-    return Scene(header, ego, objects, points_to_bytes(route), twist)
+    limits = None if route.speed_limits is None else speeds_to_bytes(route.speed_limits)
+    return Scene(header, ego, objects, points_to_bytes(route.points), twist, limits)
+
+
+class Route(NamedTuple):
+    """A route's centreline (map frame, metres) and the legal limit from each point on (m/s), or None."""
+
+    points: np.ndarray
+    speed_limits: np.ndarray | None
 
 
 # --- the Lanelet2 map ----------------------------------------------------------------------------------
@@ -147,6 +161,7 @@ class Lanelet2Map:
         self.map_id = f"lanelet2-{name}"
         self.data = _map_data(lanelet_map, self.map_id)
         self._centres = {ll.id: np.array([(p.x, p.y) for p in ll.centerline], float) for ll in lanelet_map.laneletLayer}
+        self._limits = {ll.id: _speed_limit(ll) for ll in lanelet_map.laneletLayer}
 
     @classmethod
     def from_file(cls, path: Path, origin: tuple[float, float] = (0.0, 0.0)) -> Lanelet2Map:
@@ -181,17 +196,46 @@ class Lanelet2Map:
                 raise Ros2Error("map", f"lanelet2 cannot read the LaneletMapBin data: {exc}") from None
         return cls(lanelet_map, hashlib.sha256(data).hexdigest()[:12])
 
-    def route(self, route_msg, step_m: float = ROUTE_STEP_M) -> np.ndarray:
-        """LaneletRoute: the centrelines of its preferred lanelets, joined in order and resampled."""
+    def route(self, route_msg, step_m: float = ROUTE_STEP_M) -> Route:
+        """LaneletRoute: the centrelines of its preferred lanelets, joined in order and resampled, with
+        their speed limits where every one of them has one."""
         parts: list[np.ndarray] = []
+        limits: list[float | None] = []
         for seg in route_msg.segments:
-            line = self._centres.get(int(seg.preferred_primitive.id))
+            lanelet = int(seg.preferred_primitive.id)
+            line = self._centres.get(lanelet)
             if line is None:
                 raise Ros2Error("route", f"the route names lanelet {seg.preferred_primitive.id}, not in the map")
             parts.append(line if not parts else line[1:])
+            limits.append(self._limits[lanelet])
         if not parts:
             raise Ros2Error("route", "the route has no segments")
-        return _resample(np.concatenate(parts), step_m)
+        joined = np.concatenate(parts)
+        points = _resample(joined, step_m)
+        if any(v is None for v in limits):
+            return Route(points, None)
+        # each joined point's lanelet: a shared end point starts the next lanelet, whose limit holds from it
+        owner = np.concatenate([np.full(len(p), i) for i, p in enumerate(parts)])
+        owner[np.cumsum([len(p) for p in parts])[:-1] - 1] += 1
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(joined, axis=0), axis=1))])
+        along = np.linspace(0.0, s[-1], len(points))  # where _resample put each point
+        at = owner[np.clip(np.searchsorted(s, along, side="right") - 1, 0, len(owner) - 1)]
+        return Route(points, np.array([limits[i] for i in at], float))
+
+
+def _speed_limit(lanelet) -> float | None:
+    """A lanelet's `speed_limit` attribute (km/h, as Autoware's maps give it) in m/s; None without one."""
+    if "speed_limit" not in lanelet.attributes:
+        return None
+    text = lanelet.attributes["speed_limit"]
+    try:
+        kmh = float(text)
+    except ValueError:
+        raise Ros2Error("map", f"lanelet {lanelet.id} has speed_limit {text!r}, not a number of km/h") from None
+    top = MAX_SPEED_MPS * 3.6
+    if not 0.0 < kmh <= top:  # NaN too
+        raise Ros2Error("map", f"lanelet {lanelet.id} has speed_limit {kmh:g} km/h, outside (0, {top:g}]")
+    return kmh / 3.6
 
 
 def _resample(points: np.ndarray, step: float) -> np.ndarray:
