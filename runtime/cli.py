@@ -132,6 +132,13 @@ def build_parser() -> argparse.ArgumentParser:
         "which the plan check's velocity deviation judges (docs/safety.md)",
     )
     p.add_argument(
+        "--speed-limits",
+        choices=("on", "off"),
+        default="on",
+        help="on (default): the velocity smoother keeps each plan to the legal limits the scene carries "
+        "along its route (route_speed_limits; the model never sees them); off: they are ignored",
+    )
+    p.add_argument(
         "--max-plan-age-ms",
         type=_number(float, 0.0),
         default=1000.0,
@@ -344,6 +351,7 @@ def _open(args, log, parts: Parts) -> Runtime:
         lockstep=args.lockstep,
         invalid_policy=args.invalid_plan,
         velocity_smoother=args.velocity_smoother == "on",
+        speed_limits=args.speed_limits == "on",
     )
     supervisor = Supervisor()  # systemd's READY, watchdog and STOPPING where NOTIFY_SOCKET is set
     parts.runtime = Runtime(
@@ -365,7 +373,8 @@ def _open(args, log, parts: Parts) -> Runtime:
         f"{', signature valid' if args.trusted_key else ''}), "
         f"CAN {kw.get('interface', 'configured')} {'FD' if args.fd else 'classic'}, "
         f"budget {_budget_words(args.budget_ms)}, "
-        f"vehicle limits {limits.name!r} ({limits.short_hash}), velocity smoother {args.velocity_smoother}"
+        f"vehicle limits {limits.name!r} ({limits.short_hash}), velocity smoother {args.velocity_smoother}, "
+        f"speed limits {args.speed_limits if args.velocity_smoother == 'on' else 'off (no smoother)'}"
     )
     return parts.runtime
 

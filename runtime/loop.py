@@ -74,6 +74,7 @@ class RuntimeConfig:
     limits: VehicleLimits = field(default_factory=load_limits)
     invalid_policy: str = DEFAULT_POLICY  # what each output does with an INVALID plan (tiwm.runtime.invalid)
     velocity_smoother: bool = True  # re-time the model's path from the ego's measured speed (tiwm.runtime.smoother)
+    speed_limits: bool = True  # and keep it to the scene's route_speed_limits
 
 
 @dataclass(frozen=True)
@@ -300,7 +301,8 @@ class Runtime:
             return
         points, replaced = planned
         if motion is not None and self.cfg.velocity_smoother:  # the model's path from the ego's speed
-            points = retime(points, self.spec.trajectory.dt_s, motion.speed, self.cfg.limits, SpeedCap.of_scene(scene))
+            cap = SpeedCap.of_scene(scene) if self.cfg.speed_limits else None
+            points = retime(points, self.spec.trajectory.dt_s, motion.speed, self.cfg.limits, cap)
         sw.lap("post")
         failed = self._check(scene, points, motion, sw)
         points, headings = forward(points)  # what goes out: forward only, after the check saw the model's own

@@ -123,11 +123,19 @@ def markdown(summary: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """python -m tiwm.sim.report SUMMARY.json [RUN_DIR OUT.png ...]: the tables, and pictures of runs."""
+    """python -m tiwm.sim.report SUMMARY.json|OUT [RUN_DIR OUT.png ...]: the tables, and pictures of runs."""
     import sys
 
     args = sys.argv[1:] if argv is None else argv
-    print(markdown(json.loads(Path(args[0]).read_text())))
+    if not args:
+        print("usage: python -m tiwm.sim.report SUMMARY.json|OUT [RUN_DIR OUT.png ...]", file=sys.stderr)
+        return 2
+    summary = Path(args[0]) / "summary.json" if Path(args[0]).is_dir() else Path(args[0])
+    try:
+        print(markdown(json.loads(summary.read_text())))
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"tiwm.sim.report: {summary}: not a tiwm-sim summary ({type(exc).__name__}: {exc})", file=sys.stderr)
+        return 2
     for run_dir, png in zip(args[1::2], args[2::2]):
         draw_run(Path(run_dir), Path(png))
     return 0

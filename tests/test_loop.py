@@ -172,10 +172,11 @@ def test_the_velocity_smoother_starts_each_plan_at_the_egos_speed():
 
 def test_the_routes_speed_limits_cap_every_plan_and_their_absence_leaves_the_models_speed():
     """A 15 mph limit along the scene's route holds v3's 8.45 m/s plan to 6.71 m/s once reached (at
-    [smoother]'s deceleration from the ego's speed); scenes without limits keep the model's speed."""
+    [smoother]'s deceleration from the ego's speed); scenes without limits keep the model's speed, and
+    so does --speed-limits off."""
     top = {}
-    for limit in (6.71, None):
-        rt, sender, _, _, _ = _rig(_straight(8.45))
+    for limit, ignored in ((6.71, False), (None, False), (6.71, True)):
+        rt, sender, _, _, _ = _rig(_straight(8.45), speed_limits=not ignored)
         _, gen = iter_scenes(seed=2, rate_hz=10, vehicles=0, pedestrians=0, base_time_ns=time.time_ns())
         for _ in range(20):
             scene = next(gen)
@@ -186,8 +187,8 @@ def test_the_routes_speed_limits_cap_every_plan_and_their_absence_leaves_the_mod
         steps = [
             np.linalg.norm(np.diff(np.asarray(p.points, np.float64), axis=0), axis=1) / 0.1 for p, _ in sender.plans
         ]
-        top[limit] = max(float(step[40:].max()) for step in steps)  # the last 4 s: the limit long reached
-    assert top[6.71] <= 6.71 + 0.01 and top[None] > 8.4
+        top[limit, ignored] = max(float(step[40:].max()) for step in steps)  # the last 4 s: the limit long reached
+    assert top[6.71, False] <= 6.71 + 0.01 and top[None, False] > 8.4 and top[6.71, True] > 8.4
 
 
 def test_a_nan_plan_is_a_fault_and_withdraws_the_control_target():
