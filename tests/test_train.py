@@ -35,6 +35,11 @@ def test_seeded_runs_reproduce_and_resume(tmp_path):
     log = json.loads((tmp_path / "a" / "train_log.json").read_text())
     assert [h["step"] for h in log["history"]] == [2, 4]  # continued from step 2, not from 0
     assert "validation ADE" in res.stdout
+    cut = _train(tmp_path / "a", cache, "--steps", "40", "--threads", "1", "--resume", "--max-minutes", "1e-6")
+    assert cut.returncode == 0, cut.stderr[-2000:]
+    log = json.loads((tmp_path / "a" / "train_log.json").read_text())
+    assert [h["step"] for h in log["history"]] == [2, 4, 5]  # cut after one step: its curve ends there
+    assert log["history"][-1]["val_ade_m"] == log["final_val"]["ade_m"]
 
 
 def test_data_parallel_with_two_processes(tmp_path):

@@ -324,6 +324,7 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
     started = saved = time.monotonic()
     t0 = started - 60 * (history[-1]["minutes"] if history else 0.0)  # minutes add up across resumes
     val_ade = float("nan")
+    loss = torch.tensor(float("nan"))  # no step yet (a resume already at --steps)
     bar = Progress(total=args.steps, initial=step, desc="tiwm-train", enabled=rank == 0)
     while step < args.steps:
         idx = rng.choice(shard, size=args.batch, replace=False)
@@ -353,6 +354,10 @@ def train(args, rank: int = 0, world: int = 1) -> dict:
     if rank == 0:
         result = evaluate_model(model, val, device, autocast)
         result.update(step=step, minutes=(time.monotonic() - t0) / 60)
+        if not history or history[-1]["step"] != step:  # a stretch cut by --max-minutes ends its curve here
+            history.append(
+                {"step": step, "loss": loss.item(), "val_ade_m": result["ade_m"], "minutes": result["minutes"]}
+            )
         _save(last, model, opt, step, history, args, autocast)
         (args.out / "train_log.json").write_text(json.dumps({"history": history, "final_val": result}, indent=1))
     if world > 1:
