@@ -209,7 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--model", type=Path, default=DEFAULT_BUNDLE, help=f"the runtime's bundle (default {DEFAULT_BUNDLE})"
     )
-    p.add_argument("--scenarios", type=int, default=100, help="held-out scenarios (default 100)")
+    p.add_argument("--scenarios", type=int, default=100, help="scenarios, one per seed from --seeds-from (default 100)")
     p.add_argument("--seeds-from", type=int, default=SEEDS_FROM, help=f"first scenario seed (default {SEEDS_FROM})")
     p.add_argument("--duration", type=float, default=20.0, help="scored seconds per scenario (default 20)")
     p.add_argument(
@@ -304,7 +304,8 @@ def main(argv: list[str] | None = None) -> int:
     scenarios = plan_scenarios(args, logs, map_fn)
     done = {s.name: done[s.name] for s in scenarios if done.get(s.name, {}).get("scenario") == s.to_dict()}
     kept = f", {len(done)} kept from the earlier run" if args.resume else ""
-    print(f"tiwm-sim: {len(scenarios)} runs of {args.scenarios} held-out scenarios{kept} -> {args.out}", flush=True)
+    runs = f"{len(scenarios)} runs of {args.scenarios} scenarios from seed {args.seeds_from}"
+    print(f"tiwm-sim: {runs}{kept} -> {args.out}", flush=True)
     results = run_all(
         scenarios,
         args.model.resolve(),

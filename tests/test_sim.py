@@ -551,7 +551,9 @@ def test_tiwm_sim_scores_the_runtime_and_the_expert_and_the_vehicle_stops_when_t
     # Resumed with one more planner: the nine runs are kept, only standing still's three run, the
     # expert logs are kept in logs/; another runtime argument refuses to resume.
     again = tiwm_sim("--planners", "runtime,expert,stand_still", "--resume")
-    assert again.returncode == 0 and "12 runs of 3 held-out scenarios, 9 kept" in again.stdout, again.stderr[-3000:]
+    assert again.returncode == 0 and "12 runs of 3 scenarios from seed" in again.stdout and "9 kept" in again.stdout, (
+        again.stderr[-3000:]
+    )
     resumed = {r["name"]: r for r in json.loads((out / "results.json").read_text())}
     assert len(resumed) == 12 and all(resumed[name] == r for name, r in runs.items())
     assert sum(1 for r in resumed.values() if r["scenario"]["planner"] == "stand_still") == 3
