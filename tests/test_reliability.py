@@ -375,8 +375,14 @@ def test_live_runtime_under_bad_traffic_from_a_second_publisher_process(fp32_bun
     # every received scene is in exactly one bucket; the flood overflowed the others' queue, counted as dropped
     assert c["received"] == c["dropped"] + c["rejected"] + c["unplanned"] + c["planned"] and c["pending"] == 0
     assert c["dropped"] > 0 and r["unreconciled"] == []  # ... and every plan in exactly one outcome
-    # the second publisher is another source: everything it sent is foreign, rejected undecoded or dropped
-    assert set(rejected) == {"foreign_source"} and rejected["foreign_source"] + c["dropped"] == sent_bad
+    # the second publisher is another source: while the valid stream is alive, what it sends is rejected
+    # undecoded. A loaded host can hold the valid stream back for SILENCE_PERIODS, and then the runtime
+    # listens to others: those payloads are decoded and rejected for exactly the fault each was built with.
+    built = {**bad["sent"], bad["flood_reason"]: bad["sent"].get(bad["flood_reason"], 0) + bad["flood"]}
+    decoded = {k: n for k, n in rejected.items() if k != "foreign_source"}
+    assert all(n <= built.get(k, 0) for k, n in decoded.items()), (decoded, built)
+    assert rejected["foreign_source"] > sum(decoded.values()), rejected  # the stream was alive most of the time
+    assert sum(rejected.values()) + c["dropped"] == sent_bad
     # the live stream has a queue of its own: none of it was dropped, every scene after warm-up planned
     valid = set(r["valid_seqs"])
     assert all(rec["scene_seq"] in valid and set(rec["history_seqs"]) <= valid for rec in r["records"])
