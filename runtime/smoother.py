@@ -51,18 +51,35 @@ class SpeedCap(NamedTuple):
 
 def profile(steps: np.ndarray, wanted: np.ndarray, speed: float, limits: VehicleLimits) -> np.ndarray:
     """The speed at each vertex of a path of `steps` (metres): `wanted` there where the limits allow,
-    starting at the ego's `speed`, or at the engage speed where a standing ego's plan moves off."""
+    starting at the ego's `speed`, or at the engage speed where a standing ego's plan moves off.
+
+    Both passes run on squared speeds, where each is a running minimum along the path (v² grows by
+    2·a·ds at most), so numpy does them at once; only a stop harder than planned, whose bound depends
+    on the speed reached, goes on vertex by vertex from where it first binds."""
     sm = limits.smoother
-    want = list(map(float, wanted))
-    for i in range(len(steps) - 1, -1, -1):  # backward: every slowdown the plan asks for is reachable
-        want[i] = min(want[i], math.sqrt(want[i + 1] ** 2 + 2.0 * sm.decel_mps2 * steps[i]))
-    v = [sm.engage_mps if speed < sm.engage_mps <= want[0] else speed]
-    for i, ds in enumerate(steps.tolist()):  # forward: from the ego's speed, within the limits
-        reach = v[-1] ** 2 + 2.0 * sm.accel_mps2 * ds
-        # a harder stop than planned stops is the model's to ask, up to what the automation may command
-        floor = max(v[-1] ** 2 - 2.0 * limits.longitudinal.at(v[-1])[1] * ds, 0.0)
-        v.append(min(max(want[i + 1], math.sqrt(floor)), math.sqrt(reach)))
-    return np.array(v)
+    steps = np.asarray(steps, np.float64)
+    along = np.concatenate([[0.0], np.cumsum(steps)])
+    # backward: every slowdown the plan asks for is reachable at the smoother's deceleration
+    slack = np.asarray(wanted, np.float64) ** 2 + 2.0 * sm.decel_mps2 * along
+    want2 = np.minimum.accumulate(slack[::-1])[::-1] - 2.0 * sm.decel_mps2 * along
+    want = np.sqrt(np.maximum(want2, 0.0))
+    start = sm.engage_mps if speed < sm.engage_mps <= want[0] else speed
+    # forward: from the ego's speed, within the smoother's acceleration
+    base = np.concatenate([[start**2], want2[1:]]) - 2.0 * sm.accel_mps2 * along
+    v = np.sqrt(np.maximum(np.minimum.accumulate(base) + 2.0 * sm.accel_mps2 * along, 0.0))
+    # a harder stop than planned stops is the model's to ask, up to what the automation may command
+    lon = limits.longitudinal
+    decel = np.interp(v[:-1], lon.speed_mps, lon.decel_max_mps2)
+    floor2 = np.maximum(v[:-1] ** 2 - 2.0 * decel * steps, 0.0)
+    binding = np.flatnonzero(floor2 > want2[1:])
+    if binding.size == 0:
+        return v
+    out = v[: binding[0] + 1].tolist()
+    for i in range(binding[0], len(steps)):
+        reach = out[-1] ** 2 + 2.0 * sm.accel_mps2 * steps[i]
+        floor = max(out[-1] ** 2 - 2.0 * lon.at(out[-1])[1] * steps[i], 0.0)
+        out.append(min(max(want[i + 1], math.sqrt(floor)), math.sqrt(reach)))
+    return np.array(out)
 
 
 def retime(

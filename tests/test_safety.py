@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from tiwm.io.can.protocol import Protocol
 from tiwm.io.can.receiver import PlanReceiver
 from tiwm.io.host.netns import namespace_unavailable, run_in_namespace
-from tiwm.runtime.smoother import SpeedCap, retime
+from tiwm.runtime.smoother import SpeedCap, profile, retime
 from tiwm.safety.control import control_target
 from tiwm.safety.gate import CHECK_GAP_CYCLES, ControlChecker, ControlCommand, command_gate, violations
 from tiwm.safety.limits import LimitsError, load_limits
@@ -194,6 +194,51 @@ def test_the_velocity_smoother_keeps_the_plan_to_the_routes_speed_limits():
     speed = _speeds(inside)
     assert (-np.diff(speed) / 0.1).max() <= sm.decel_mps2 + 1e-6 and np.allclose(speed[-30:], 6.71, atol=1e-6)
     assert retime(cruise, 0.1, 8.45, LIMITS, SpeedCap(np.array([0.0]), np.array([8.94]))) is cruise
+
+
+def _profile_vertex_by_vertex(steps, wanted, speed, limits):
+    """The smoother's profile as its definition reads, one vertex at a time: the oracle."""
+    sm, want = limits.smoother, list(map(float, wanted))
+    for i in range(len(steps) - 1, -1, -1):
+        want[i] = min(want[i], math.sqrt(want[i + 1] ** 2 + 2.0 * sm.decel_mps2 * steps[i]))
+    v = [sm.engage_mps if speed < sm.engage_mps <= want[0] else speed]
+    for i, ds in enumerate(steps):
+        floor = max(v[-1] ** 2 - 2.0 * limits.longitudinal.at(v[-1])[1] * ds, 0.0)
+        v.append(min(max(want[i + 1], math.sqrt(floor)), math.sqrt(v[-1] ** 2 + 2.0 * sm.accel_mps2 * ds)))
+    return np.array(v)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.floats(0.0, 1.4),
+    st.floats(0.0, 14.0),
+    st.integers(0, 80),
+    st.floats(0.0, 1.0),
+    st.integers(0, 2**32 - 1),
+)
+@example(0.84, 14.0, 20, 0.0, 0)  # a stop at 16 m from 14 m/s: harder than planned, the floor binds
+@example(0.0, 0.0, 80, 1.0, 0)  # standing
+def test_the_smoothers_profile_is_its_vertex_by_vertex_definition(step, speed, slow_from, slow_share, seed):
+    """The profile's passes, done at once on squared speeds, give the definition's speeds at every
+    vertex: from the ego's speed or the engage speed, with every slowdown reachable, and a stop harder
+    than planned (up to [longitudinal]) where the plan asks for one."""
+    steps = np.abs(step + np.random.default_rng(seed).normal(0.0, 0.1 * step + 1e-3, 80))
+    steps[slow_from:] *= slow_share
+    wanted = np.concatenate([steps[:1], steps]) / 0.1
+    expected = _profile_vertex_by_vertex(steps, wanted, speed, LIMITS)
+    assert np.allclose(profile(steps, wanted, speed, LIMITS), expected, rtol=0.0, atol=1e-6)
+
+
+def test_the_profile_brakes_harder_than_the_smoother_only_for_a_stop_that_asks():
+    """The one case the running minimum cannot give: a plan that stops within less than the smoother's
+    deceleration allows, which the ego brakes for up to [longitudinal] (the floor binds)."""
+    sm = LIMITS.smoother
+    steps = np.concatenate([np.full(20, 1.4), np.zeros(60)])  # 14 m/s, then standing at 28 m
+    wanted = np.concatenate([steps[:1], steps]) / 0.1
+    v = profile(steps, wanted, 14.0, LIMITS)
+    assert np.allclose(v, _profile_vertex_by_vertex(steps, wanted, 14.0, LIMITS), atol=1e-9)
+    drops = v[:-1] ** 2 - v[1:] ** 2
+    assert (drops > 2.0 * sm.decel_mps2 * steps + 1e-6).any()
 
 
 def test_autoware_validator_checks_find_what_a_controller_cannot_follow():
