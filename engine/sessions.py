@@ -40,8 +40,9 @@ class NativeSession:
         self._outputs = [_Port(p.get_any_name(), _dims(p)) for p in self.compiled.outputs]
 
     def run(self, output_names, feed: dict) -> list:
-        self.request.infer(feed)
-        return [self.request.get_output_tensor(i).data.copy() for i in range(len(self._outputs))]
+        # the caller's input buffers are read in place (as CompiledModel.__call__ does): the raster is
+        # 1.4 MB, which infer() would otherwise copy each tick; the outputs come back as owned copies
+        return list(self.request.infer(feed, share_inputs=True).to_tuple())
 
     def get_inputs(self) -> list[_Port]:
         return self._inputs
