@@ -121,6 +121,17 @@ def test_a_campaign_stretch_is_published_in_fp16_and_the_next_goes_on_from_it(tm
     curve = json.loads((campaign / "curve.json").read_text())
     assert [(s["steps_from"], s["step"]) for s in curve["stretches"]] == [(0, 2), (2, 4)]
     assert [h["step"] for h in curve["history"]] == [2, 4] and curve["stretches"][0]["machine"]
+    assert [[h["step"] for h in s["curve"]] for s in curve["stretches"]] == [[2], [4]]
+
+
+def test_a_stretch_that_goes_on_from_an_earlier_one_than_the_last_starts_there():
+    from tiwm.train.campaign import stretch_start
+
+    stretches = [{"step": 437}, {"step": 1232}]
+    branch = [{"step": s} for s in (250, 437, 500, 750)]
+    assert stretch_start(stretches, branch) == 437
+    assert stretch_start(stretches, [{"step": s} for s in (250, 437, 1000, 1232, 1500)]) == 1232
+    assert stretch_start([], branch) == 0
 
 
 def test_eval_and_viz(tmp_path, int8_bundle):

@@ -40,6 +40,13 @@ def machine() -> str:
     return f"{model or platform.machine()}, {torch.get_num_threads()} threads, flags {' '.join(shown) or 'none'}"
 
 
+def stretch_start(stretches: list[dict], history: list[dict]) -> int:
+    """The step this run went on from: the newest published stretch on its own curve. A stretch that
+    went on from an earlier one than the last (a branch) starts there, not at the last's end."""
+    steps = {h["step"] for h in history}
+    return max((s["step"] for s in stretches if s["step"] in steps), default=0)
+
+
 def publish(run: Path, to: Path, note: str = "") -> dict:
     """Write RUN/last.pt's stretch into TO (the two files above); returns the stretch's entry."""
     last = run / "last.pt"
@@ -54,11 +61,12 @@ def publish(run: Path, to: Path, note: str = "") -> dict:
     tmp.replace(to / CHECKPOINT)
     curve_path = to / CURVE
     curve = json.loads(curve_path.read_text()) if curve_path.is_file() else {"stretches": []}
-    began = curve["stretches"][-1]["step"] if curve["stretches"] else 0
+    began = stretch_start(curve["stretches"], history)
     entry = {
         "ended": datetime.now(UTC).isoformat(timespec="seconds"),
         "steps_from": began,
         "step": kept["step"],
+        "curve": [h for h in history if h["step"] > began],  # its own points: a later branch replaces "history"
         "minutes_total": round(history[-1]["minutes"], 1) if history else None,
         "machine": machine(),
         "note": note,
