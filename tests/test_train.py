@@ -127,11 +127,14 @@ def test_a_campaign_stretch_is_published_in_fp16_and_the_next_goes_on_from_it(tm
 def test_a_stretch_that_goes_on_from_an_earlier_one_than_the_last_starts_there():
     from tiwm.train.campaign import stretch_start
 
-    stretches = [{"step": 437}, {"step": 1232}]
-    branch = [{"step": s} for s in (250, 437, 500, 750)]
+    stretches = [{"step": 437, "minutes_total": 25.1}, {"step": 1232, "minutes_total": 80.4}]
+    branch = [{"step": s, "minutes": m} for s, m in ((250, 14.4), (437, 25.13), (500, 29.2), (750, 48.6))]
     assert stretch_start(stretches, branch) == 437
-    assert stretch_start(stretches, [{"step": s} for s in (250, 437, 1000, 1232, 1500)]) == 1232
+    line = [(250, 14.4), (437, 25.13), (1000, 63.1), (1232, 80.4), (1500, 99.0)]
+    assert stretch_start(stretches, [{"step": s, "minutes": m} for s, m in line]) == 1232
     assert stretch_start([], branch) == 0
+    # a branch that passes the step where another one ended did not go on from it
+    assert stretch_start(stretches, [*branch, {"step": 1232, "minutes": 70.0}]) == 437
 
 
 def test_eval_and_viz(tmp_path, int8_bundle):

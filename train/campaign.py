@@ -42,9 +42,10 @@ def machine() -> str:
 
 def stretch_start(stretches: list[dict], history: list[dict]) -> int:
     """The step this run went on from: the newest published stretch on its own curve. A stretch that
-    went on from an earlier one than the last (a branch) starts there, not at the last's end."""
-    steps = {h["step"] for h in history}
-    return max((s["step"] for s in stretches if s["step"] in steps), default=0)
+    went on from an earlier one than the last (a branch) starts there, not at the last's end. A stretch
+    is on the curve when a point there has its step and its minutes: another branch may pass the step."""
+    points = {(h["step"], round(h["minutes"], 1)) for h in history}
+    return max((s["step"] for s in stretches if (s["step"], s["minutes_total"]) in points), default=0)
 
 
 def publish(run: Path, to: Path, note: str = "") -> dict:
