@@ -50,8 +50,8 @@ class Outputs(Protocol):
 
 
 class Sender(Protocol):
-    """The CAN side (tiwm.runtime.sender.CanSender): submit() never blocks the loop; wait_handed() does,
-    boundedly, while the plan's frames go to the bus driver."""
+    """The CAN side (tiwm.runtime.sender.CanSender): send() hands a plan's frames to the bus driver on the
+    loop's thread, for a bounded time, and the sender's own thread sends whatever is left."""
 
     @property
     def stats(self) -> SenderStats: ...
@@ -62,7 +62,7 @@ class Sender(Protocol):
     @property
     def last_control(self) -> dict: ...
 
-    def submit(
+    def send(
         self,
         plan: Plan,
         frames: list[Frame],
@@ -70,9 +70,8 @@ class Sender(Protocol):
         age_at_ready_s: float = 0.0,
         targets: str = "plan",
         target_plan: Plan | None = None,
+        within_s: float = 0.05,
     ) -> None: ...
-
-    def wait_handed(self, timeout_s: float) -> bool: ...
 
     def withdraw(self) -> None: ...
 

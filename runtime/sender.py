@@ -1,8 +1,11 @@
 """The runtime's CAN sender: plans as they come, a control target after each and on the DBC's cycle,
 and the heartbeat, on one thread that never stalls the planning loop.
 
-The loop hands over packed, unsealed frames without waiting; the thread hands them to the bus through
-a tiwm.io.can.bus.FrameWriter (sealed, with a bounded timeout, reopened with backoff). Heartbeats go
+Frames go to the bus through a tiwm.io.can.bus.FrameWriter (sealed, with a bounded timeout, reopened
+with backoff), which one lock keeps to one thread at a time. The loop sends a packed plan's frames
+itself (`send`) for at most a bounded time, so that no thread hand-over stands between a plan and the
+bus driver; what is left then, or the whole plan while the bus is closed or held, goes to the thread
+(`submit`), which never blocks its caller. Heartbeats go
 out on the DBC's cycle. A control target goes out right after each new plan is sent (never sooner
 than CONTROL_MIN_GAP_SHARE of the DBC's cycle after the last one), and on the cycle from the latest
 plan while no new one comes. Every control target passes the command gate it is given
@@ -120,21 +123,52 @@ class CanSender:
         self.max_plan_age_s, self.actuator_delay_s = max_plan_age_s, actuator_delay_s
         self.stats = SenderStats()
         self.writer = FrameWriter(protocol, bus_factory, self.stats, send_timeout_s, reopen_after, backoff_s)
+        self._bus_lock = threading.Lock()  # the writer (its bus and its E2E counters) to one thread at a time
         self.sends = SendRecords()
         self.last_control: dict = {}  # the last control target sent, as the status topic shows it
         self._cond = threading.Condition()
         self._pending: _PendingPlan | None = None
-        self._in_flight = False  # a submitted plan not yet handed over (or dropped): wait_handed() waits on it
         self._latest: _PendingPlan | None = None  # the last plan sent: source of control targets
+        self._plan_on_bus = False  # a plan's last frame was handed over: the thread makes its control target
         self._stop = threading.Event()
         self._thread = threading.Thread(target=named(self._run, "tiwm-can-tx"), name="tiwm-can-tx", daemon=True)
         self._start = time.monotonic()
 
-    # --- the planning loop's side: never blocks ---------------------------------------------
+    # --- the planning loop's side: bounded, or never blocks -----------------------------------
     def start(self, bus: can.BusABC | None = None) -> None:
         """Start sending, on `bus` if given (opened by the caller, who checked its configuration)."""
         self.writer.open(bus)
         self._thread.start()
+
+    def send(
+        self,
+        plan: Plan,
+        frames: list[Frame],
+        ready_monotonic: float,
+        age_at_ready_s: float = 0.0,
+        targets: str = "plan",
+        target_plan: Plan | None = None,
+        within_s: float = 0.05,
+    ) -> None:
+        """As `submit`, but the caller's thread hands the frames to the bus driver itself, for at most
+        within_s; the thread then makes the plan's control target. The frames left after within_s (a
+        slow bus), or the whole plan while the bus is closed (the thread reopens it) or held by the
+        thread that long, go to the thread as `submit` hands them over."""
+        pending = self._pending_plan(plan, frames, ready_monotonic, age_at_ready_s, targets, target_plan)
+        deadline = time.monotonic() + within_s
+        if not self.writer.is_open or not self._bus_lock.acquire(timeout=within_s):
+            self._hand_over(pending)
+            return
+        try:
+            with self._cond:  # this plan is newer than the one the thread holds, if any
+                if self._pending is not None:
+                    self.stats.plans_superseded += 1
+                    self._pending = None
+            left = self._send_frames(pending, deadline)
+        finally:
+            self._bus_lock.release()
+        if left:
+            self._hand_over(_PendingPlan(plan, left, ready_monotonic, pending.age_at_ready_s, targets, target_plan))
 
     def submit(
         self,
@@ -145,37 +179,36 @@ class CanSender:
         targets: str = "plan",
         target_plan: Plan | None = None,
     ) -> None:
-        """Hand over a packed plan. age_at_ready_s is the time from its scene's capture to ready (at least
-        its latency): control targets are sampled at that age plus the time since, plus the actuator delay.
-        Once it is sent, its control targets come from it (targets "plan", or from target_plan where
-        given), stay with the plan before it ("keep": until that one's hard age limit), or stop ("none"):
-        the runtime's INVALID policy (tiwm.runtime.invalid)."""
+        """Hand over a packed plan, to be sent by the thread. age_at_ready_s is the time from its scene's
+        capture to ready (at least its latency): control targets are sampled at that age plus the time
+        since, plus the actuator delay. Once it is sent, its control targets come from it (targets
+        "plan", or from target_plan where given), stay with the plan before it ("keep": until that one's
+        hard age limit), or stop ("none"): the runtime's INVALID policy (tiwm.runtime.invalid)."""
+        self._hand_over(self._pending_plan(plan, frames, ready_monotonic, age_at_ready_s, targets, target_plan))
+
+    @staticmethod
+    def _pending_plan(plan, frames, ready_monotonic, age_at_ready_s, targets, target_plan) -> _PendingPlan:
         if targets not in TARGETS:
             raise ValueError(f"targets {targets!r} is not one of {', '.join(TARGETS)}")
+        age = max(age_at_ready_s, plan.latency_ms / 1e3)
+        return _PendingPlan(plan, frames, ready_monotonic, age, targets, target_plan)
+
+    def _hand_over(self, pending: _PendingPlan) -> None:
         with self._cond:
             if self._pending is not None:
                 self.stats.plans_superseded += 1
-            age = max(age_at_ready_s, plan.latency_ms / 1e3)
-            self._pending = _PendingPlan(plan, frames, ready_monotonic, age, targets, target_plan)
-            self._in_flight = True
+            self._pending = pending
             self._cond.notify_all()
-
-    def wait_handed(self, timeout_s: float) -> bool:
-        """Block until the plan submitted last has been handed to the bus driver (or refused, expired,
-        withdrawn), at most timeout_s. The loop calls it before its Zenoh publishing, so that the sender
-        thread has the interpreter to itself while it sends the plan's frames."""
-        with self._cond:
-            return self._cond.wait_for(lambda: not self._in_flight, timeout_s)
 
     def withdraw(self) -> None:
         """Stop control targets from the latest plan, and drop (and count) one not yet sent: the
         runtime went stale, faulted or is warming up again."""
         with self._cond:
             self._latest = None
+            self._plan_on_bus = False
             if self._pending is not None:
                 self.stats.plans_withdrawn += 1
                 self._pending = None
-            self._in_flight = False
             self._cond.notify_all()
 
     def stop(self, final_status: bool = True) -> None:
@@ -191,26 +224,41 @@ class CanSender:
             self._send_heartbeat()
         self.writer.close()
 
-    # --- the sender thread --------------------------------------------------------------------
-    def _send_plan(self, p: _PendingPlan) -> bool:
-        """True when every frame went to the bus."""
+    # --- whichever thread holds the bus lock ----------------------------------------------------
+    def _send_frames(self, p: _PendingPlan, deadline: float = float("inf")) -> list[Frame]:
+        """The plan's frames to the bus until the deadline (the caller holds the bus lock): the frames
+        left then, none once the plan has its count."""
         if time.monotonic() - p.ready_monotonic > self.max_plan_age_s:
             self.stats.plans_expired += 1
-            return False
-        ok = all(self.writer.send(f) for f in p.frames)  # stops at the first refused frame
+            return []
+        for i, frame in enumerate(p.frames):
+            if i and time.monotonic() > deadline:
+                return p.frames[i:]
+            if not self.writer.send(frame):  # stops at the first refused frame
+                self._ended(p, False)
+                return []
+        self._ended(p, True)
+        return []
+
+    def _ended(self, p: _PendingPlan, ok: bool) -> None:
+        """Every frame of the plan handed over (ok), or one refused: its count and its control targets."""
         if ok:
             self.stats.plans_sent += 1
             self.sends.handed(p.plan.plan_seq)
         else:
             self.stats.plans_failed += 1
-        if p.targets == "none":
-            self._latest = None
-        elif p.targets == "plan":
-            self._latest = (
-                p if p.target_plan is None else _PendingPlan(p.target_plan, [], p.ready_monotonic, p.age_at_ready_s)
-            )
-        return ok
+        with self._cond:
+            if p.targets == "none":
+                self._latest = None
+            elif p.targets == "plan":
+                self._latest = (
+                    p if p.target_plan is None else _PendingPlan(p.target_plan, [], p.ready_monotonic, p.age_at_ready_s)
+                )
+            if ok:
+                self._plan_on_bus = True
+                self._cond.notify_all()
 
+    # --- the sender thread --------------------------------------------------------------------
     def _send_heartbeat(self) -> None:
         frames = self.proto.pack_heartbeat(
             self.heartbeat,
@@ -218,8 +266,9 @@ class CanSender:
             uptime_s=time.monotonic() - self._start,
             gate_clamps=self.gate.commands_clamped,
         )
-        for frame in frames:
-            self.writer.send(frame)
+        with self._bus_lock:
+            for frame in frames:
+                self.writer.send(frame)
         self.stats.heartbeats_sent += 1
 
     def _send_control(self) -> bool:
@@ -244,7 +293,9 @@ class CanSender:
             clamped=bool(cmd.clamped),
         )
         self.stats.control_ms.append((time.perf_counter() - t0) * 1e3)
-        if self.writer.send(frame):
+        with self._bus_lock:
+            sent = self.writer.send(frame)
+        if sent:
             self.sends.control(p.plan.plan_seq)
         self.last_control = {
             "plan_seq": p.plan.plan_seq,
@@ -266,17 +317,18 @@ class CanSender:
         while not self._stop.is_set():
             with self._cond:
                 timeout = min(next_heartbeat, next_control) - time.monotonic()
-                if self._pending is None and timeout > 0:
+                if self._pending is None and not self._plan_on_bus and timeout > 0:
                     self._cond.wait(timeout)
-                pending, self._pending = self._pending, None
             try:
-                if pending is not None:
-                    sent = self._send_plan(pending)
+                with self._bus_lock:  # taken under the lock, so a plan the caller sent meanwhile supersedes it
                     with self._cond:
-                        self._in_flight = self._pending is not None  # a newer plan came meanwhile
-                        self._cond.notify_all()
-                    if sent:
-                        next_control = max(time.monotonic(), last_control + min_gap)  # its target, at once or soon
+                        pending, self._pending = self._pending, None
+                    if pending is not None:
+                        self._send_frames(pending)
+                with self._cond:
+                    on_bus, self._plan_on_bus = self._plan_on_bus, False
+                if on_bus:
+                    next_control = max(time.monotonic(), last_control + min_gap)  # its target, at once or soon
                 now = time.monotonic()
                 if now >= next_heartbeat:
                     self._send_heartbeat()

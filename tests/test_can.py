@@ -6,6 +6,7 @@ import json
 import random
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -328,15 +329,20 @@ class _RecordingBus(can.BusABC):
         return None, False
 
 
-def _drive_sender(bus: _RecordingBus, plans: int, seed: int = 0) -> CanSender:
-    """Plans submitted faster than a slow bus sends them, with withdrawals (STALE, FAULT) between."""
+def _drive_sender(bus: _RecordingBus, plans: int, seed: int = 0, how: str = "submit") -> CanSender:
+    """Plans handed over faster than a slow bus sends them, with withdrawals (STALE, FAULT) between:
+    all to the thread (submit), all sent from this thread for a random bounded time (send, the
+    runtime's loop), or either at random."""
     proto = Protocol(False)
     sender = CanSender(proto, lambda: bus, _status(), _gate(proto), backoff_s=(0.001, 0.002))
     sender.start()
     rng = np.random.default_rng(seed)
     for i in range(plans):
         plan = Plan(i, i, 1_767_225_600_000_000_000 + i * 10**8, "OK", _plan(seed=i % 7).points, 0.1, 5.0)
-        sender.submit(plan, proto.pack_plan(plan), time.monotonic())
+        if how == "send" or (how == "mixed" and rng.random() < 0.5):
+            sender.send(plan, proto.pack_plan(plan), time.monotonic(), within_s=float(rng.choice([0.0, 0.005, 0.05])))
+        else:
+            sender.submit(plan, proto.pack_plan(plan), time.monotonic())
         if rng.random() < 0.15:
             sender.withdraw()
         time.sleep(float(rng.choice([0.0, 0.002, 0.03])))
@@ -345,21 +351,29 @@ def _drive_sender(bus: _RecordingBus, plans: int, seed: int = 0) -> CanSender:
     return sender
 
 
-def test_every_submitted_plan_ends_in_exactly_one_count_and_no_counter_jumps():
+@pytest.mark.parametrize("how", ["submit", "send", "mixed"])
+def test_every_plan_handed_over_ends_in_exactly_one_count_and_no_counter_jumps(how):
     bus = _RecordingBus(delay_s=0.0003)
-    sender = _drive_sender(bus, 200)
+    sender = _drive_sender(bus, 200, how=how)
     st = sender.stats
     assert st.plans_ended() == 200
-    assert st.plans_sent > 20 and st.plans_superseded > 10 and st.plans_withdrawn > 5, st
+    assert st.plans_sent > 20 and st.plans_withdrawn > 5, st
+    if how == "submit":  # the thread cannot keep up: newer plans replace the ones it holds
+        assert st.plans_superseded > 10, st
     rx = PlanReceiver(False, max_delta_counter=1)  # AUTOSAR WRONGSEQUENCE on any gap
     plans = [v.plan_seq for m, _ in bus.handed for k, v in rx.feed(m.arbitration_id, bytes(m.data)) if k == "plan"]
+    # a plan the loop began to send and the thread had not finished when a newer one came (or the
+    # runtime withdrew it) stops part way: the receiver drops it as incomplete, nothing else
+    partial = rx.errors.pop("incomplete", 0)
     assert rx.errors == {} and rx.lost_frames == 0
-    assert len(plans) == st.plans_sent and plans == sorted(plans)
+    assert partial == 0 if how == "submit" else partial <= st.plans_superseded + st.plans_withdrawn
+    assert len(plans) == st.plans_sent and plans == sorted(plans)  # never an older plan after a newer one
 
 
-def test_a_refused_frame_spends_its_counter_and_nothing_else_does():
+@pytest.mark.parametrize("how", ["submit", "mixed"])
+def test_a_refused_frame_spends_its_counter_and_nothing_else_does(how):
     bus = _RecordingBus(delay_s=0.0003, refuse_every=97)
-    sender = _drive_sender(bus, 150, seed=1)
+    sender = _drive_sender(bus, 150, seed=1, how=how)
     st = sender.stats
     assert st.plans_ended() == 150 and st.plans_failed > 0 and st.frames_failed == sum(not ok for _, ok in bus.handed)
     last: dict[int, int] = {}
@@ -642,22 +656,86 @@ def test_compiled_packing_is_byte_identical_with_cantools(fd):
         assert f.data == bytes(ref)
 
 
-def test_wait_handed_returns_once_the_plan_is_on_the_bus_driver():
-    """The loop's wait: back as soon as the sender has handed every frame over (or dropped the plan),
-    and never longer than its timeout when the bus is slow."""
-    bus = _RecordingBus(delay_s=0.002)  # 2 ms a frame: a classic plan takes over 100 ms
+class _ThreadRecordingBus(_RecordingBus):
+    """Also keeps the name of the thread that handed each frame over."""
+
+    def __init__(self, delay_s: float):
+        super().__init__(delay_s)
+        self.threads: list[str] = []
+
+    def send(self, msg, timeout=None):
+        self.threads.append(threading.current_thread().name)
+        super().send(msg, timeout)
+
+
+def _wait_for(condition, timeout_s: float = 5.0) -> bool:
+    """Poll until the condition holds (an event to wait for, not a timing to assert)."""
+    end = time.monotonic() + timeout_s
+    while not condition() and time.monotonic() < end:
+        time.sleep(0.005)
+    return condition()
+
+
+def _sending(delay_s: float):
+    """A started sender on a bus that keeps who handed each frame over, after its first heartbeat;
+    a plan and its frames, and how many frames the bus had before it."""
+    bus = _ThreadRecordingBus(delay_s)
     proto = Protocol(False)
     sender = CanSender(proto, lambda: bus, _status(), _gate(proto))
     sender.start()
-    time.sleep(0.05)
+    assert _wait_for(lambda: sender.stats.heartbeats_sent > 0)
     plan = Plan(0, 0, 1_767_225_600_000_000_000, "OK", _plan(seed=1).points, 0.1, 5.0)
-    sender.submit(plan, proto.pack_plan(plan), time.monotonic())
-    assert not sender.wait_handed(0.01)  # still sending: the wait gave up
-    assert sender.wait_handed(2.0)
-    header = proto.msgs[proto.roles["header"]].frame_id
-    commit = proto.msgs[proto.roles["commit"]].frame_id
-    ids = [m.arbitration_id for m, _ in bus.handed]
-    assert header in ids and commit in ids and sender.stats.plans_sent == 1
-    sender.withdraw()
-    assert sender.wait_handed(0.0)  # nothing in flight
+    return bus, proto, sender, plan, proto.pack_plan(plan), len(bus.handed)
+
+
+def _plan_frames_by(bus: _ThreadRecordingBus, frames, since: int) -> list[str]:
+    """The thread that handed over each of the plan's frames, in order (heartbeats left out)."""
+    ids = {f.arbitration_id for f in frames}
+    return [t for (m, _), t in zip(bus.handed[since:], bus.threads[since:]) if m.arbitration_id in ids]
+
+
+def test_send_hands_the_frames_over_on_the_callers_thread_and_the_sender_makes_the_control_target():
+    bus, proto, sender, plan, frames, n = _sending(delay_s=0.0)
+    sender.send(plan, frames, time.monotonic())
+    caller = threading.current_thread().name
+    assert _plan_frames_by(bus, frames, n) == [caller] * len(frames)  # all of them, before send() returned
+    assert sender.stats.plans_sent == 1 and [s["plan_seq"] for s in sender.sends.to_list()] == [0]
+    assert _wait_for(lambda: sender.stats.controls_sent > 0)
+    control = proto.msgs[proto.roles["control"]].frame_id
+    assert (control, "tiwm-can-tx") in [(m.arbitration_id, t) for (m, _), t in zip(bus.handed[n:], bus.threads[n:])]
     sender.stop()
+
+
+def test_send_leaves_what_a_slow_bus_has_not_taken_in_time_to_the_sender_thread():
+    bus, proto, sender, plan, frames, n = _sending(delay_s=0.002)  # 2 ms a frame: a plan takes over 100 ms
+    sender.send(plan, frames, time.monotonic(), within_s=0.01)
+    by_caller = len(_plan_frames_by(bus, frames, n))
+    assert 1 <= by_caller < len(frames) and sender.stats.plans_sent == 0  # the rest is the thread's
+    assert _wait_for(lambda: sender.stats.plans_sent == 1)
+    threads = _plan_frames_by(bus, frames, n)
+    assert len(threads) == len(frames) and set(threads[by_caller:]) == {"tiwm-can-tx"}
+    rx = PlanReceiver(False, max_delta_counter=1)
+    plans = [v for m, _ in bus.handed for k, v in rx.feed(m.arbitration_id, bytes(m.data)) if k == "plan"]
+    assert [p.plan_seq for p in plans] == [0] and rx.errors == {}
+    sender.stop()
+
+
+def test_send_on_a_closed_bus_leaves_the_plan_to_the_sender_thread_which_reopens_it():
+    kw = {"interface": "virtual", "channel": "tiwm-test-send-closed"}
+    listener = can.Bus(**kw)
+    proto = Protocol(False)
+    sender = CanSender(proto, lambda: open_bus(kw), _status(), _gate(proto), reopen_after=1, backoff_s=(0.01, 0.05))
+    sender.start()
+    sender.writer._bus.shutdown()  # the bus closes under the sender (interface gone)
+    assert _wait_for(lambda: sender.stats.reopens >= 1 and sender.writer.is_open)
+    sender.writer.close()  # closed again, as after a burst of refusals: the loop must not reopen it
+    plan = _plan(3)
+    sender.send(plan, proto.pack_plan(plan), time.monotonic())
+    assert _wait_for(lambda: sender.stats.plans_sent == 1)
+    sender.stop()
+    rx = PlanReceiver(False)
+    kinds = []
+    while (m := listener.recv(0.05)) is not None:
+        kinds += [k for k, _ in rx.feed(m.arbitration_id, bytes(m.data))]
+    listener.shutdown()
+    assert "plan" in kinds and sender.stats.reopens >= 2

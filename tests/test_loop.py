@@ -66,11 +66,8 @@ class FakeSender:
         self.stats, self.gate = SenderStats(), command_gate(Protocol(False), load_limits())
         self.plans, self.withdrawn, self.last_control = [], 0, {}
 
-    def submit(self, plan, frames, ready, age_at_ready_s=0.0, targets="plan", target_plan=None):
-        self.plans.append((plan, frames))
-
-    def wait_handed(self, timeout_s):
-        return True  # handed at once: it keeps them
+    def send(self, plan, frames, ready, age_at_ready_s=0.0, targets="plan", target_plan=None, within_s=0.05):
+        self.plans.append((plan, frames))  # handed at once: it keeps them
 
     def withdraw(self):
         self.withdrawn += 1

@@ -120,6 +120,10 @@ class FrameWriter:
             self._next_reopen = time.monotonic() + self._backoff
             self._backoff = min(self._backoff * 2, self.backoff_s[1])
 
+    @property
+    def is_open(self) -> bool:
+        return self._bus is not None
+
     def close(self) -> None:
         if self._bus is not None:
             try:
