@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from tiwm.io.bundle.spec import preset
+from tiwm.io.bundle.spec import MAP_LAYERS, preset
 from tiwm.io.scene.raster import Rasterizer, ego_to_pixel
 from tiwm.io.scene.schema import Agent, Header, MapData, MapFeature, Pose, Scene, points_to_bytes
 
@@ -125,3 +125,28 @@ def test_separate_map_channels_in_tiwm_preset():
     assert out[names.index("lane"), 91, 112] == pytest.approx(1.0)
     assert out[names.index("stop_line"), 91, 112] == pytest.approx(1.0)
     assert out[names.index("intersection")].max() == 0.0
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_rasterizing_into_any_float32_buffer_gives_the_same_values_as_a_product_in_float64(name):
+    """The channels come from per-channel tables (cv2.LUT); they equal numpy's uint8 * value / 255 in
+    float64 bit for bit, and a strided buffer gets the same values as a contiguous one."""
+    spec = preset(name)
+    rz = Rasterizer(spec)
+    rz.set_map(MapData(1, "m", 1, [_square(layer, 8.0 * k, 3.0, 2.5, k) for k, layer in enumerate(MAP_LAYERS)]))
+    agent = Agent(7, "vehicle", 12.0, -3.0, 0.4, 4.5, 1.9, 1.0, 0.0)
+    scene = _scene((1.0, 2.0, 0.2), agents=[agent], route=[(0.0, 0.0), (40.0, 3.0)])
+    fresh = rz.rasterize(scene)
+    c, h, w = spec.raster_shape
+    strided = np.zeros((c, h * 2, w), np.float32)[:, ::2]  # each channel's rows apart: no plane is contiguous
+    rz.rasterize(scene, out=strided)
+    assert np.array_equal(fresh, strided)
+    for i, ch in enumerate(spec.raster.channels):
+        if ch.source == "map" and len(ch.layers) != 1:
+            continue
+        value = ch.layers[0].value if ch.source == "map" else ch.value
+        levels = np.rint(fresh[i] * 255.0 / value).astype(np.uint8)  # the uint8 layer each value came from
+        expect = np.empty_like(fresh[i])
+        np.multiply(levels, value / 255.0, out=expect, casting="unsafe")
+        assert np.array_equal(fresh[i], expect), ch.name
+        assert fresh[i].max() > 0, ch.name  # the check saw something drawn

@@ -57,6 +57,18 @@ def _box_corners(x, y, yaw, length, width) -> np.ndarray:
     )
 
 
+def _table(value: float) -> np.ndarray:
+    """A 256-entry float32 table of v * value / 255, computed in float64 as numpy's product would be."""
+    return (np.arange(256) * (value / 255.0)).astype(np.float32).reshape(1, 256)
+
+
+def _scale(src: np.ndarray, table: np.ndarray, dst: np.ndarray) -> None:
+    """dst = table[src]: a uint8 layer into its float32 channel (cv2.LUT, several times numpy's product)."""
+    res = cv2.LUT(src, table, dst=dst)
+    if res.ctypes.data != dst.ctypes.data:  # cv2 allocated: dst was not a contiguous [H, W] float32
+        dst[...] = res
+
+
 class MapLayers:
     """A map's layers drawn once in the world frame (uint8, one channel per map layer)."""
 
@@ -115,6 +127,10 @@ class Rasterizer:
         self.spec = spec
         self.raster = r = spec.raster
         self._map: MapLayers | None = None
+        # per channel, uint8 -> float32 * its value / 255 (the one layer's value for a map channel)
+        self._tables = [
+            _table(ch.layers[0].value if ch.source == "map" and ch.layers else ch.value) for ch in r.channels
+        ]
         self._ego = np.zeros((r.height, r.width), np.uint8)
         # nuPlan get_ego_raster: a rectangle on integer pixels around the ego centre
         w_px = int(r.ego_width_m / r.metres_per_pixel)
@@ -181,15 +197,20 @@ class Rasterizer:
         if "route" in need:
             sources["route"] = self._route(scene, pose)
         mapped = self._map.warp(pose, r) if "map" in need and self._map is not None else None
+        planes = cv2.split(mapped) if mapped is not None else None
         for i, ch in enumerate(r.channels):
             if ch.source != "map":
-                np.multiply(sources[ch.source], ch.value / 255.0, out=out[i], casting="unsafe")
+                _scale(sources[ch.source], self._tables[i], out[i])
+                continue
+            if planes is None:
+                out[i] = 0.0
+                continue
+            if len(ch.layers) == 1:  # one layer over nothing: the painting below reduces to one product
+                _scale(planes[MAP_LAYERS.index(ch.layers[0].layer)], self._tables[i], out[i])
                 continue
             out[i] = 0.0
-            if mapped is None:
-                continue
             for lv in ch.layers:  # paint in order: later layers over earlier, as nuPlan draws
-                alpha = mapped[:, :, MAP_LAYERS.index(lv.layer)] * (1.0 / 255.0)
+                alpha = planes[MAP_LAYERS.index(lv.layer)] * (1.0 / 255.0)
                 out[i] += alpha * (lv.value - out[i])
         return out
 
