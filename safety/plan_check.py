@@ -143,11 +143,13 @@ def deviation(
 def spaced(points: np.ndarray, spacing: float = VALIDATOR_SPACING_M) -> tuple[np.ndarray, np.ndarray]:
     """The ego, then each point more than `spacing` from the last one kept (planning_validator's
     resampleTrajectory: no interpolation); with each kept point's index (the ego: -1)."""
-    kept, idx = [np.zeros(2)], [-1]
-    for i, p in enumerate(points):
-        if math.hypot(p[0] - kept[-1][0], p[1] - kept[-1][1]) > spacing:
-            kept.append(p)
+    kept, idx = [(0.0, 0.0)], [-1]
+    lx = ly = 0.0
+    for i, (x, y) in enumerate(points.tolist()):  # plain floats: several times faster than numpy's rows here
+        if math.hypot(x - lx, y - ly) > spacing:
+            kept.append((x, y))
             idx.append(i)
+            lx, ly = x, y
     return np.array(kept), np.array(idx)
 
 

@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tiwm.io.scene.schema import (
+    AGENT_BOUNDS,
     MAX_AGENTS,
     MAX_SCENE_BYTES,
     Agent,
@@ -143,6 +144,46 @@ def test_nan_inf(bad):
     s = good_scene(route=points_to_bytes(np.array([[0, 0], [bad, 1]], "<f4")))
     e = _reason(encode(s))
     assert e.reason == "nonfinite" and e.path == "$.route[1]"
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    faults=st.lists(
+        st.tuples(
+            st.integers(0, 39),
+            st.sampled_from([name for name, _, _ in AGENT_BOUNDS] + ["id"]),
+            st.sampled_from([math.nan, math.inf, -math.inf, 1e7, -1e7, 0.0]),
+        ),
+        min_size=1,
+        max_size=3,
+    )
+)
+def test_a_bad_agent_field_is_named_first_in_agent_then_field_order(faults):
+    """The agents are checked all at once; the error still names the first fault by agent, then by
+    field in the schema's order, with its reason, as a one-by-one check does."""
+    s = good_scene(agents=[Agent(i, "vehicle", 5.0 + i, 1.0, 0.0, 4.5, 2.0, 3.0, 0.0) for i in range(40)])
+    order = [name for name, _, _ in AGENT_BOUNDS]
+    for i, field, value in faults:
+        if field == "id":
+            s.agents[i].id = -1
+        else:
+            setattr(s.agents[i], field, value)
+    expected = []  # (agent, field's place, reason) of every fault the scene now holds
+    for i, a in enumerate(s.agents):
+        if a.id < 0:
+            expected.append((i, -1, "range"))
+        for f, (name, lo, hi) in enumerate(AGENT_BOUNDS):
+            v = getattr(a, name)
+            if not math.isfinite(v):
+                expected.append((i, f, "nonfinite"))
+            elif not lo <= v <= hi:
+                expected.append((i, f, "range"))
+    if not expected:
+        assert decode_scene(encode(s)) == s
+        return
+    i, f, reason = min(expected)
+    e = _reason(encode(s))
+    assert e.path == f"$.agents[{i}].{'id' if f < 0 else order[f]}" and e.reason == reason
 
 
 def test_out_of_range():

@@ -204,6 +204,42 @@ def _check_version(version: int, path: str) -> None:
         raise SceneError("version", f"schema_version {version}; this build reads {SCHEMA_VERSION}", path)
 
 
+# an agent's fields in the order they are checked, with their bounds
+AGENT_BOUNDS = (
+    ("x", -MAX_WORLD_M, MAX_WORLD_M),
+    ("y", -MAX_WORLD_M, MAX_WORLD_M),
+    ("yaw", -MAX_YAW_RAD, MAX_YAW_RAD),
+    ("length", 0.05, MAX_LENGTH_M),
+    ("width", 0.05, MAX_WIDTH_M),
+    ("vx", -MAX_SPEED_MPS, MAX_SPEED_MPS),
+    ("vy", -MAX_SPEED_MPS, MAX_SPEED_MPS),
+)
+_AGENT_LO, _AGENT_HI = (np.array([b[k] for b in AGENT_BOUNDS]) for k in (1, 2))
+
+
+def _check_agent(i: int, a: Agent) -> None:
+    p = f"$.agents[{i}]"
+    if not 0 <= a.id < 1 << 63:
+        raise SceneError("range", "id outside [0, 2^63)", f"{p}.id")
+    for name, lo, hi in AGENT_BOUNDS:
+        _finite_in(getattr(a, name), lo, hi, f"{p}.{name}")
+
+
+def _check_agents(agents: list[Agent]) -> None:
+    """Every agent's fields at once (a NaN fails both bounds); where one fails, agent by agent, so that
+    the error names the first fault exactly as the one-by-one checks do."""
+    if not agents:
+        return
+    try:
+        values = np.array([(a.x, a.y, a.yaw, a.length, a.width, a.vx, a.vy) for a in agents], np.float64)
+        if ((values >= _AGENT_LO) & (values <= _AGENT_HI)).all() and all(0 <= a.id < 1 << 63 for a in agents):
+            return
+    except (TypeError, ValueError):  # a scene built in code with a field of another type
+        pass
+    for i, a in enumerate(agents):
+        _check_agent(i, a)
+
+
 def validate_scene(scene: Scene) -> Scene:
     h = scene.header
     _check_version(h.schema_version, "$.header.schema_version")
@@ -220,17 +256,7 @@ def validate_scene(scene: Scene) -> Scene:
     _finite_in(scene.ego.yaw, -MAX_YAW_RAD, MAX_YAW_RAD, "$.ego.yaw")
     if len(scene.agents) > MAX_AGENTS:
         raise SceneError("count", f"{len(scene.agents)} agents exceed the limit of {MAX_AGENTS}", "$.agents")
-    for i, a in enumerate(scene.agents):
-        p = f"$.agents[{i}]"
-        if not 0 <= a.id < 1 << 63:
-            raise SceneError("range", "id outside [0, 2^63)", f"{p}.id")
-        _finite_in(a.x, -MAX_WORLD_M, MAX_WORLD_M, f"{p}.x")
-        _finite_in(a.y, -MAX_WORLD_M, MAX_WORLD_M, f"{p}.y")
-        _finite_in(a.yaw, -MAX_YAW_RAD, MAX_YAW_RAD, f"{p}.yaw")
-        _finite_in(a.length, 0.05, MAX_LENGTH_M, f"{p}.length")
-        _finite_in(a.width, 0.05, MAX_WIDTH_M, f"{p}.width")
-        _finite_in(a.vx, -MAX_SPEED_MPS, MAX_SPEED_MPS, f"{p}.vx")
-        _finite_in(a.vy, -MAX_SPEED_MPS, MAX_SPEED_MPS, f"{p}.vy")
+    _check_agents(scene.agents)
     route = _check_points(scene.route, MAX_ROUTE_POINTS, 0, "$.route")
     if scene.route_speed_limits is not None:
         _check_speed_limits(scene.route_speed_limits, len(route))
