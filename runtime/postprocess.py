@@ -31,6 +31,8 @@ def _median_filter(values: np.ndarray, window: int) -> np.ndarray:
     pad = window // 2
     padded = np.concatenate([np.repeat(values[:1], pad, axis=0), values, np.repeat(values[-1:], pad, axis=0)])
     stacked = np.lib.stride_tricks.sliding_window_view(padded, window, axis=0)
+    if window % 2 and np.isfinite(values).all():  # each sorted window's middle: np.median's value, faster
+        return np.sort(stacked, axis=-1)[..., pad]
     return np.median(stacked, axis=-1)
 
 

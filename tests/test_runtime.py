@@ -13,7 +13,7 @@ from helpers import endpoint, spawn, spawn_router, stop, wait_for, zenoh_session
 
 from tiwm.io.zenoh import messages as plan_msg
 from tiwm.io.zenoh.transport import Keys
-from tiwm.runtime.postprocess import InvalidPlan, forward_path, headings, postprocess
+from tiwm.runtime.postprocess import WINDOW, InvalidPlan, _median_filter, forward_path, headings, postprocess
 from tiwm.runtime.ring import TokenRing
 
 
@@ -104,6 +104,19 @@ def test_ring_picks_the_strided_history_and_reports_gaps():
     assert hist is None and missing == [2]  # t - 1.0 s is absent: no plan from a gapped history
     two_hz = TokenRing(4, 0.5, 0.05, 2, 3, max_rate_hz=2)
     assert two_hz.capacity == 4 + 1  # 4 frames at 2 Hz, one of slack
+
+
+@pytest.mark.parametrize("window", [WINDOW, 3, 4])
+def test_the_median_filter_equals_numpys_median_over_edge_padded_windows(window):
+    rng = np.random.default_rng(window)
+    for shape in [(80,), (80, 2), (3, 2)]:
+        values = np.round(rng.normal(0, 1, shape), 1)  # rounded: ties
+        if window == 3:
+            values[len(values) // 2] = np.nan  # not finite: numpy's median, NaN and all
+        pad = window // 2
+        padded = np.concatenate([np.repeat(values[:1], pad, axis=0), values, np.repeat(values[-1:], pad, axis=0)])
+        expect = np.median(np.lib.stride_tricks.sliding_window_view(padded, window, axis=0), axis=-1)
+        assert np.array_equal(_median_filter(values, window), expect, equal_nan=True)
 
 
 def test_postprocess_filters_outliers_and_takes_median_headings():
