@@ -156,18 +156,22 @@ class CanSender:
         thread that long, go to the thread as `submit` hands them over."""
         pending = self._pending_plan(plan, frames, ready_monotonic, age_at_ready_s, targets, target_plan)
         deadline = time.monotonic() + within_s
-        if not self.writer.is_open or not self._bus_lock.acquire(timeout=within_s):
+        if not self._bus_lock.acquire(timeout=within_s):
             self._hand_over(pending)
             return
         try:
-            with self._cond:  # this plan is newer than the one the thread holds, if any
-                if self._pending is not None:
-                    self.stats.plans_superseded += 1
-                    self._pending = None
-            left = self._send_frames(pending, deadline)
+            closed = not self.writer.is_open  # reopening it is the thread's: it may block
+            if not closed:
+                with self._cond:  # this plan is newer than the one the thread holds, if any
+                    if self._pending is not None:
+                        self.stats.plans_superseded += 1
+                        self._pending = None
+                left = self._send_frames(pending, deadline)
         finally:
             self._bus_lock.release()
-        if left:
+        if closed:
+            self._hand_over(pending)
+        elif left:
             self._hand_over(_PendingPlan(plan, left, ready_monotonic, pending.age_at_ready_s, targets, target_plan))
 
     def submit(
