@@ -20,6 +20,7 @@ withdrawn (the runtime stopped serving plans, or the sender stopped, before it w
 from __future__ import annotations
 
 import collections
+import dataclasses
 import threading
 import time
 from dataclasses import dataclass, field
@@ -127,7 +128,8 @@ class CanSender:
         self.sends = SendRecords()
         self.last_control: dict = {}  # the last control target sent, as the status topic shows it
         self._cond = threading.Condition()
-        self._pending: _PendingPlan | None = None
+        self._pending: _PendingPlan | None = None  # a whole plan not yet begun: a newer one supersedes it
+        self._rest: _PendingPlan | None = None  # the frames left of a plan begun on the bus: always finished first
         self._latest: _PendingPlan | None = None  # the last plan sent: source of control targets
         self._plan_on_bus = False  # a plan's last frame was handed over: the thread makes its control target
         self._stop = threading.Event()
@@ -151,28 +153,34 @@ class CanSender:
         within_s: float = 0.05,
     ) -> None:
         """As `submit`, but the caller's thread hands the frames to the bus driver itself, for at most
-        within_s; the thread then makes the plan's control target. The frames left after within_s (a
-        slow bus), or the whole plan while the bus is closed (the thread reopens it) or held by the
-        thread that long, go to the thread as `submit` hands them over."""
+        within_s; the thread then makes the plan's control target. Frames of a plan begun on the bus go
+        first: receivers take whole plans. What is left after within_s (a slow bus), or the whole plan
+        while the bus is closed (the thread reopens it) or held by the thread that long, the thread sends."""
         pending = self._pending_plan(plan, frames, ready_monotonic, age_at_ready_s, targets, target_plan)
         deadline = time.monotonic() + within_s
         if not self._bus_lock.acquire(timeout=within_s):
             self._hand_over(pending)
             return
         try:
-            closed = not self.writer.is_open  # reopening it is the thread's: it may block
-            if not closed:
-                with self._cond:  # this plan is newer than the one the thread holds, if any
-                    if self._pending is not None:
-                        self.stats.plans_superseded += 1
-                        self._pending = None
-                left = self._send_frames(pending, deadline)
+            if not self.writer.is_open:  # reopening it is the thread's: it may block
+                self._hand_over(pending)
+                return
+            with self._cond:
+                begun, self._rest = self._rest, None
+                if self._pending is not None:  # a whole plan the thread holds is older than this one
+                    self.stats.plans_superseded += 1
+                    self._pending = None
+            if begun is not None and (left := self._send_frames(begun, deadline)):
+                with self._cond:  # out of time on the older plan: the thread finishes it, then sends this one
+                    self._rest = dataclasses.replace(begun, frames=left)
+                    self._hand_over_locked(pending)
+                return
+            if left := self._send_frames(pending, deadline):
+                with self._cond:
+                    self._rest = dataclasses.replace(pending, frames=left)
+                    self._cond.notify_all()
         finally:
             self._bus_lock.release()
-        if closed:
-            self._hand_over(pending)
-        elif left:
-            self._hand_over(_PendingPlan(plan, left, ready_monotonic, pending.age_at_ready_s, targets, target_plan))
 
     def submit(
         self,
@@ -199,10 +207,13 @@ class CanSender:
 
     def _hand_over(self, pending: _PendingPlan) -> None:
         with self._cond:
-            if self._pending is not None:
-                self.stats.plans_superseded += 1
-            self._pending = pending
-            self._cond.notify_all()
+            self._hand_over_locked(pending)
+
+    def _hand_over_locked(self, pending: _PendingPlan) -> None:
+        if self._pending is not None:
+            self.stats.plans_superseded += 1
+        self._pending = pending
+        self._cond.notify_all()
 
     def withdraw(self) -> None:
         """Stop control targets from the latest plan, and drop (and count) one not yet sent: the
@@ -213,6 +224,8 @@ class CanSender:
             if self._pending is not None:
                 self.stats.plans_withdrawn += 1
                 self._pending = None
+            if self._rest is not None:  # begun on the bus: finished there (receivers take whole plans), no targets
+                self._rest.targets = "none"
             self._cond.notify_all()
 
     def stop(self, final_status: bool = True) -> None:
@@ -221,9 +234,10 @@ class CanSender:
             self._cond.notify()
         self._thread.join(timeout=0.25)
         with self._cond:
-            if self._pending is not None:  # never sent: the sender stopped first
-                self.stats.plans_withdrawn += 1
-                self._pending = None
+            for waiting in (self._rest, self._pending):  # never (wholly) sent: the sender stopped first
+                if waiting is not None:
+                    self.stats.plans_withdrawn += 1
+            self._rest = self._pending = None
         if final_status:
             self._send_heartbeat()
         self.writer.close()
@@ -321,10 +335,14 @@ class CanSender:
         while not self._stop.is_set():
             with self._cond:
                 timeout = min(next_heartbeat, next_control) - time.monotonic()
-                if self._pending is None and not self._plan_on_bus and timeout > 0:
+                if self._pending is None and self._rest is None and not self._plan_on_bus and timeout > 0:
                     self._cond.wait(timeout)
             try:
                 with self._bus_lock:  # taken under the lock, so a plan the caller sent meanwhile supersedes it
+                    with self._cond:
+                        rest, self._rest = self._rest, None
+                    if rest is not None:
+                        self._send_frames(rest)
                     with self._cond:
                         pending, self._pending = self._pending, None
                     if pending is not None:

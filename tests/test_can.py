@@ -362,11 +362,8 @@ def test_every_plan_handed_over_ends_in_exactly_one_count_and_no_counter_jumps(h
         assert st.plans_superseded > 10, st
     rx = PlanReceiver(False, max_delta_counter=1)  # AUTOSAR WRONGSEQUENCE on any gap
     plans = [v.plan_seq for m, _ in bus.handed for k, v in rx.feed(m.arbitration_id, bytes(m.data)) if k == "plan"]
-    # a plan the loop began to send and the thread had not finished when a newer one came (or the
-    # runtime withdrew it) stops part way: the receiver drops it as incomplete, nothing else
-    partial = rx.errors.pop("incomplete", 0)
+    # whole plans only: one begun on the bus is finished before the next, superseded or withdrawn or not
     assert rx.errors == {} and rx.lost_frames == 0
-    assert partial == 0 if how == "submit" else partial <= st.plans_superseded + st.plans_withdrawn
     assert len(plans) == st.plans_sent and plans == sorted(plans)  # never an older plan after a newer one
 
 
@@ -718,6 +715,25 @@ def test_send_leaves_what_a_slow_bus_has_not_taken_in_time_to_the_sender_thread(
     plans = [v for m, _ in bus.handed for k, v in rx.feed(m.arbitration_id, bytes(m.data)) if k == "plan"]
     assert [p.plan_seq for p in plans] == [0] and rx.errors == {}
     sender.stop()
+
+
+def test_a_plan_begun_on_the_bus_is_finished_before_the_next_even_when_withdrawn():
+    """A bus slower than the plans: the loop's 10-ms turns leave rests to the thread, and the next plan
+    or a withdrawal must never cut one short (a receiver would drop it as incomplete)."""
+    bus, proto, sender, _, _, n = _sending(delay_s=0.001)  # about 85 ms a classic plan
+    made = [Plan(i, i, 1_767_225_600_000_000_000 + i * 10**8, "OK", _plan(seed=i).points, 0.1, 5.0) for i in range(12)]
+    for plan, frames in [(p, proto.pack_plan(p)) for p in made]:  # packed first: sent back to back
+        sender.send(plan, frames, time.monotonic(), within_s=0.01)
+        if plan.plan_seq % 4 == 3:
+            sender.withdraw()
+        if plan.plan_seq % 3 == 2:  # mostly at once, before the thread takes up the rest; now and then not
+            time.sleep(0.03)
+    assert _wait_for(lambda: sender.stats.plans_ended() == 12)
+    sender.stop()
+    rx = PlanReceiver(False, max_delta_counter=1)
+    plans = [v.plan_seq for m, _ in bus.handed[n:] for k, v in rx.feed(m.arbitration_id, bytes(m.data)) if k == "plan"]
+    assert rx.errors == {} and rx.lost_frames == 0, rx.errors
+    assert plans == sorted(plans) and len(plans) == sender.stats.plans_sent >= 3, (plans, sender.stats)
 
 
 def test_send_on_a_closed_bus_leaves_the_plan_to_the_sender_thread_which_reopens_it():
