@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import subprocess
 import sys
 import time
@@ -15,6 +16,7 @@ import onnxruntime as ort
 from tiwm.engine import Engine, EngineConfig, EngineError, candidates, fastest, timed_session
 from tiwm.io.bundle.manifest import GRAPHS, Bundle, BundleError, load_bundle
 from tiwm.io.bundle.spec import MAP_LAYERS, Spec
+from tiwm.io.host.process import die_with_parent
 
 SUPPORTED_SOURCES = {"ego", "agents", "map", "route"}
 SUPPORTED_ORIENTATION = "nuplan-heading-up"
@@ -184,7 +186,7 @@ def _fastest_apart(bundle: Bundle, engines: list[Engine]) -> tuple[tuple[Engine,
     winner alone, after the loser's sessions are freed and the heap trimmed: their libraries' state
     stays (docs/benchmark.md)."""
     config = engines[0].config
-    request = {**dataclasses.asdict(config), "bundle": str(bundle.root)}
+    request = {**dataclasses.asdict(config), "bundle": str(bundle.root), "parent_pid": os.getpid()}
     request["cache_dir"] = str(config.cache_dir) if config.cache_dir else None
     code = "from tiwm.runtime.model import probe_main; probe_main()"
     try:
@@ -206,6 +208,7 @@ def _fastest_apart(bundle: Bundle, engines: list[Engine]) -> tuple[tuple[Engine,
 def probe_main() -> None:
     """The child of `_fastest_apart`: one JSON line with the fastest engine, its reason and every p50."""
     request = json.loads(sys.argv[1])
+    die_with_parent(request.pop("parent_pid"))  # a runtime stopped mid-probe takes its probe with it
     bundle = load_bundle(request.pop("bundle"), verify=False)  # the parent has verified it
     cache_dir = request.pop("cache_dir")
     model = Model(

@@ -152,6 +152,24 @@ def test_sigterm_ends_the_runtime_within_two_seconds(case, random_fp32_bundle, s
     assert "-> STOPPED" in r["log"] and "Traceback" not in r["log"], r["log"]
     if case == "stuck_inference":
         assert "did not stop within" in r["log"]  # ended from the main thread, the encoder still running
+    # nothing it started outlives it: auto's probe process of the stuck bundle once ran on for half an hour
+    end = time.monotonic() + 5.0
+    while (left := _processes_naming(str(bundle))) and time.monotonic() < end:
+        time.sleep(0.05)
+    assert not left, left
+
+
+def _processes_naming(text: str) -> list[str]:
+    """The command lines of this machine's processes that contain `text`."""
+    found = []
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            args = cmdline.read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:  # gone meanwhile
+            continue
+        if text in args:
+            found.append(args[:300])
+    return found
 
 
 def test_sigterm_while_the_router_was_never_there(random_fp32_bundle):

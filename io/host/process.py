@@ -36,6 +36,20 @@ def name_thread(name: str) -> None:
         _libc.prctl(_PR_SET_NAME, name.encode()[:15], 0, 0, 0)
 
 
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """Have the kernel kill this process (SIGKILL) when its parent dies, where the OS can; exit at once
+    if the parent `parent_pid` is gone already. For helper processes that must not outlive the runtime."""
+    import os
+
+    if _libc is not None:
+        _libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    if os.getppid() != parent_pid:  # the parent died before the request took hold
+        os._exit(1)
+
+
 def named(target, name: str):
     """`target` wrapped to name its thread first: threading.Thread(target=named(fn, "tiwm-x"))."""
 
