@@ -14,6 +14,7 @@ import can
 import cantools
 import numpy as np
 import pytest
+from helpers import wait_for
 
 from tiwm.io.can.bus import bus_kwargs, open_bus
 from tiwm.io.can.e2e import COUNTER_MODULO
@@ -665,14 +666,6 @@ class _ThreadRecordingBus(_RecordingBus):
         super().send(msg, timeout)
 
 
-def _wait_for(condition, timeout_s: float = 5.0) -> bool:
-    """Poll until the condition holds (an event to wait for, not a timing to assert)."""
-    end = time.monotonic() + timeout_s
-    while not condition() and time.monotonic() < end:
-        time.sleep(0.005)
-    return condition()
-
-
 def _sending(delay_s: float):
     """A started sender on a bus that keeps who handed each frame over, after its first heartbeat;
     a plan and its frames, and how many frames the bus had before it."""
@@ -680,7 +673,7 @@ def _sending(delay_s: float):
     proto = Protocol(False)
     sender = CanSender(proto, lambda: bus, _status(), _gate(proto))
     sender.start()
-    assert _wait_for(lambda: sender.stats.heartbeats_sent > 0)
+    assert wait_for(lambda: sender.stats.heartbeats_sent > 0, timeout=5.0)
     plan = Plan(0, 0, 1_767_225_600_000_000_000, "OK", _plan(seed=1).points, 0.1, 5.0)
     return bus, proto, sender, plan, proto.pack_plan(plan), len(bus.handed)
 
@@ -697,7 +690,7 @@ def test_send_hands_the_frames_over_on_the_callers_thread_and_the_sender_makes_t
     caller = threading.current_thread().name
     assert _plan_frames_by(bus, frames, n) == [caller] * len(frames)  # all of them, before send() returned
     assert sender.stats.plans_sent == 1 and [s["plan_seq"] for s in sender.sends.to_list()] == [0]
-    assert _wait_for(lambda: sender.stats.controls_sent > 0)
+    assert wait_for(lambda: sender.stats.controls_sent > 0, timeout=5.0)
     control = proto.msgs[proto.roles["control"]].frame_id
     assert (control, "tiwm-can-tx") in [(m.arbitration_id, t) for (m, _), t in zip(bus.handed[n:], bus.threads[n:])]
     sender.stop()
@@ -708,7 +701,7 @@ def test_send_leaves_what_a_slow_bus_has_not_taken_in_time_to_the_sender_thread(
     sender.send(plan, frames, time.monotonic(), within_s=0.01)
     by_caller = len(_plan_frames_by(bus, frames, n))
     assert 1 <= by_caller < len(frames) and sender.stats.plans_sent == 0  # the rest is the thread's
-    assert _wait_for(lambda: sender.stats.plans_sent == 1)
+    assert wait_for(lambda: sender.stats.plans_sent == 1, timeout=5.0)
     threads = _plan_frames_by(bus, frames, n)
     assert len(threads) == len(frames) and set(threads[by_caller:]) == {"tiwm-can-tx"}
     rx = PlanReceiver(False, max_delta_counter=1)
@@ -728,7 +721,7 @@ def test_a_plan_begun_on_the_bus_is_finished_before_the_next_even_when_withdrawn
             sender.withdraw()
         if plan.plan_seq % 3 == 2:  # mostly at once, before the thread takes up the rest; now and then not
             time.sleep(0.03)
-    assert _wait_for(lambda: sender.stats.plans_ended() == 12)
+    assert wait_for(lambda: sender.stats.plans_ended() == 12, timeout=5.0)
     sender.stop()
     rx = PlanReceiver(False, max_delta_counter=1)
     plans = [v.plan_seq for m, _ in bus.handed[n:] for k, v in rx.feed(m.arbitration_id, bytes(m.data)) if k == "plan"]
@@ -743,11 +736,11 @@ def test_send_on_a_closed_bus_leaves_the_plan_to_the_sender_thread_which_reopens
     sender = CanSender(proto, lambda: open_bus(kw), _status(), _gate(proto), reopen_after=1, backoff_s=(0.01, 0.05))
     sender.start()
     sender.writer._bus.shutdown()  # the bus closes under the sender (interface gone)
-    assert _wait_for(lambda: sender.stats.reopens >= 1 and sender.writer.is_open)
+    assert wait_for(lambda: sender.stats.reopens >= 1 and sender.writer.is_open, timeout=5.0)
     sender.writer.close()  # closed again, as after a burst of refusals: the loop must not reopen it
     plan = _plan(3)
     sender.send(plan, proto.pack_plan(plan), time.monotonic())
-    assert _wait_for(lambda: sender.stats.plans_sent == 1)
+    assert wait_for(lambda: sender.stats.plans_sent == 1, timeout=5.0)
     sender.stop()
     rx = PlanReceiver(False)
     kinds = []
