@@ -9,6 +9,7 @@ raises one SceneError carrying a reason code and the path of the bad field.
 from __future__ import annotations
 
 import math
+import operator
 import re
 from typing import Literal
 
@@ -215,6 +216,7 @@ AGENT_BOUNDS = (
     ("vy", -MAX_SPEED_MPS, MAX_SPEED_MPS),
 )
 _AGENT_LO, _AGENT_HI = (np.array([b[k] for b in AGENT_BOUNDS]) for k in (1, 2))
+_agent_values = operator.attrgetter(*(name for name, _, _ in AGENT_BOUNDS))
 
 
 def _check_agent(i: int, a: Agent) -> None:
@@ -231,7 +233,7 @@ def _check_agents(agents: list[Agent]) -> None:
     if not agents:
         return
     try:
-        values = np.array([(a.x, a.y, a.yaw, a.length, a.width, a.vx, a.vy) for a in agents], np.float64)
+        values = np.array([_agent_values(a) for a in agents], np.float64)
         if ((values >= _AGENT_LO) & (values <= _AGENT_HI)).all() and all(0 <= a.id < 1 << 63 for a in agents):
             return
     except (TypeError, ValueError):  # a scene built in code with a field of another type
