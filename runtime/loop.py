@@ -43,10 +43,10 @@ from .state import SERVES_NO_PLAN, Event, next_state
 from .stream import NEW_TIMELINE, LiveStream
 
 STAGES = plan_msg.STAGES
-TICK_PROBE_RUNS = 10  # warm ticks timed at start, after the warm-up: the budget follows from their median
-BUDGET_TICK_FACTOR = 2.0  # the auto budget: this many times the warm tick's median (robust to the odd slow
-#                          run; the loop's ticks run slower than back-to-back ones: idle cores wake) ...
-BUDGET_AROUND_TICK_MS = 5.0  # ... plus decode, raster and post-processing around it (4.3 ms at p50 on 2 cores)
+TICK_PROBE_RUNS = 10  # warm ticks timed at start, after the warm-up, each one stream period after the last
+#                     (the loop's ticks run 1.5-1.8x slower than back-to-back ones): the budget follows from them
+BUDGET_TICK_FACTOR = 2.0  # the auto budget: this many times the warm tick's median (robust to the odd slow run) ...
+BUDGET_AROUND_TICK_MS = 5.0  # ... plus decode, raster and post-processing around it (3.4 ms at p50 on 2 cores)
 STALE_PERIODS = 3  # watchdog: no accepted scene for this many expected periods -> STALE
 RESET_PERIODS = 3  # a capture-time gap longer than this many periods resets the ring
 DEGRADE_DROP_RATIO = 0.2  # openpilot degrades above 20 % dropped frames
@@ -489,7 +489,7 @@ class Runtime:
     # --- the loop -----------------------------------------------------------------------------
     def warm_up(self, stop: threading.Event | None = None) -> None:
         self.model.warm_up(self.cfg.warmup_runs, stop)
-        self.warm_tick = TickProbe.of(self.model.warm_up(TICK_PROBE_RUNS, stop))
+        self.warm_tick = TickProbe.of(self.model.warm_up(TICK_PROBE_RUNS, stop, idle_s=self.spec.history.stride_s))
         self.budget_ms, line = budget(self.cfg.budget_ms, self.warm_tick, self.model.export_tick_ms)
         self.log(f"tiwm-runtime: {line}")
         self.rasterizer.rasterize(_empty_scene(self.cfg.vehicle), out=self.bev)

@@ -165,12 +165,15 @@ class Model:
         self._plan_in[0] = tokens
         return self.sessions["planner"].run(None, {"tokens": self._plan_in})[0][0]
 
-    def warm_up(self, runs: int = 5, stop=None) -> list[float]:
-        """Run `runs` ticks (encode + plan) on zeros; returns each one's milliseconds."""
+    def warm_up(self, runs: int = 5, stop=None, idle_s: float = 0.0) -> list[float]:
+        """Run `runs` ticks (encode + plan) on zeros, each after `idle_s` of idle cores (0: back to back);
+        returns each one's milliseconds."""
         zeros_bev = np.zeros(self.spec.raster_shape, np.float32)
         zeros_tok = np.zeros((self.spec.history.frames, self.spec.tokens.count, self.spec.tokens.dim), np.float32)
         times = []
         for _ in range(runs):
+            if idle_s:
+                stop.wait(idle_s) if stop is not None else time.sleep(idle_s)
             if stop is not None and stop.is_set():
                 break
             t0 = time.perf_counter()

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import threading
 
 import numpy as np
 import pytest
@@ -148,6 +149,10 @@ def test_auto_measures_its_candidates_in_a_child_and_builds_only_the_winner(int8
         "auto, the fastest"
     )
     assert set(apart.sessions) == {"encoder", "planner"} and apart.engine.name in apart.engine_ticks_ms
+    assert len(apart.warm_up(2, idle_s=0.01)) == 2
+    stopped = threading.Event()
+    stopped.set()
+    assert apart.warm_up(3, stopped, idle_s=3600.0) == []  # a stop cuts the idle short: no tick, no hour
     monkeypatch.undo()
     monkeypatch.setattr(sys, "executable", str(tmp_path / "no-python"))  # the child cannot start
     here = model.Model(b, config)

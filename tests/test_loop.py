@@ -15,7 +15,15 @@ from tiwm.io.can.protocol import Heartbeat, Protocol
 from tiwm.io.plan import State, Status
 from tiwm.io.scene.schema import encode, points_from_bytes, speeds_to_bytes
 from tiwm.io.zenoh import messages as plan_msg
-from tiwm.runtime.loop import BUDGET_AROUND_TICK_MS, BUDGET_TICK_FACTOR, Runtime, RuntimeConfig, TickProbe, budget
+from tiwm.runtime.loop import (
+    BUDGET_AROUND_TICK_MS,
+    BUDGET_TICK_FACTOR,
+    TICK_PROBE_RUNS,
+    Runtime,
+    RuntimeConfig,
+    TickProbe,
+    budget,
+)
 from tiwm.runtime.sender import SenderStats
 from tiwm.safety.gate import command_gate
 from tiwm.safety.limits import load_limits
@@ -29,6 +37,7 @@ class FakeModel:
         self.spec = preset("tiwm")
         self.bundle = type("B", (), {"short_hash": "0badcafe"})()
         self.trajectory = trajectory
+        self.warm_ups: list[tuple[int, float]] = []  # (runs, idle_s) of each warm_up call
 
     def encode(self, bev):
         return np.full((self.spec.tokens.count, self.spec.tokens.dim), float(bev.mean()), np.float32)
@@ -39,7 +48,8 @@ class FakeModel:
     export_tick_ms = 12.5
     tick_ms = 20.0  # what each warm run reports
 
-    def warm_up(self, runs, stop=None):
+    def warm_up(self, runs, stop=None, idle_s=0.0):
+        self.warm_ups.append((runs, idle_s))
         return [self.tick_ms] * runs
 
     def describe(self):
@@ -243,6 +253,8 @@ def test_warm_up_sets_the_budget_and_warns_once_below_the_tick(asked, warnings):
         log=lines.append,
     )
     rt.warm_up()
+    # the budget's ticks are timed one stream period apart, as the loop's come; the warm-up's back to back
+    assert rt.model.warm_ups == [(rt.cfg.warmup_runs, 0.0), (TICK_PROBE_RUNS, rt.spec.history.stride_s)]
     assert rt.warm_tick.p99_ms == 20.0 and rt.warm_tick.runs > 0
     assert rt.budget_ms == (np.ceil(BUDGET_TICK_FACTOR * 20.0 + BUDGET_AROUND_TICK_MS) if asked is None else asked)
     assert sum("WARNING" in line for line in lines) == warnings

@@ -119,7 +119,7 @@ def test_the_loop_feeds_the_watchdog_and_stops_when_a_tick_hangs(tmp_path, monke
 
         export_tick_ms = None
 
-        def warm_up(self, runs, stop=None):
+        def warm_up(self, runs, stop=None, idle_s=0.0):
             return []  # no tick timed: the budget is the one given
 
         def describe(self):
