@@ -55,8 +55,6 @@ STATUS_PERIOD_S = 0.1
 RATE_LIMIT_SHARE = 0.9  # scenes closer than 0.9 / max_rate to the last encoded one are not encoded
 QUEUE_CAPACITY = 8  # scenes waiting per source queue of the subscriber
 MOTION_MAX_GAP_S = 0.5  # the ego's speed from its last two poses only when they are this close in time
-SEND_WITHIN_S = 0.05  # the most the loop spends handing a plan's frames to the bus driver (a classic plan
-#                     on a real 500 kbit/s bus takes about 20 ms); the sender's thread sends what is left
 
 
 @dataclass
@@ -456,7 +454,7 @@ class Runtime:
         sw.lap("pack")
         age_at_ready_s = (time.time_ns() - h.capture_time_ns) / 1e9  # capture to now by the wall clocks
         targets, target_plan = sender_targets(self.cfg.invalid_policy, plan)
-        self.sender.send(plan, frames, ready_ns / 1e9, age_at_ready_s, targets, target_plan, SEND_WITHIN_S)
+        self.sender.send(plan, frames, ready_ns / 1e9, age_at_ready_s, targets, target_plan)
         sw.lap("send")
         c.planned += 1
         c.late += late

@@ -14,7 +14,7 @@ from tiwm.io.plan import Plan
 from tiwm.io.scene.schema import MapData, Pose
 from tiwm.safety.gate import CommandGate
 
-from .sender import SenderStats
+from .sender import SEND_WITHIN_S, SenderStats
 
 
 class SceneSource(Protocol):
@@ -70,7 +70,7 @@ class Sender(Protocol):
         age_at_ready_s: float = 0.0,
         targets: str = "plan",
         target_plan: Plan | None = None,
-        within_s: float = 0.05,
+        within_s: float = SEND_WITHIN_S,
     ) -> None: ...
 
     def withdraw(self) -> None: ...

@@ -36,6 +36,8 @@ from tiwm.io.plan import Plan
 CONTROL_MIN_GAP_SHARE = 0.9  # a plan's control target waits until 0.9 cycles after the last one
 SEND_RECORDS = 100_000  # per-plan send stamps kept (a preallocated ring: constant memory)
 TARGETS = ("plan", "keep", "none")  # where control targets come from after a plan (CanSender.submit)
+SEND_WITHIN_S = 0.05  # the most `send` spends handing a plan's frames to the bus driver on the caller's thread
+#                     (a classic plan on a real 500 kbit/s bus takes about 20 ms); this thread sends what is left
 
 
 @dataclass
@@ -150,7 +152,7 @@ class CanSender:
         age_at_ready_s: float = 0.0,
         targets: str = "plan",
         target_plan: Plan | None = None,
-        within_s: float = 0.05,
+        within_s: float = SEND_WITHIN_S,
     ) -> None:
         """As `submit`, but the caller's thread hands the frames to the bus driver itself, for at most
         within_s; the thread then makes the plan's control target. Frames of a plan begun on the bus go

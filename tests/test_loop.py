@@ -24,7 +24,7 @@ from tiwm.runtime.loop import (
     TickProbe,
     budget,
 )
-from tiwm.runtime.sender import SenderStats
+from tiwm.runtime.sender import SEND_WITHIN_S, SenderStats
 from tiwm.safety.gate import command_gate
 from tiwm.safety.limits import load_limits
 from tiwm.world.synthetic import iter_scenes
@@ -76,7 +76,7 @@ class FakeSender:
         self.stats, self.gate = SenderStats(), command_gate(Protocol(False), load_limits())
         self.plans, self.withdrawn, self.last_control = [], 0, {}
 
-    def send(self, plan, frames, ready, age_at_ready_s=0.0, targets="plan", target_plan=None, within_s=0.05):
+    def send(self, plan, frames, ready, age_at_ready_s=0.0, targets="plan", target_plan=None, within_s=SEND_WITHIN_S):
         self.plans.append((plan, frames))  # handed at once: it keeps them
 
     def withdraw(self):
