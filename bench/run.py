@@ -152,7 +152,9 @@ def build_variants(fp32: Path, int8: Path | None, frames: np.ndarray, notes: dic
     for name, bundle, engine in runs:
         if bundle is None:
             continue
-        enc, plan = engines.session(bundle / "encoder.onnx", engine), engines.session(bundle / "planner.onnx", engine)
+        planner = json.loads((bundle / "manifest.json").read_text())["files"]["planner.onnx"]["precision"]
+        enc = engines.session(bundle / "encoder.onnx", engine)
+        plan = engines.session(bundle / "planner.onnx", engines.for_graph(engine, planner))  # as the runtime does
         cache: list = []
         variants[name] = lambda enc=enc, plan=plan, cache=cache: _ring_tick(
             lambda b: enc.run(None, {"bev": b[None]})[0][0],

@@ -11,7 +11,8 @@ tiwm-eval and tiwm-export's speed and drift reports:
   CPUs); else the faster of cpu and openvino-native, measured at start (`fastest`), with the reason.
 
 Precision stays honest: OpenVINO runs fp32 graphs in bf16 on AMX/AVX512-BF16 CPUs unless told
-otherwise, so the hint is f32 unless `--precision bf16` asks for bf16. Int8 (QDQ) graphs keep
+otherwise, so the hint is f32 unless `--precision bf16` asks for bf16, or the bundle records its
+planner as "bf16" (the export measured it faster and within its drift share; `for_graph`). Int8 (QDQ) graphs keep
 their integer arithmetic either way; the hint covers their float parts.
 """
 
@@ -24,6 +25,9 @@ from .select import (
     EngineConfig,
     EngineError,
     candidates,
+    computes_bf16,
+    for_graph,
+    native_bf16,
     openvino_device,
     openvino_native,
     reference,
@@ -41,9 +45,12 @@ __all__ = [
     "NativeSession",
     "add_engine_args",
     "candidates",
+    "computes_bf16",
     "config_from_args",
     "default_cache_dir",
     "fastest",
+    "for_graph",
+    "native_bf16",
     "openvino_device",
     "openvino_native",
     "reference",

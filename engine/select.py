@@ -6,6 +6,8 @@ An `Engine` is that choice made: its name, why, and the float precision it compu
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -83,6 +85,29 @@ def openvino_native():
     except ImportError:
         return None, "the openvino package is not installed (x86-64 Linux wheels only)"
     return openvino.__version__, None
+
+
+@functools.cache
+def native_bf16() -> bool:
+    """Whether OpenVINO's own runtime computes bf16 natively on this CPU (AVX512-BF16 or AMX): its CPU
+    plugin lists BF16 among its optimization capabilities (AMD's Zen 4 and 5 do; Zen 3 does not)."""
+    if openvino_native()[0] is None:
+        return False
+    import openvino
+
+    return "BF16" in openvino.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+
+
+def computes_bf16(engine: Engine) -> bool:
+    """Whether `engine` computes a float graph in bf16 when told to: the OpenVINO EP (measured where it
+    offers a device), or OpenVINO's own runtime on a CPU with native bf16."""
+    return engine.name == "openvino" or (engine.name == NATIVE and native_bf16())
+
+
+def for_graph(engine: Engine, precision: str) -> Engine:
+    """`engine` as it runs a graph its bundle records at `precision`: a "bf16" graph (an fp32 graph
+    the export measured fastest in bf16, within its drift share) in bf16 where the engine computes it."""
+    return dataclasses.replace(engine, precision="bf16") if precision == "bf16" and computes_bf16(engine) else engine
 
 
 def candidates(config: EngineConfig) -> list[Engine]:

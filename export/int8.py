@@ -40,6 +40,7 @@ SPEED_REPS = 30
 WORST_TENSOR_FRAMES = 8  # qdq_loss_debug keeps every intermediate tensor of every frame in memory
 PLANNER_MIN_GAIN = 1.10  # a quantized planner must be at least this much faster to be chosen
 PLANNER_DRIFT_SHARE = 0.25  # ... and use at most this share of the drift budget on its own
+BF16_BASELINE = "fp32, bf16's engine"  # timed only: bf16 measured on another engine than the export's
 
 
 def _progress(desc: str, total: int):
@@ -127,6 +128,7 @@ def _quantize(
         max_drift_m,
         cores,
         engine,
+        others,
     )
     shutil.copyfile(chosen, out / "planner.onnx")
     stage(
@@ -134,7 +136,11 @@ def _quantize(
         f"{choice} ({reason}); measured "
         + ", ".join(f"{n} {m['p50_ms']:.2f} ms / {m['drift_mean_m']:.4f} m" for n, m in measured.items()),
     )
-    planner_engine = dataclasses.replace(engine, precision="bf16") if choice == "bf16" else engine
+
+    def planner_on(e):  # as the runtime runs it: a bf16 planner in bf16 where the engine computes it
+        return engines.for_graph(e, "bf16" if choice == "bf16" else "fp32")
+
+    planner_engine = planner_on(engine) if engine is not None else None
     planners = {
         (engine or engines.reference(cores)).name: (
             engine,
@@ -142,7 +148,7 @@ def _quantize(
         )
     }
     for other in others:
-        planners[other.name] = (other, accuracy.session(out / "planner.onnx", cores, other))
+        planners[other.name] = (other, accuracy.session(out / "planner.onnx", cores, planner_on(other)))
     # --- encoder: static QDQ, U8 activations, S8 per-channel weights; the first calibration that passes ---
     search = _search_encoder(
         pre["encoder"], out / "encoder.onnx", tmp, cal, ev, ref, planners, method, max_drift_m, cores, stage
@@ -171,7 +177,8 @@ def _quantize(
         "encoder_fp32_p50_ms": _median_ms(enc_times["fp32"]),
         "encoder_int8_p50_ms": _median_ms(enc_times["int8"]),
         "planner_fp32_p50_ms": measured["fp32"]["p50_ms"],
-        "planner_chosen_p50_ms": measured[choice]["p50_ms"],
+        # bf16 measured on another engine: this one runs the graph in fp32
+        "planner_chosen_p50_ms": measured["fp32" if "engine" in measured[choice] else choice]["p50_ms"],
     }
     speed["encoder_speedup"] = speed["encoder_fp32_p50_ms"] / speed["encoder_int8_p50_ms"]
     speed["tick_p50_ms"] = speed["encoder_int8_p50_ms"] + speed["planner_chosen_p50_ms"]  # the runtime's budget line
@@ -214,10 +221,13 @@ def _quantize(
     }
 
 
-def _choose_planner(pre, tmp, cal_tokens, cal_windows, ev_tokens, ev_windows, ref, method, max_drift_m, cores, engine):
+def _choose_planner(
+    pre, tmp, cal_tokens, cal_windows, ev_tokens, ev_windows, ref, method, max_drift_m, cores, engine, others
+):
     """fp32, dynamic or static int8 (or bf16 on OpenVINO), measured: the fastest that is at least
-    PLANNER_MIN_GAIN faster than fp32 within PLANNER_DRIFT_SHARE of the budget. Returns (choice,
-    reason, measured, path of the chosen graph)."""
+    PLANNER_MIN_GAIN faster than fp32 within PLANNER_DRIFT_SHARE of the budget. bf16 is measured on
+    the first of `engine` and `others` that computes it (tiwm.engine.computes_bf16), against fp32 on
+    that same engine. Returns (choice, reason, measured, path of the chosen graph)."""
     candidates = {"fp32": pre, "dynamic": tmp / "planner.dynamic.onnx", "static": tmp / "planner.static.onnx"}
     quantize_dynamic(
         str(pre), str(candidates["dynamic"]), op_types_to_quantize=["MatMul", "Gemm"], weight_type=QuantType.QInt8
@@ -232,11 +242,19 @@ def _choose_planner(pre, tmp, cal_tokens, cal_windows, ev_tokens, ev_windows, re
         )
     feed = {"tokens": ev_tokens[ev_windows[0]][None]}
     sessions = {name: accuracy.session(p, cores, engine) for name, p in candidates.items()}
-    if engine is not None and engine.name == "openvino":  # the fp32 graph computed in bf16 (AMX): measured too
-        sessions["bf16"] = accuracy.session(pre, cores, dataclasses.replace(engine, precision="bf16"))
+    groups = [{n: partial(s.run, None, feed) for n, s in sessions.items()}]  # each timed interleaved
+    bf16_on = next((e for e in (engine, *others) if e is not None and engines.computes_bf16(e)), None)
+    if bf16_on is not None:  # the fp32 graph computed in bf16 (AMX, AVX512-BF16): measured too
+        sessions["bf16"] = accuracy.session(pre, cores, dataclasses.replace(bf16_on, precision="bf16"))
         candidates["bf16"] = pre
+        bf16_run = partial(sessions["bf16"].run, None, feed)
+        if bf16_on is engine:
+            groups[0]["bf16"] = bf16_run
+        else:  # against fp32 on its own engine, apart from the other engine's pools
+            fp32_there = accuracy.session(pre, cores, bf16_on)
+            groups.append({"bf16": bf16_run, BF16_BASELINE: partial(fp32_there.run, None, feed)})
     with pinned(cores):
-        times = interleaved({n: partial(s.run, None, feed) for n, s in sessions.items()}, SPEED_REPS)
+        times = {n: t for group in groups for n, t in interleaved(group, SPEED_REPS).items()}
     measured = {}
     for name, sess in sessions.items():
         d = accuracy.drift(ref, accuracy.plan_all(sess, ev_tokens, ev_windows))
@@ -245,15 +263,19 @@ def _choose_planner(pre, tmp, cal_tokens, cal_windows, ev_tokens, ev_windows, re
             "drift_mean_m": d["all_points"]["mean"],
             "drift_max_m": d["all_points"]["max"],
         }
+    if BF16_BASELINE in times:
+        measured["bf16"] |= {"engine": bf16_on.name, "fp32_p50_ms": _median_ms(times[BF16_BASELINE])}
     choice, reason = "fp32", "no quantized or bf16 planner was both faster and within its drift share"
-    fp32_ms = measured["fp32"]["p50_ms"]
     for name in sorted((n for n in measured if n != "fp32"), key=lambda n: measured[n]["p50_ms"]):
         m = measured[name]
+        fp32_ms = m.get("fp32_p50_ms", measured["fp32"]["p50_ms"])
         if fp32_ms / m["p50_ms"] >= PLANNER_MIN_GAIN and m["drift_mean_m"] <= PLANNER_DRIFT_SHARE * max_drift_m:
             choice = name
             reason = (
-                f"{name}: {fp32_ms / m['p50_ms']:.2f}x faster than fp32, planner-only drift "
-                f"{m['drift_mean_m']:.4f} m <= {PLANNER_DRIFT_SHARE:.0%} of the {max_drift_m} m budget"
+                f"{name}: {fp32_ms / m['p50_ms']:.2f}x faster than fp32"
+                + (f" on {m['engine']}" if "engine" in m else "")
+                + f", planner-only drift {m['drift_mean_m']:.4f} m <= {PLANNER_DRIFT_SHARE:.0%} of the "
+                f"{max_drift_m} m budget"
             )
             break
     return choice, reason, measured, candidates[choice]

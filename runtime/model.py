@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from tiwm.engine import Engine, EngineConfig, EngineError, candidates, fastest, timed_session
+from tiwm.engine import Engine, EngineConfig, EngineError, candidates, computes_bf16, fastest, for_graph, timed_session
 from tiwm.io.bundle.manifest import GRAPHS, Bundle, BundleError, load_bundle
 from tiwm.io.bundle.spec import MAP_LAYERS, Spec
 from tiwm.io.host.process import die_with_parent
@@ -140,16 +140,16 @@ class Model:
             else ", ".join(f"{r} {self.compile_s[r]:.2f} s" for r in self.sessions)
         )
         planner = self._role_precision("planner")
-        if planner == "bf16" and self.name != "openvino":
-            planner = "bf16 graph run in fp32 (the CPU EP has no bf16 mode)"
+        if planner == "bf16" and not computes_bf16(self.engine):
+            planner = "bf16 graph run in fp32 (" + (
+                "the CPU EP has no bf16 mode)" if self.name == "cpu" else "OpenVINO has no native bf16 on this CPU)"
+            )
         return (
             f"engine {self.engine.describe()}, encoder {self.precision}, planner {planner}; sessions built: {compile_s}"
         )
 
     def _session(self, role: str, engine: Engine):
-        # a planner exported as bf16 (its fp32 graph measured fastest in bf16 on OpenVINO) runs so there
-        if role == "planner" and self._role_precision(role) == "bf16" and engine.name == "openvino":
-            engine = dataclasses.replace(engine, precision="bf16")
+        engine = for_graph(engine, self._role_precision(role))  # a bf16 planner in bf16 where the engine can
         try:
             return timed_session(self.bundle.path(role), engine, f"{self.bundle.short_hash}/{role}")
         except EngineError:

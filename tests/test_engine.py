@@ -160,6 +160,31 @@ def test_auto_measures_its_candidates_in_a_child_and_builds_only_the_winner(int8
     assert "measured in process: the probe process failed: FileNotFoundError" in here.engine.reason
 
 
+def test_a_bf16_planner_runs_in_bf16_where_the_engine_computes_it(int8_bundle):
+    """The export's "bf16" planner is its fp32 graph, measured fastest in bf16: the OpenVINO EP runs
+    it so, OpenVINO's own runtime where this CPU has native bf16, the CPU EP in fp32."""
+    cpu = engines.reference()
+    assert engines.for_graph(cpu, "bf16") == cpu and not engines.computes_bf16(cpu)
+    ep = engines.Engine("openvino", "test", "f32")
+    assert engines.for_graph(ep, "bf16").precision == "bf16" and engines.for_graph(ep, "fp32") == ep
+    if engines.openvino_native()[0] is None:
+        return
+    import openvino
+
+    native = engines.resolve(engines.EngineConfig(engine="openvino-native"))
+    capable = "BF16" in openvino.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+    assert engines.native_bf16() == capable
+    assert engines.for_graph(native, "bf16").precision == ("bf16" if capable else "f32")
+    assert engines.for_graph(native, "int8") == native
+    from tiwm.runtime.model import Model
+
+    b = load_bundle(int8_bundle[0])
+    b.manifest["files"]["planner.onnx"]["precision"] = "bf16"  # as an export that chose bf16 writes it
+    m = Model(b, engines.EngineConfig(engine="openvino-native"))
+    assert ("planner bf16;" in m.describe()) == capable, m.describe()
+    assert m.plan(np.zeros((4, 16, 256), np.float32)).shape == (80, 2)
+
+
 def test_every_engine_has_a_value_on_can():
     from tiwm.io.plan import EngineKind
 

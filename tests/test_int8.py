@@ -66,14 +66,10 @@ def test_report_recomputed_independently(int8_bundle):
     assert "note" not in q and "SQNR encoder tokens" in stdout  # a trained model: no random-init note
     _, ev, _ = load_sets(preset("tiwm"), CAL, EVAL)  # the same held-out scenes, rebuilt here
     # fp32 on ONNX Runtime's CPU EP, the int8 bundle on the engine the export measured (the one that runs it)
-    import dataclasses
-
     from tiwm import engine as engines
 
     engine = engines.resolve(engines.EngineConfig())
-    planner_engine = (
-        dataclasses.replace(engine, precision="bf16") if m["files"]["planner.onnx"]["precision"] == "bf16" else engine
-    )
+    planner_engine = engines.for_graph(engine, m["files"]["planner.onnx"]["precision"])
     sessions = {}
 
     def run(path, feed, on=engines.reference()):
@@ -101,8 +97,13 @@ def test_report_recomputed_independently(int8_bundle):
     assert (
         q["choices"]["planner"]["choice"] in ("fp32", "dynamic", "static", "bf16") and q["choices"]["planner"]["reason"]
     )
-    expected = {"fp32", "dynamic", "static"} | ({"bf16"} if engine.name == "openvino" else set())
-    assert set(q["choices"]["planner"]["measured"]) == expected  # bf16 is an OpenVINO mode
+    # bf16 is an OpenVINO mode: measured where the export's engine, or one auto may pick, computes it
+    bf16_on = [e.name for e in engines.candidates(engines.EngineConfig()) if engines.computes_bf16(e)]
+    expected = {"fp32", "dynamic", "static"} | ({"bf16"} if bf16_on else set())
+    assert set(q["choices"]["planner"]["measured"]) == expected
+    if bf16_on and bf16_on[0] != engine.name:  # against fp32 on its own engine, and said so
+        bf16 = q["choices"]["planner"]["measured"]["bf16"]
+        assert bf16["engine"] == bf16_on[0] and bf16["fp32_p50_ms"] > 0
     assert q["accuracy"]["engine"] == engine.describe()
     assert q["speed"]["encoder_speedup"] > 0 and q["worst_tensors"]
     assert q["gate"]["passed"] is True and q["gate"]["max_drift_m"] == 1.0
@@ -170,13 +171,16 @@ def _export_demo(out, *extra):
     )
 
 
-def _drift_alone(out, method: str) -> float:
-    """The worst drift over the engines auto may pick, of `method` alone (exported whatever its drift)."""
-    res = _export_demo(out, "--calib-method", method, "--allow-drift")
+def _drift_alone(out, method: str) -> tuple[float, str]:
+    """The worst drift over the engines auto may pick, of `method` alone (exported whatever its drift),
+    and the planner it kept. The gate is set near zero: the planner's choice depends on its share of
+    the gate, and a low one keeps the fp32 planner, as the search's gate just below this drift does
+    (bf16's 0.01 m and dynamic int8's 0.04 m are over a quarter of it)."""
+    res = _export_demo(out, "--calib-method", method, "--allow-drift", "--max-drift-m", "0.001")
     assert res.returncode == 0, res.stderr[-3000:]
     alone = json.loads((out / "manifest.json").read_text())["quantization"]
     assert alone["calibration"]["method"] == method and alone["calibration"]["searched"] is False
-    return max(alone["calibration"]["drift_by_engine_m"].values())
+    return max(alone["calibration"]["drift_by_engine_m"].values()), alone["choices"]["planner"]["choice"]
 
 
 def test_the_default_search_takes_the_first_calibration_that_passes(tmp_path):
@@ -184,9 +188,13 @@ def test_the_default_search_takes_the_first_calibration_that_passes(tmp_path):
     search goes on: it keeps the first step that passes, every one before it failed; or, where none
     passes, it fails with the one-line error and a report of every attempt. Which happens depends on
     the sets: on the Quick start's, on the drivable world, no step beats minmax (docs/int8.md)."""
-    minmax_drift = _drift_alone(tmp_path / "minmax", "minmax")
+    minmax_drift, planner = _drift_alone(tmp_path / "minmax", "minmax")
+    assert planner == "fp32"
     gate = round(minmax_drift * 0.99, 6)
     res = _export_demo(tmp_path / "auto", "--max-drift-m", str(gate))
+    failed = tmp_path / "auto" / "int8_report.json"
+    q = json.loads(failed.read_text() if res.returncode else (tmp_path / "auto" / "manifest.json").read_text())
+    assert (q if res.returncode else q["quantization"])["choices"]["planner"]["choice"] == planner  # both gates
     if res.returncode != 0:
         lines = [x for x in res.stderr.splitlines() if x.startswith("tiwm-export: error:")]
         assert res.returncode == 1 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr[-3000:]
