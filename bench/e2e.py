@@ -132,6 +132,20 @@ def run(
         wait_listening(ep)
         if viewer:
             view, watcher = _start_viewer(ep, bundle, env)
+        # the scenes first: made while the runtime times its warm tick, they would set its budget
+        vehicles = agents - agents // 4
+        world, gen = iter_scenes(
+            seed,
+            rate_hz,
+            "ego",
+            vehicles=vehicles,
+            pedestrians=agents - vehicles,
+            map_polygons=map_polygons,
+            base_time_ns=time.time_ns(),
+        )
+        count = int(seconds * rate_hz)
+        scenes = [next(gen) for _ in range(count)]
+        agents_seen = [len(sc.agents) for sc in scenes]
         budget = ["--budget-ms", str(budget_ms)] if budget_ms is not None else []
         runtime = subprocess.Popen(
             [
@@ -171,19 +185,6 @@ def run(
 
         rx_thread = threading.Thread(target=receive, daemon=True)
         rx_thread.start()
-        vehicles = agents - agents // 4
-        world, gen = iter_scenes(
-            seed,
-            rate_hz,
-            "ego",
-            vehicles=vehicles,
-            pedestrians=agents - vehicles,
-            map_polygons=map_polygons,
-            base_time_ns=time.time_ns(),
-        )
-        count = int(seconds * rate_hz)
-        scenes = [next(gen) for _ in range(count)]
-        agents_seen = [len(sc.agents) for sc in scenes]
         puts: dict[int, int] = {}
         rss: list[tuple[float, int]] = []
         with open_session(make_config([ep], "client")) as session:
