@@ -191,7 +191,7 @@ def run(
             keys = Keys("ego")
             server = MapServer(session, keys.map, encode(world.to_message()))
             pub = session.declare_publisher(keys.scene)
-            _wait_warm(runtime, pub)
+            _wait_warm(runtime, session, keys, pub)
             base_ns = time.time_ns() + int(0.5e9)  # captured as they are put, as a live perception stack does
             for i, sc in enumerate(scenes):
                 sc.header.capture_time_ns = base_ns + round(i * 1e9 / rate_hz)
@@ -347,17 +347,22 @@ def _start_viewer(ep: str, bundle: Path, env: dict) -> tuple[subprocess.Popen, t
     return view, done
 
 
-def _wait_warm(runtime: subprocess.Popen, pub, timeout: float = 120.0) -> None:
-    """The runtime is subscribed (matching) and has had time to warm up."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if runtime.poll() is not None:
-            raise RuntimeError(f"tiwm-runtime exited: {runtime.communicate()[1][-2000:]}")
-        if pub.matching_status.matching:
-            time.sleep(1.0)  # warm-up inferences run after the subscription is declared
-            return
-        time.sleep(0.05)
-    raise RuntimeError("tiwm-runtime did not subscribe")
+def _wait_warm(runtime: subprocess.Popen, session, keys: Keys, pub, timeout: float = 120.0) -> None:
+    """The runtime is subscribed (matching) and warm: its first status comes after its warm-up and
+    the timing of its budget, both of which run after the subscription is declared."""
+    statuses = threading.Event()
+    sub = session.declare_subscriber(keys.status, lambda _sample: statuses.set())
+    try:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if runtime.poll() is not None:
+                raise RuntimeError(f"tiwm-runtime exited: {runtime.communicate()[1][-2000:]}")
+            if pub.matching_status.matching and statuses.is_set():
+                return
+            time.sleep(0.05)
+        raise RuntimeError("tiwm-runtime did not subscribe and warm up")
+    finally:
+        sub.undeclare()
 
 
 def namespace_unavailable() -> str | None:

@@ -65,17 +65,20 @@ def test_missing_bundle_is_a_clear_error(tmp_path):
 
 def test_router_that_starts_after_the_runtime_is_reached(fp32_bundle):
     ep = endpoint()
-    # one engine, not auto's timing of two: the scenes must find it warm 3 s after it started
     runtime = spawn("tiwm-runtime", "--model", str(fp32_bundle), "--zenoh", ep, "--engine", "cpu")
     try:
         assert not _wait(runtime, 3), runtime.communicate()  # still running without a router
         router = spawn_router(ep)
         try:
-            plans = []
+            plans, statuses = [], []
             with zenoh_session(ep) as s:
                 sub = s.declare_subscriber(
                     Keys("ego").plan, lambda smp: plans.append(plan_msg.decode_plan(smp.payload.to_bytes()))
                 )
+                warm = s.declare_subscriber(Keys("ego").status, lambda smp: statuses.append(smp))
+                # its first status comes once it is warm: the scenes then start from the first
+                assert wait_for(lambda: statuses, 60), "no status reached the late router"
+                warm.undeclare()
                 pub = spawn("tiwm-scenes", "--zenoh", ep, "--rate", "10", "--count", "25", "--quiet")
                 assert wait_for(lambda: len(plans) >= 5, 30), "no plans reached the late router"
                 stop(pub, 20)
