@@ -92,6 +92,7 @@ def build_variants(fp32: Path, int8: Path | None, frames: np.ndarray, notes: dic
     """Callables that each run one tick on the next frame of the recorded sequence, and for each
     variant the engine, precision and bundle it runs."""
     from tiwm import engine as engines
+    from tiwm.io.bundle.manifest import load_bundle
 
     variants: dict = {}
     info: dict = {}
@@ -152,7 +153,7 @@ def build_variants(fp32: Path, int8: Path | None, frames: np.ndarray, notes: dic
     for name, bundle, engine in runs:
         if bundle is None:
             continue
-        planner = json.loads((bundle / "manifest.json").read_text())["files"]["planner.onnx"]["precision"]
+        planner = load_bundle(bundle, verify=False).graph_precision("planner")
         enc = engines.session(bundle / "encoder.onnx", engine)
         plan = engines.session(bundle / "planner.onnx", engines.for_graph(engine, planner))  # as the runtime does
         cache: list = []

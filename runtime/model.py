@@ -110,9 +110,6 @@ class Model:
             plan, "planner", "output", (s.trajectory.points, 2), ("spec.trajectory.points", "trajectory axes")
         )
 
-    def _role_precision(self, role: str) -> str:
-        return self.bundle.manifest["files"][GRAPHS[role][0]]["precision"]
-
     @property
     def name(self) -> str:
         return self.engine.name
@@ -139,7 +136,7 @@ class Model:
             if self.name != "cpu"
             else ", ".join(f"{r} {self.compile_s[r]:.2f} s" for r in self.sessions)
         )
-        planner = self._role_precision("planner")
+        planner = self.bundle.graph_precision("planner")
         if planner == "bf16" and not computes_bf16(self.engine):
             planner = "bf16 graph run in fp32 (" + (
                 "the CPU EP has no bf16 mode)" if self.name == "cpu" else "OpenVINO has no native bf16 on this CPU)"
@@ -149,7 +146,7 @@ class Model:
         )
 
     def _session(self, role: str, engine: Engine):
-        engine = for_graph(engine, self._role_precision(role))  # a bf16 planner in bf16 where the engine can
+        engine = for_graph(engine, self.bundle.graph_precision(role))  # a bf16 planner in bf16 where the engine can
         try:
             return timed_session(self.bundle.path(role), engine, f"{self.bundle.short_hash}/{role}")
         except EngineError:
@@ -172,8 +169,10 @@ class Model:
         zeros_tok = np.zeros((self.spec.history.frames, self.spec.tokens.count, self.spec.tokens.dim), np.float32)
         times = []
         for _ in range(runs):
-            if idle_s:
-                stop.wait(idle_s) if stop is not None else time.sleep(idle_s)
+            if idle_s and stop is not None:
+                stop.wait(idle_s)  # a stop cuts the idle short
+            elif idle_s:
+                time.sleep(idle_s)
             if stop is not None and stop.is_set():
                 break
             t0 = time.perf_counter()

@@ -54,7 +54,11 @@ class Bundle:
 
     @property
     def precision(self) -> str:
-        return self.manifest["files"][GRAPHS["encoder"][0]]["precision"]
+        return self.graph_precision("encoder")
+
+    def graph_precision(self, role: str) -> str:
+        """The precision the manifest records for a role's graph ("fp32", "int8", "bf16", ...)."""
+        return self.manifest["files"][GRAPHS[role][0]]["precision"]
 
 
 def write_manifest(root: Path, manifest: dict) -> Path:
